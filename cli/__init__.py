@@ -1,0 +1,1 @@
+"""tomgs_cli: the typer command-line app (argument parsing only; work happens in stage runners)."""

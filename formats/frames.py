@@ -1,0 +1,94 @@
+"""``WS/frames.json`` and ``WS/camera.json`` readers and writers.
+
+frames.json::
+
+    {"frames": [{"index": 0, "name": "000000.png", "timestamp": 0.0,
+                 "source": "<original file or bag topic@stamp>", "flags": []}, ...]}
+
+Timestamps are seconds, strictly increasing. ``flags`` may hold ``"frozen"`` (a flat-field /
+NUC repeat of the previous frame) and ``"gap_before"`` (a timestamp gap before the frame).
+
+camera.json::
+
+    {"model": "PINHOLE", "width": 320, "height": 256, "fx": .., "fy": .., "cx": .., "cy": ..,
+     "original": {calibration as read, incl. distortion}, "pixel_convention": "..."}
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from tomgs_formats.workspace import Workspace, write_text_atomic
+from tomgs_recon.geometry.camera import PinholeCamera
+
+FLAG_FROZEN = "frozen"
+FLAG_GAP_BEFORE = "gap_before"
+
+
+@dataclass
+class FrameRecord:
+    index: int
+    name: str
+    timestamp: float
+    source: str = ""
+    flags: list[str] = field(default_factory=list)
+
+    @property
+    def frozen(self) -> bool:
+        return FLAG_FROZEN in self.flags
+
+
+def check_timestamps(timestamps: list[float], where: str) -> None:
+    """Raise ``ValueError`` naming ``where`` and the first offending value if not strictly increasing."""
+    for i in range(1, len(timestamps)):
+        if not timestamps[i] > timestamps[i - 1]:
+            kind = "duplicate" if timestamps[i] == timestamps[i - 1] else "non-monotonic"
+            raise ValueError(
+                f"{where}: {kind} timestamp {timestamps[i]!r} at frame {i} "
+                f"(previous {timestamps[i - 1]!r})"
+            )
+
+
+def write_frames(ws: Workspace, frames: list[FrameRecord]) -> None:
+    check_timestamps([f.timestamp for f in frames], str(ws.frames_json))
+    data = {"frames": [asdict(f) for f in frames]}
+    write_text_atomic(ws.frames_json, json.dumps(data, indent=1))
+
+
+def read_frames(ws: Workspace) -> list[FrameRecord]:
+    p = ws.frames_json
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: missing (run `tomgs ingest` first)")
+    try:
+        data = json.loads(p.read_text())
+        frames = [FrameRecord(**{k: f[k] for k in ("index", "name", "timestamp", "source", "flags") if k in f})
+                  for f in data["frames"]]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{p}: malformed frames file ({e})") from e
+    return frames
+
+
+def write_camera(ws: Workspace, cam: PinholeCamera, original: dict | None = None) -> None:
+    data = {
+        "model": "PINHOLE",
+        **cam.to_dict(),
+        "original": original or {},
+        "pixel_convention": PinholeCamera.PIXEL_CONVENTION,
+    }
+    write_text_atomic(ws.camera_json, json.dumps(data, indent=1))
+
+
+def read_camera(ws: Workspace) -> PinholeCamera:
+    p = ws.camera_json
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: missing (run `tomgs ingest` first)")
+    try:
+        d = json.loads(p.read_text())
+        return PinholeCamera.from_dict(d)
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{p}: malformed camera file ({e})") from e
+
+
+def read_camera_original(ws: Workspace) -> dict:
+    return json.loads(Path(ws.camera_json).read_text()).get("original", {})

@@ -1,0 +1,242 @@
+"""Workspace layout: the one place that names every artifact path of a tomgs workspace.
+
+A workspace ``WS`` is a folder that the stages read from and write to::
+
+    WS/frames.json            frame list (index, name, timestamp [s], source, flags)
+    WS/camera.json            working-resolution pinhole camera + original calibration
+    WS/raw/NNNNNN.png         undistorted, resized frames (16-bit, or 8-bit if the input was)
+    WS/mask.png               optional static mask (0 = ignore, non-zero = use)
+    WS/manifest.json          per-stage record (parameters, fingerprints, times, status, figures)
+    WS/enhanced/NNNNNN.png    8-bit enhanced frames                       (enhance)
+    WS/priors/NNNNNN.npy      monocular depth priors + meta.json          (depth)
+    WS/tracking/              trajectory.txt, sparse/0/, keyframes.json, depth/   (track)
+    WS/proxy_depth/           proxy depth per keyframe                    (map)
+    WS/map/splats.ply         the Gaussian map (standard 3DGS PLY)        (map)
+    WS/renders/               held-out renders (+ depth/)                 (render)
+    WS/eval/metrics.json      metrics                                     (eval)
+    WS/mesh/mesh.ply          TSDF mesh                                   (mesh)
+
+Every artifact is written through :func:`atomic_file` / :func:`atomic_dir`, so an interrupted stage
+never leaves a file or folder under its final name.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+FRAME_NAME_DIGITS = 6
+
+
+def frame_stem(index: int) -> str:
+    """File stem of frame ``index`` in every per-frame folder (``000042``)."""
+    return f"{index:0{FRAME_NAME_DIGITS}d}"
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Paths of one workspace. Pure path arithmetic: nothing is created on construction."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    # --- ingest ---------------------------------------------------------------------------
+    @property
+    def frames_json(self) -> Path:
+        return self.root / "frames.json"
+
+    @property
+    def camera_json(self) -> Path:
+        return self.root / "camera.json"
+
+    @property
+    def raw_dir(self) -> Path:
+        return self.root / "raw"
+
+    @property
+    def mask_png(self) -> Path:
+        return self.root / "mask.png"
+
+    @property
+    def manifest_json(self) -> Path:
+        return self.root / "manifest.json"
+
+    @property
+    def gt_trajectory(self) -> Path:
+        """Ground truth copied in by ingest/simulate when the input carries one (TUM)."""
+        return self.root / "groundtruth.txt"
+
+    # --- enhance --------------------------------------------------------------------------
+    @property
+    def enhanced_dir(self) -> Path:
+        return self.root / "enhanced"
+
+    @property
+    def enhance_report_json(self) -> Path:
+        return self.enhanced_dir / "report.json"
+
+    # --- depth ----------------------------------------------------------------------------
+    @property
+    def priors_dir(self) -> Path:
+        return self.root / "priors"
+
+    @property
+    def priors_meta_json(self) -> Path:
+        return self.priors_dir / "meta.json"
+
+    # --- track ----------------------------------------------------------------------------
+    @property
+    def tracking_dir(self) -> Path:
+        return self.root / "tracking"
+
+    @property
+    def trajectory_txt(self) -> Path:
+        return self.tracking_dir / "trajectory.txt"
+
+    @property
+    def sparse_dir(self) -> Path:
+        return self.tracking_dir / "sparse" / "0"
+
+    @property
+    def keyframes_json(self) -> Path:
+        return self.tracking_dir / "keyframes.json"
+
+    @property
+    def tracking_depth_dir(self) -> Path:
+        return self.tracking_dir / "depth"
+
+    # --- map ------------------------------------------------------------------------------
+    @property
+    def proxy_depth_dir(self) -> Path:
+        return self.root / "proxy_depth"
+
+    @property
+    def map_dir(self) -> Path:
+        return self.root / "map"
+
+    @property
+    def splats_ply(self) -> Path:
+        return self.map_dir / "splats.ply"
+
+    @property
+    def map_checkpoint(self) -> Path:
+        return self.map_dir / "checkpoint.pt"
+
+    # --- render / eval / mesh -------------------------------------------------------------
+    @property
+    def renders_dir(self) -> Path:
+        return self.root / "renders"
+
+    @property
+    def renders_depth_dir(self) -> Path:
+        return self.renders_dir / "depth"
+
+    @property
+    def eval_dir(self) -> Path:
+        return self.root / "eval"
+
+    @property
+    def metrics_json(self) -> Path:
+        return self.eval_dir / "metrics.json"
+
+    @property
+    def mesh_dir(self) -> Path:
+        return self.root / "mesh"
+
+    @property
+    def mesh_ply(self) -> Path:
+        return self.mesh_dir / "mesh.ply"
+
+    # --- per-frame helpers ----------------------------------------------------------------
+    def raw_frame(self, index: int) -> Path:
+        return self.raw_dir / f"{frame_stem(index)}.png"
+
+    def enhanced_frame(self, index: int) -> Path:
+        return self.enhanced_dir / f"{frame_stem(index)}.png"
+
+    def prior_frame(self, index: int) -> Path:
+        return self.priors_dir / f"{frame_stem(index)}.npy"
+
+
+# ------------------------------------------------------------------------------------------
+# Atomic writes
+# ------------------------------------------------------------------------------------------
+def _tmp_sibling(path: Path, kind: str) -> Path:
+    return path.with_name(f".{path.name}.{kind}-{uuid.uuid4().hex[:8]}.tmp")
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
+
+    The temporary name keeps the final suffix (``.x.png.tmp`` would confuse OpenCV), so writers
+    that infer the format from the extension work unchanged.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{uuid.uuid4().hex[:8]}-{path.name}")
+    try:
+        yield tmp
+        if not tmp.exists():
+            raise FileNotFoundError(f"atomic write of {path} produced no file")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield an empty temporary folder; on success it replaces ``path`` (old content removed).
+
+    A killed process leaves only a hidden ``.name.dir-XXXX.tmp`` folder, never ``path`` itself
+    half-written. Leftover temporary folders are removed by :func:`clean_stale_tmp`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(path, "dir")
+    tmp.mkdir()
+    try:
+        yield tmp
+        old = None
+        if path.exists():
+            old = _tmp_sibling(path, "old")
+            os.replace(path, old)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def clean_stale_tmp(folder: str | os.PathLike) -> int:
+    """Remove temporary files/folders left by killed runs directly inside ``folder``."""
+    folder = Path(folder)
+    n = 0
+    if not folder.is_dir():
+        return 0
+    for p in folder.iterdir():
+        if p.name.startswith(".") and p.name.endswith(".tmp") or p.name.startswith(".tmp-"):
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    with atomic_file(path) as tmp:
+        tmp.write_text(text)
+
+
+def scratch_dir(prefix: str = "tomgs-") -> Path:
+    return Path(tempfile.mkdtemp(prefix=prefix))

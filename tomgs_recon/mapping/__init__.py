@@ -1,0 +1,1 @@
+"""tomgs_recon.mapping"""
