@@ -1,12 +1,26 @@
 """`tomgs eval` command."""
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, print_result
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("eval", "pending")
+def command(
+    ws: Path = typer.Argument(..., help="workspace folder"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory (default WS/groundtruth.txt)"),
+    gt_format: str = typer.Option("auto", "--gt-format", help="tum | kitti | euroc | auto"),
+    align: str = typer.Option("sim3", help="trajectory alignment: sim3 | se3 | none"),
+    no_lpips: bool = typer.Option(False, "--no-lpips", help="skip LPIPS even if its weights are present"),
+    force: bool = typer.Option(False, "--force", help="redo even if up to date"),
+) -> None:
+    """ATE (Sim(3)-aligned, as evo ape -as), PSNR, SSIM and LPIPS -> WS/eval/."""
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.stages.eval import EvalConfig, run
+
+    cfg = EvalConfig(gt=str(gt) if gt else None, gt_format=gt_format, align=align, lpips=not no_lpips)
+    print_result(run(Workspace(ws), cfg, force=force))

@@ -1,12 +1,25 @@
 """`tomgs export` command."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, print_result
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("export", "pending")
+def command(
+    ws: Path = typer.Argument(..., help="workspace folder"),
+    kind: str = typer.Argument(..., help="colmap | ply | traj"),
+    out: Path = typer.Argument(..., help="output folder (colmap) or file (ply, traj)"),
+    compact: bool = typer.Option(False, "--compact", help="ply: DC-only layout (17 floats)"),
+    fmt: str = typer.Option("tum", "--format", help="traj: tum | kitti"),
+    include_frozen: bool = typer.Option(False, "--include-frozen", help="colmap: also export frozen (FFC) frames"),
+) -> None:
+    """Export a COLMAP dataset (images/ + sparse/0), a standard 3DGS PLY, or the trajectory."""
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.stages.export import ExportConfig, run
+
+    cfg = ExportConfig(kind=kind, out=str(out), compact=compact, traj_format=fmt, include_frozen=include_frozen)
+    print_result(run(Workspace(ws), cfg))

@@ -1,12 +1,31 @@
 """`tomgs mesh` command."""
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, print_result
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("mesh", "pending")
+def command(
+    ws: Path = typer.Argument(..., help="workspace folder"),
+    voxel: Optional[float] = typer.Option(None, "--voxel", help="TSDF voxel size (default: scene extent / 192)"),
+    target_faces: int = typer.Option(200_000, "--target-faces", help="quadric decimation target (0 = off)"),
+    min_alpha: float = typer.Option(0.7, "--min-alpha", help="use rendered depth where the map is at least this opaque"),
+    poisson: bool = typer.Option(False, "--poisson", help="also screened Poisson from Gaussian centres"),
+    backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
+    force: bool = typer.Option(False, "--force", help="redo even if up to date"),
+) -> None:
+    """TSDF mesh from rendered depth (+ pymeshlab cleanup) -> WS/mesh/mesh.ply."""
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.mesh.cleanup import CleanupConfig
+    from tomgs_recon.mesh.tsdf import TSDFConfig
+    from tomgs_recon.stages.mesh import MeshConfig, run
+
+    cfg = MeshConfig(tsdf=TSDFConfig(voxel=voxel), cleanup=CleanupConfig(target_faces=target_faces),
+                     min_alpha=min_alpha, poisson=poisson, backend=backend)
+    res = run(Workspace(ws), cfg, force=force)
+    print_result(res)

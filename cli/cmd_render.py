@@ -1,12 +1,28 @@
 """`tomgs render` command."""
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, print_result
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("render", "pending")
+def command(
+    ws: Path = typer.Argument(..., help="workspace folder"),
+    poses: Optional[Path] = typer.Option(None, "--poses", help="TUM file or COLMAP model folder to render instead of the held-out frames"),
+    out: Optional[Path] = typer.Option(None, "--out", help="output folder for --poses renders"),
+    every: int = typer.Option(5, "--every", help="held-out protocol: every N-th frame not used for mapping"),
+    video: bool = typer.Option(False, "--video", help="also write an MP4 flythrough along the trajectory"),
+    backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
+    force: bool = typer.Option(False, "--force", help="redo even if up to date"),
+) -> None:
+    """Render gray + depth from the map -> WS/renders/ (held-out frames) or --out."""
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.stages.render import RenderConfig, run
+
+    cfg = RenderConfig(every=every, poses=str(poses) if poses else None, out=str(out) if out else None,
+                       video=video, backend=backend)
+    print_result(run(Workspace(ws), cfg, force=force))

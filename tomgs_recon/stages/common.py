@@ -1,0 +1,70 @@
+"""Artifact loading shared by the output stages (render, mesh, export): map, poses, frame sets."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from tomgs_formats import trajectory as traj_io
+from tomgs_formats.frames import read_frames
+from tomgs_formats.splat_ply import read_splat_ply
+from tomgs_formats.workspace import Workspace
+from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.geometry.camera import invert_pose
+
+
+def load_splats(ws: Workspace, device: str = "cpu") -> dict[str, torch.Tensor]:
+    """Activated Gaussian parameters from ``WS/map/splats.ply`` as float32 tensors."""
+    if not ws.splats_ply.exists():
+        raise MissingArtifactError(f"{ws.splats_ply}: missing (run `tomgs map` first)")
+    d = read_splat_ply(ws.splats_ply)
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
+    q = t(d["quats"])
+    return {
+        "means": t(d["means"]),
+        "quats": q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12),
+        "scales": torch.exp(t(d["log_scales"])),
+        "opacities": torch.sigmoid(t(d["opacity_logits"])),
+        "gray": t(d["gray"]).clamp(0, 1),
+    }
+
+
+def load_trajectory(ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
+    """(timestamps [N], T_cw [N,4,4]) of every frame from ``WS/tracking/trajectory.txt``."""
+    if not ws.trajectory_txt.exists():
+        raise MissingArtifactError(f"{ws.trajectory_txt}: missing (run `tomgs track` first)")
+    t, T_wc = traj_io.read_tum(ws.trajectory_txt)
+    return t, invert_pose(T_wc)
+
+
+def keyframe_indices(ws: Workspace) -> list[int]:
+    """Frame indices of the tracker's keyframes (``WS/tracking/keyframes.json``)."""
+    p = ws.keyframes_json
+    if not p.exists():
+        raise MissingArtifactError(f"{p}: missing (run `tomgs track` first)")
+    try:
+        return [int(k["index"]) for k in json.loads(p.read_text())["keyframes"]]
+    except (KeyError, TypeError, json.JSONDecodeError) as e:
+        raise InputError(f"{p}: malformed keyframes file ({e})") from e
+
+
+def mapping_frame_indices(ws: Workspace) -> list[int]:
+    """Frames the mapper trained on (``WS/map/frames.json`` when present, else tracking keyframes)."""
+    p = ws.map_dir / "frames.json"
+    if p.exists():
+        try:
+            return [int(i) for i in json.loads(p.read_text())["frames"]]
+        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
+            raise InputError(f"{p}: malformed mapping frame list ({e})") from e
+    return keyframe_indices(ws)
+
+
+def heldout_indices(ws: Workspace, every: int = 5) -> list[int]:
+    """The paper's (MonoGS) protocol: every ``every``-th frame that is not a mapping frame.
+
+    Frozen (flat-field) frames are excluded: they repeat an earlier image.
+    """
+    frames = read_frames(ws)
+    used = set(mapping_frame_indices(ws))
+    return [f.index for f in frames if f.index % every == 0 and f.index not in used and not f.frozen]

@@ -1,0 +1,135 @@
+"""``tomgs eval``: trajectory error against ground truth and image metrics of held-out renders.
+
+Writes ``WS/eval/``: ``metrics.json`` (all figures), ``metrics.md`` (a table in the paper's
+style), ``per_frame.csv`` (PSNR/SSIM/LPIPS per held-out render), ``ate_per_frame.csv``, and the
+plots ``trajectory_top.png``, ``ate_over_time.png``, ``contact_sheet.png``.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tomgs_formats import trajectory as traj_io
+from tomgs_formats.images import read_image, write_png
+from tomgs_formats.manifest import StageResult, run_stage
+from tomgs_formats.workspace import Workspace, atomic_dir
+from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.evaluation import plots
+from tomgs_recon.evaluation.ate import ate
+from tomgs_recon.evaluation.image_metrics import psnr, ssim
+from tomgs_recon.evaluation.lpips import load_lpips, lpips_distance
+from tomgs_recon.geometry.align import associate
+
+
+@dataclass
+class EvalConfig:
+    gt: str | None = None            # ground-truth file; default WS/groundtruth.txt when present
+    gt_format: str = "auto"          # tum | kitti | euroc | auto
+    align: str = "sim3"              # Sim(3) Umeyama, the monocular protocol (evo -as)
+    max_time_diff: float = 0.02      # s, association tolerance of estimate and ground truth
+    lpips: bool = True               # compute LPIPS when its weights are present locally
+    sheet_frames: int = 6            # rows of the contact sheet
+
+
+def _gt_path(ws: Workspace, cfg: EvalConfig) -> Path | None:
+    if cfg.gt:
+        p = Path(cfg.gt)
+        if not p.exists():
+            raise InputError(f"{p}: ground-truth file not found")
+        return p
+    return ws.gt_trajectory if ws.gt_trajectory.exists() else None
+
+
+def evaluate_trajectory(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
+    if not ws.trajectory_txt.exists():
+        raise MissingArtifactError(f"{ws.trajectory_txt}: missing (run `tomgs track` first)")
+    gt = _gt_path(ws, cfg)
+    if gt is None:
+        return {"ate": "unavailable: no ground truth (give --gt FILE)"}
+    t_est, T_est = traj_io.read_tum(ws.trajectory_txt)
+    t_gt, T_gt = traj_io.read_groundtruth(gt, cfg.gt_format)
+    if t_gt is None:  # index-aligned (KITTI)
+        if len(T_gt) != len(T_est):
+            raise InputError(f"{gt}: {len(T_gt)} poses but the trajectory has {len(T_est)} frames "
+                             "(index-aligned formats need one pose per frame)")
+        i_e, i_g = np.arange(len(T_est)), np.arange(len(T_gt))
+    else:
+        i_e, i_g = associate(t_est, t_gt, cfg.max_time_diff)
+    if len(i_e) < 3:
+        raise InputError(f"{gt}: only {len(i_e)} poses match the trajectory's timestamps "
+                         f"within {cfg.max_time_diff} s")
+    res = ate(T_est[i_e, :3, 3], T_gt[i_g, :3, 3], align=cfg.align)
+    write_png(out / "trajectory_top.png", plots.trajectory_top_view(res.aligned_positions, T_gt[i_g, :3, 3]))
+    write_png(out / "ate_over_time.png", plots.error_over_time(t_est[i_e], res.errors))
+    lines = ["timestamp,error"] + [f"{t:.6f},{e:.6f}" for t, e in zip(t_est[i_e], res.errors)]
+    (out / "ate_per_frame.csv").write_text("\n".join(lines) + "\n")
+    figs = res.figures()
+    figs["ate_align"] = cfg.align
+    figs["gt_file"] = str(gt)
+    return figs
+
+
+def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
+    renders = sorted(p for p in ws.renders_dir.glob("*.png")) if ws.renders_dir.is_dir() else []
+    if not renders:
+        return {"renders": "unavailable: no renders (run `tomgs render` first)"}
+    model, reason = load_lpips() if cfg.lpips else (None, "disabled")
+    rows, sheet = [], []
+    for p in renders:
+        ref_p = ws.enhanced_dir / p.name
+        if not ref_p.exists():
+            raise MissingArtifactError(f"{ref_p}: enhanced frame for render {p.name} is missing")
+        a = read_image(p).astype(np.float64) / 255.0
+        b = read_image(ref_p).astype(np.float64) / 255.0
+        if a.shape != b.shape:
+            raise InputError(f"{p}: render size {a.shape} differs from enhanced frame {b.shape}")
+        row = {"frame": p.stem, "psnr": psnr(a, b), "ssim": ssim(a, b)}
+        if model is not None:
+            row["lpips"] = lpips_distance(model, a, b)
+        rows.append(row)
+        if len(sheet) < cfg.sheet_frames and (len(renders) <= cfg.sheet_frames
+                                              or len(rows) % max(1, len(renders) // cfg.sheet_frames) == 1):
+            err = np.clip(np.abs(a - b) * 4.0, 0, 1)
+            sheet.append([(a * 255).astype(np.uint8), (b * 255).astype(np.uint8), (err * 255).astype(np.uint8)])
+    keys = ["psnr", "ssim"] + (["lpips"] if model is not None else [])
+    lines = [",".join(["frame"] + keys)] + [",".join([r["frame"]] + [f"{r[k]:.6f}" for k in keys]) for r in rows]
+    (out / "per_frame.csv").write_text("\n".join(lines) + "\n")
+    write_png(out / "contact_sheet.png", plots.contact_sheet(sheet, ["render", "enhanced", "|error| x4"]))
+    figs = {"n_renders": len(rows)}
+    for k in keys:
+        figs[k] = float(np.mean([r[k] for r in rows]))
+    if model is None:
+        figs["lpips"] = f"unavailable: {reason}"
+    return figs
+
+
+def markdown_table(figs: dict) -> str:
+    def f(k: str, fmt: str) -> str:
+        v = figs.get(k)
+        return format(v, fmt) if isinstance(v, (int, float)) else "n/a"
+
+    head = "| ATE RMSE | ATE % path | PSNR [dB] ↑ | SSIM ↑ | LPIPS ↓ | renders |"
+    sep = "|---|---|---|---|---|---|"
+    row = (f"| {f('ate_rmse', '.4f')} | {f('ate_rmse_percent_path', '.2f')} | {f('psnr', '.2f')} | "
+           f"{f('ssim', '.3f')} | {f('lpips', '.3f')} | {figs.get('n_renders', 0)} |")
+    notes = [f"- {k}: {v}" for k, v in figs.items() if isinstance(v, str) and v.startswith("unavailable")]
+    return "\n".join([head, sep, row, ""] + notes) + "\n"
+
+
+def run(ws: Workspace, cfg: EvalConfig, force: bool = False) -> StageResult:
+    gt = cfg.gt or (str(ws.gt_trajectory) if ws.gt_trajectory.exists() else None)
+    inputs = [ws.trajectory_txt, ws.renders_dir, ws.enhanced_dir] + ([Path(gt)] if gt else [])
+
+    def work() -> dict:
+        with atomic_dir(ws.eval_dir) as out:
+            figs = {}
+            figs.update(evaluate_trajectory(ws, cfg, out))
+            figs.update(evaluate_renders(ws, cfg, out))
+            (out / "metrics.json").write_text(json.dumps(figs, indent=2))
+            (out / "metrics.md").write_text(markdown_table(figs))
+        return {k: v for k, v in figs.items() if not isinstance(v, str) or k == "ate_align"}
+
+    return run_stage(ws, "eval", asdict(cfg), inputs, [ws.metrics_json], work, force=force)

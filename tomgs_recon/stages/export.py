@@ -1,0 +1,112 @@
+"""``tomgs export``: hand the reconstruction to other tools.
+
+* ``colmap OUT``: a dataset folder graphdeco's and gsplat's trainers load as is —
+  ``OUT/images/<name>.png`` 3-channel 8-bit (their loaders break on 1-channel images) and
+  ``OUT/sparse/0/`` (PINHOLE camera, one image per posed non-frozen frame, points3D from the map's
+  Gaussians when a map exists, else from the tracker's sparse model).
+* ``ply OUT.ply``: the standard 62-float 3DGS PLY, or with ``compact`` the DC-only 17-float one.
+* ``traj OUT``: the trajectory as TUM (camera-to-world, with timestamps) or KITTI (N x 12).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tomgs_formats import trajectory as traj_io
+from tomgs_formats.colmap import read_colmap_model, write_colmap_model
+from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.images import read_image, write_png
+from tomgs_formats.manifest import StageResult
+from tomgs_formats.splat_ply import read_splat_ply, write_splat_ply
+from tomgs_formats.workspace import Workspace, atomic_dir
+from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.stages.common import load_trajectory
+
+
+@dataclass
+class ExportConfig:
+    kind: str                      # colmap | ply | traj
+    out: str
+    compact: bool = False          # ply: DC-only layout
+    traj_format: str = "tum"       # traj: tum | kitti
+    max_points: int = 100_000      # colmap: cap on exported 3D points
+    min_opacity: float = 0.5       # colmap: Gaussians below this opacity are not exported as points
+    include_frozen: bool = False   # colmap: also export flat-field (repeated) frames
+
+
+def _map_points(ws: Workspace, cfg: ExportConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    if ws.splats_ply.exists():
+        d = read_splat_ply(ws.splats_ply)
+        keep = 1.0 / (1.0 + np.exp(-np.asarray(d["opacity_logits"]))) >= cfg.min_opacity
+        xyz, gray = np.asarray(d["means"])[keep], np.clip(np.asarray(d["gray"])[keep], 0, 1)
+    elif ws.sparse_dir.exists():
+        m = read_colmap_model(ws.sparse_dir)
+        xyz, gray = m.points_xyz, m.points_rgb.mean(axis=1) / 255.0
+    else:
+        return None
+    if len(xyz) > cfg.max_points:
+        sel = np.random.default_rng(0).choice(len(xyz), cfg.max_points, replace=False)
+        xyz, gray = xyz[np.sort(sel)], gray[np.sort(sel)]
+    return xyz, gray
+
+
+def export_colmap(ws: Workspace, cfg: ExportConfig) -> dict:
+    out = Path(cfg.out)
+    cam = read_camera(ws)
+    frames = read_frames(ws)
+    _, T_cw = load_trajectory(ws)
+    if len(T_cw) != len(frames):
+        raise InputError(f"{ws.trajectory_txt}: {len(T_cw)} poses for {len(frames)} frames")
+    pts = _map_points(ws, cfg)
+    sel = [f for f in frames if cfg.include_frozen or not f.frozen]
+    names = [f"{Path(f.name).stem}.png" for f in sel]
+    with atomic_dir(out) as tmp:
+        (tmp / "images").mkdir()
+        for f, name in zip(sel, names):
+            src = ws.enhanced_frame(f.index)
+            if not src.exists():
+                raise MissingArtifactError(f"{src}: missing (run `tomgs enhance` first)")
+            g = read_image(src)
+            if g.dtype != np.uint8:
+                raise InputError(f"{src}: enhanced frame is not 8-bit")
+            write_png(tmp / "images" / name, cv2.cvtColor(g, cv2.COLOR_GRAY2BGR))
+        write_colmap_model(tmp / "sparse" / "0", cam, names, T_cw[[f.index for f in sel]],
+                           None if pts is None else pts[0], None if pts is None else pts[1])
+    return {"images": len(names), "points3D": 0 if pts is None else int(len(pts[0])), "out": str(out)}
+
+
+def export_ply(ws: Workspace, cfg: ExportConfig) -> dict:
+    if not ws.splats_ply.exists():
+        raise MissingArtifactError(f"{ws.splats_ply}: missing (run `tomgs map` first)")
+    d = read_splat_ply(ws.splats_ply)
+    write_splat_ply(cfg.out, d["means"], d["quats"], d["log_scales"], d["opacity_logits"], d["gray"],
+                    compact=cfg.compact)
+    return {"gaussians": int(len(d["means"])), "layout": "compact" if cfg.compact else "standard",
+            "out": cfg.out}
+
+
+def export_traj(ws: Workspace, cfg: ExportConfig) -> dict:
+    t, T_wc = traj_io.read_tum(ws.trajectory_txt) if ws.trajectory_txt.exists() else (None, None)
+    if t is None:
+        raise MissingArtifactError(f"{ws.trajectory_txt}: missing (run `tomgs track` first)")
+    if cfg.traj_format == "tum":
+        traj_io.write_tum(cfg.out, t, T_wc)
+    elif cfg.traj_format == "kitti":
+        traj_io.write_kitti(cfg.out, T_wc)
+    else:
+        raise InputError(f"unknown trajectory format {cfg.traj_format!r} (tum|kitti)")
+    return {"poses": int(len(t)), "format": cfg.traj_format, "out": cfg.out}
+
+
+def run(ws: Workspace, cfg: ExportConfig) -> StageResult:
+    import time
+
+    fns = {"colmap": export_colmap, "ply": export_ply, "traj": export_traj}
+    if cfg.kind not in fns:
+        raise InputError(f"unknown export kind {cfg.kind!r} (colmap|ply|traj)")
+    t0 = time.perf_counter()
+    figs = fns[cfg.kind](ws, cfg)
+    return StageResult(f"export {cfg.kind}", figs, skipped=False, seconds=time.perf_counter() - t0)

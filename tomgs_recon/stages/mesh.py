@@ -1,0 +1,83 @@
+"""``tomgs mesh``: TSDF fusion of rendered map depth over the mapped keyframes, pymeshlab
+clean-up and decimation -> ``WS/mesh/mesh.ply``; with ``poisson`` also a screened-Poisson mesh
+from the Gaussian centres (normals = shortest axis) -> ``WS/mesh/mesh_poisson.ply``."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from tomgs_formats.frames import read_camera
+from tomgs_formats.manifest import StageResult, run_stage
+from tomgs_formats.meshes import write_mesh_ply
+from tomgs_formats.workspace import Workspace, atomic_dir
+from tomgs_recon.errors import TomgsError
+from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mesh.cleanup import CleanupConfig, clean_mesh, gaussian_normals, poisson_mesh
+from tomgs_recon.mesh.tsdf import Mesh, TSDFConfig, fuse_tsdf
+from tomgs_recon.stages.common import load_splats, load_trajectory, mapping_frame_indices
+from tomgs_recon.stages.render import render_views
+
+
+@dataclass
+class MeshConfig:
+    tsdf: TSDFConfig = field(default_factory=TSDFConfig)
+    cleanup: CleanupConfig = field(default_factory=CleanupConfig)
+    min_alpha: float = 0.7          # rendered depth is used where the map is this opaque
+    poisson: bool = False
+    poisson_depth: int = 9
+    backend: str = "auto"
+
+
+def trim_to_points(mesh: Mesh, points: np.ndarray, factor: float = 3.0) -> Mesh:
+    """Drop Poisson faces far from the input points (> factor x median point spacing)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    spacing = np.median(tree.query(points, k=2)[0][:, 1])
+    d, _ = tree.query(mesh.vertices, k=1)
+    keep_v = d <= factor * max(spacing, 1e-9)
+    keep_f = keep_v[mesh.faces].all(1)
+    faces = mesh.faces[keep_f]
+    used = np.unique(faces)
+    remap = -np.ones(len(mesh.vertices), np.int64)
+    remap[used] = np.arange(len(used))
+    cols = mesh.colors[used] if mesh.colors is not None else None
+    return Mesh(mesh.vertices[used], remap[faces].astype(np.int32), cols)
+
+
+def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
+    inputs = [ws.splats_ply, ws.trajectory_txt, ws.camera_json, ws.keyframes_json]
+
+    def work() -> dict:
+        cam = read_camera(ws)
+        splats = load_splats(ws)
+        _, T_all = load_trajectory(ws)
+        idx = mapping_frame_indices(ws)
+        T_cw = T_all[idx]
+        depths, grays = [], []
+        for g, d, a in render_views(splats, T_cw, cam, cfg.backend, 0.0):
+            depths.append(np.where(a >= cfg.min_alpha, d, 0.0).astype(np.float32))
+            grays.append(g)
+        mesh = fuse_tsdf(depths, grays, T_cw, cam.K, cfg.tsdf)
+        raw_v, raw_f = len(mesh.vertices), len(mesh.faces)
+        if raw_f == 0:
+            raise TomgsError(f"TSDF fusion of {len(idx)} views produced an empty mesh "
+                             "(map too transparent? lower --min-alpha or check the map)")
+        mesh = clean_mesh(mesh, cfg.cleanup)
+        figs = {"views": len(idx), "tsdf_vertices": raw_v, "tsdf_faces": raw_f,
+                "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
+        with atomic_dir(ws.mesh_dir) as out:
+            write_mesh_ply(out / "mesh.ply", mesh.vertices, mesh.faces, mesh.colors)
+            if cfg.poisson:
+                means = splats["means"].numpy().astype(np.float64)
+                keep = splats["opacities"].numpy() > 0.3
+                n = gaussian_normals(splats["quats"].numpy()[keep], splats["scales"].numpy()[keep],
+                                     means[keep], invert_pose(T_cw)[:, :3, 3])
+                pm = trim_to_points(poisson_mesh(means[keep], n, cfg.poisson_depth), means[keep])
+                pm = clean_mesh(pm, cfg.cleanup)
+                write_mesh_ply(out / "mesh_poisson.ply", pm.vertices, pm.faces, None)
+                figs.update(poisson_vertices=int(len(pm.vertices)), poisson_faces=int(len(pm.faces)))
+        return figs
+
+    return run_stage(ws, "mesh", asdict(cfg), inputs, [ws.mesh_ply], work, force=force)

@@ -1,0 +1,120 @@
+"""``tomgs render``: gray and depth renders of the Gaussian map.
+
+Default: the held-out frames (every ``every``-th frame not used for mapping, the paper's
+protocol) into ``WS/renders/NNNNNN.png`` (same stem as the enhanced frame) and
+``WS/renders/depth/NNNNNN.npy`` (+ preview). With ``poses`` (a TUM file or a COLMAP model folder)
+the renders go to ``out`` instead (default ``WS/renders_custom/``). ``video`` adds an MP4
+flythrough along the whole trajectory.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from tomgs_formats import trajectory as traj_io
+from tomgs_formats.colmap import read_colmap_model
+from tomgs_formats.depthmaps import write_depth
+from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.images import write_png
+from tomgs_formats.manifest import StageResult, run_stage
+from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, frame_stem
+from tomgs_recon.errors import InputError
+from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
+from tomgs_recon.mapping.raster import rasterize
+from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
+
+
+@dataclass
+class RenderConfig:
+    every: int = 5                 # held-out protocol: every 5th non-mapping frame (MonoGS eval)
+    poses: str | None = None       # TUM file or COLMAP model dir to render instead
+    out: str | None = None         # output folder for --poses renders (default WS/renders_custom)
+    video: bool = False            # MP4 flythrough along the full trajectory
+    video_fps: float = 15.0
+    backend: str = "auto"          # rasterizer backend: auto | cpu | torch | gsplat
+    bg: float = 0.0                # background gray
+
+
+def render_views(splats: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: str, bg: float):
+    """Yield (gray uint8 [H,W], depth float32 [H,W], alpha float32 [H,W]) for each pose."""
+    K = torch.as_tensor(cam.K, dtype=torch.float32)
+    with torch.no_grad():
+        for T in T_cw:
+            out = rasterize(splats["means"], splats["quats"], splats["scales"], splats["opacities"],
+                            splats["gray"], torch.as_tensor(T, dtype=torch.float32), K,
+                            cam.width, cam.height, backend=backend, bg=bg)
+            gray = (out.gray.clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+            yield gray, out.depth.cpu().numpy().astype(np.float32), out.alpha.cpu().numpy().astype(np.float32)
+
+
+def _custom_poses(ws: Workspace, path: Path) -> tuple[list[str], np.ndarray]:
+    if path.is_dir():
+        model = read_colmap_model(path)
+        return [Path(n).stem for n in model.names], model.T_cw
+    if not path.exists():
+        raise InputError(f"{path}: pose file not found")
+    t, T_wc = traj_io.read_tum(path)
+    stems = [frame_stem(i) for i in range(len(t))]
+    try:  # name by the workspace frame with the same timestamp when there is one
+        frames = read_frames(ws)
+        ts = np.array([f.timestamp for f in frames])
+        for k, tk in enumerate(t):
+            j = int(np.argmin(np.abs(ts - tk)))
+            if abs(ts[j] - tk) < 1e-3:
+                stems[k] = Path(frames[j].name).stem
+    except FileNotFoundError:
+        pass
+    return stems, invert_pose(T_wc)
+
+
+def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    h, w = frames[0].shape[:2]
+    with atomic_file(path) as tmp:
+        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h), isColor=True)
+        if not vw.isOpened():
+            raise OSError(f"{path}: OpenCV cannot write MP4 here")
+        for f in frames:
+            vw.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+        vw.release()
+
+
+def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
+    from rich.progress import Progress
+
+    custom = Path(cfg.poses) if cfg.poses else None
+    out_dir = Path(cfg.out) if cfg.out else (ws.root / "renders_custom" if custom else ws.renders_dir)
+    inputs = [ws.splats_ply, ws.trajectory_txt, ws.camera_json] + ([custom] if custom else [ws.keyframes_json])
+
+    def work() -> dict:
+        cam = read_camera(ws)
+        splats = load_splats(ws)
+        if custom:
+            stems, T_cw = _custom_poses(ws, custom)
+        else:
+            _, T_all = load_trajectory(ws)
+            idx = heldout_indices(ws, cfg.every)
+            stems, T_cw = [frame_stem(i) for i in idx], T_all[idx]
+        t0 = time.perf_counter()
+        with atomic_dir(out_dir) as tmp, Progress(transient=True) as prog:
+            task = prog.add_task("render", total=len(stems))
+            (tmp / "depth").mkdir()
+            for stem, (g, d, a) in zip(stems, render_views(splats, T_cw, cam, cfg.backend, cfg.bg)):
+                write_png(tmp / f"{stem}.png", g)
+                write_depth(tmp / "depth" / f"{stem}.npy", np.where(a > 0.5, d, 0.0))
+                prog.advance(task)
+            if cfg.video:
+                _, T_all = load_trajectory(ws)
+                vid = [g for g, _, _ in render_views(splats, T_all, cam, cfg.backend, cfg.bg)]
+                _write_video(tmp / "flythrough.mp4", vid, cfg.video_fps)
+        dt = time.perf_counter() - t0
+        return {"views": len(stems), "gaussians": int(splats["means"].shape[0]),
+                "ms_per_view": 1000.0 * dt / max(1, len(stems) + (len(T_cw) if cfg.video else 0)),
+                "out": str(out_dir)}
+
+    return run_stage(ws, "render" if not custom else "render_custom", asdict(cfg), inputs,
+                     [out_dir], work, force=force)
