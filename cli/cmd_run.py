@@ -1,12 +1,62 @@
 """`tomgs run` command."""
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, console
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("run", "pending")
+def command(
+    input: Path = typer.Argument(..., help="raw input: image/sequence folder or bag (as for `tomgs ingest`)"),
+    ws: Path = typer.Argument(..., help="workspace folder"),
+    calib: Optional[Path] = typer.Option(None, "--calib", help="calibration file (default: found in INPUT)"),
+    topic: Optional[str] = typer.Option(None, "--topic", help="bag image topic"),
+    resize: str = typer.Option("320x256", "--resize", help="working resolution WxH"),
+    fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input has no timestamps"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory for ATE"),
+    enhance_method: str = typer.Option("fieldscale", "--enhance", help="16->8 bit method"),
+    depth_model: str = typer.Option("auto", "--depth", help="auto | none | external | depth-anything-v2 | zoedepth | metric3d"),
+    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="local weights for --depth"),
+    operator: str = typer.Option("flow", "--operator", help="tracker update operator: flow | droid"),
+    droid_weights: Optional[Path] = typer.Option(None, "--droid-weights", help="droid.pth for --operator droid"),
+    backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
+    iterations: Optional[int] = typer.Option(None, "--iterations", help="mapping iterations per keyframe"),
+    mesh: bool = typer.Option(False, "--mesh", help="also extract a TSDF mesh"),
+    force: bool = typer.Option(False, "--force", help="redo every stage"),
+) -> None:
+    """Raw thermal -> enhanced -> priors -> poses -> Gaussian map -> renders -> metrics (-> mesh)."""
+    from rich.table import Table
+
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.stages.pipeline import PipelineConfig, run_pipeline, summary_rows
+
+    ov: dict[str, dict] = {
+        "ingest": {"calib": str(calib) if calib else None, "topic": topic, "resize": resize, "fps": fps,
+                   "gt": str(gt) if gt else None},
+        "enhance": {"method": enhance_method},
+        "track": {"operator": operator},
+        "map": {"backend": backend},
+        "render": {"backend": backend},
+    }
+    if depth_weights:
+        ov["depth"] = {"weights": str(depth_weights)}
+    if droid_weights:
+        ov["track"]["weights"] = str(droid_weights)
+    if iterations is not None:
+        ov["map"]["iterations"] = iterations
+    if gt:
+        ov["eval"] = {"gt": str(gt)}
+    cfg = PipelineConfig(input=str(input), mesh=mesh, depth_model=depth_model, overrides=ov, force=force)
+    results = run_pipeline(Workspace(ws), cfg, console=console)
+    table = Table(title=f"tomgs run: {ws}")
+    for col in ("stage", "time", "key figures"):
+        table.add_column(col)
+    for row in summary_rows(results):
+        table.add_row(*row)
+    console.print(table)
+    total = sum(r.seconds for r in results if not r.skipped)
+    console.print(f"total {total:.1f} s; workspace {ws}")

@@ -1,0 +1,101 @@
+"""``tomgs run``: ingest -> enhance -> depth -> track -> map -> render -> eval (-> mesh).
+
+Each stage is the same runner its own subcommand calls, with its documented defaults plus the
+overrides given here, so a stage that is already up to date is skipped (the manifest decides)
+and a rerun of a finished workspace does no work. A stage that fails stops the run with its
+one-line error; the stages after it are not attempted.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import time
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tomgs_formats.manifest import StageResult
+from tomgs_formats.workspace import Workspace
+
+STAGE_ORDER = ("ingest", "enhance", "depth", "track", "map", "render", "eval", "mesh")
+
+
+@dataclass
+class PipelineConfig:
+    input: str
+    mesh: bool = False                       # also extract a TSDF mesh
+    depth_model: str = "auto"                # auto: `external` from INPUT/prior when present, else none
+    overrides: dict[str, dict] = field(default_factory=dict)  # stage -> {config field: value}
+    force: bool = False
+
+
+def stage_module(name: str):
+    return importlib.import_module(f"tomgs_recon.stages.{name}")
+
+
+def config_class(name: str):
+    """The config dataclass a stage runner takes (from ``run``'s type hints)."""
+    mod = stage_module(name)
+    return typing.get_type_hints(mod.run)["cfg"]
+
+
+def make_config(name: str, **overrides):
+    """A stage config with its documented defaults and the given overrides (unknown keys rejected)."""
+    cls = config_class(name)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(overrides) - names
+    if unknown:
+        raise ValueError(f"stage {name!r} has no option(s) {sorted(unknown)} (known: {sorted(names)})")
+    required = {f.name: None for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    return cls(**{**required, **overrides})
+
+
+def default_overrides(cfg: PipelineConfig) -> dict[str, dict]:
+    out: dict[str, dict] = {s: {} for s in STAGE_ORDER}
+    out["ingest"]["input"] = cfg.input
+    model = cfg.depth_model
+    prior_dir = Path(cfg.input) / "prior"
+    if model == "auto":
+        model = "external" if prior_dir.is_dir() else "none"
+    out["depth"]["model"] = model
+    if model == "external" and prior_dir.is_dir():
+        fields = {f.name for f in dataclasses.fields(config_class("depth"))}
+        key = next(k for k in ("from_dir", "source", "from_", "src") if k in fields)
+        out["depth"].setdefault(key, str(prior_dir))
+    for s, o in cfg.overrides.items():
+        out.setdefault(s, {}).update(o)
+    return out
+
+
+def run_pipeline(ws: Workspace, cfg: PipelineConfig, console=None) -> list[StageResult]:
+    """Run every stage in order; returns their results (skipped ones included)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    stages = [s for s in STAGE_ORDER if s != "mesh" or cfg.mesh]
+    over = default_overrides(cfg)
+    results: list[StageResult] = []
+    with Progress(TextColumn("[bold]tomgs run[/bold] {task.description}"), BarColumn(),
+                  TextColumn("{task.completed}/{task.total} stages"), TimeElapsedColumn(),
+                  console=console, transient=False) as prog:
+        task = prog.add_task("", total=len(stages))
+        for name in stages:
+            prog.update(task, description=name)
+            scfg = make_config(name, **over.get(name, {}))
+            t0 = time.perf_counter()
+            res = stage_module(name).run(ws, scfg, force=cfg.force)
+            res.seconds = res.seconds or (time.perf_counter() - t0)
+            results.append(res)
+            prog.advance(task)
+        prog.update(task, description="done")
+    return results
+
+
+def summary_rows(results: list[StageResult]) -> list[tuple[str, str, str]]:
+    """(stage, time, key figures) rows for the final summary table."""
+    rows = []
+    for r in results:
+        figs = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                         for k, v in r.figures.items() if not isinstance(v, (dict, list)))
+        rows.append((r.name, "skipped" if r.skipped else f"{r.seconds:.1f} s", figs))
+    return rows
