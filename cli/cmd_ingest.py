@@ -1,12 +1,35 @@
 """`tomgs ingest` command."""
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, print_result
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("ingest", "pending")
+def command(
+    input: Path = typer.Argument(..., help="image folder / sequence folder (thermal/, Thermal/data/) or bag "
+                                           "(ROS1 .bag, ROS2 folder, .db3, .mcap)"),
+    ws: Path = typer.Argument(..., help="workspace folder to create"),
+    calib: Optional[Path] = typer.Option(None, "--calib", help="calibration YAML (plain, Kalibr camchain, "
+                                                              "ROS camera_info); default: one found in INPUT"),
+    topic: Optional[str] = typer.Option(None, "--topic", help="bag image topic"),
+    resize: str = typer.Option("320x256", "--resize", help="working resolution WxH, or 'native'"),
+    mask: Optional[Path] = typer.Option(None, "--mask", help="static mask of the input size (0 = ignore)"),
+    fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input carries no timestamps"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth (TUM, KITTI, EuRoC CSV); "
+                                                         "default: INPUT/groundtruth.txt"),
+    gt_format: str = typer.Option("auto", "--gt-format", help="auto | tum | kitti | euroc"),
+    force: bool = typer.Option(False, "--force", help="redo even if up to date"),
+) -> None:
+    """Read raw frames, undistort, resize -> WS/raw, frames.json, camera.json (+ mask.png, groundtruth.txt)."""
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.stages.ingest import IngestConfig, run
+
+    cfg = IngestConfig(input=str(input), calib=str(calib) if calib else None, topic=topic, resize=resize,
+                       mask=str(mask) if mask else None, fps=fps, gt=str(gt) if gt else None,
+                       gt_format=gt_format)
+    print_result(run(Workspace(ws), cfg, force=force))

@@ -1,0 +1,244 @@
+"""``tomgs ingest INPUT WS``: raw frames (image folder or bag) -> ``WS/raw``, ``frames.json``,
+``camera.json`` (+ ``mask.png``, ``groundtruth.txt``).
+
+Per frame: check size / bit depth / timestamp order, undistort to a pinhole camera of the input
+size (``formats.calibration.build_undistorter``: alpha=0 / balance=0, every output pixel valid),
+resize to the working resolution (INTER_AREA when shrinking, linear otherwise), keep 16- or
+8-bit. ``raw/`` is written inside ``atomic_dir``; ``frames.json`` and ``camera.json`` only after
+every frame is written, and stale ones are removed first, so an interrupted or failed ingest never
+leaves a workspace that looks ingested.
+"""
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+
+from tomgs_formats import trajectory as traj_io
+from tomgs_formats.bags import find_bag
+from tomgs_formats.calibration import Calibration, build_undistorter, find_calibration, read_calibration
+from tomgs_formats.frames import FrameRecord, write_camera, write_frames
+from tomgs_formats.imagefolder import ImageFolderSequence, find_image_folder, open_input
+from tomgs_formats.images import read_image, write_png
+from tomgs_formats.manifest import StageResult, run_stage
+from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem
+from tomgs_recon.errors import InputError
+
+_console = Console(stderr=True)
+GT_NAMES = ("groundtruth.txt", "groundtruth.csv", "gt.txt", "poses_thermal.txt")  # + RRXIO *_gt.csv
+
+
+@dataclass
+class IngestConfig:
+    input: str
+    calib: str | None = None     # calibration file; default: one found in INPUT (calib.yaml, ...)
+    topic: str | None = None     # bag image topic; default: RRXIO thermal topic or the only image topic
+    resize: str = "320x256"      # working resolution WxH (the paper's 320x256); "native" keeps the input size
+    mask: str | None = None      # static mask image of the input size (0 = ignore)
+    fps: float | None = None     # frame rate when neither a times file nor numeric names give times
+    gt: str | None = None        # ground truth (TUM, KITTI or EuRoC CSV); default: INPUT/groundtruth.txt,
+                                 # VIVID poses_thermal.txt or RRXIO <seq>_gt.csv when present
+    gt_format: str = "auto"      # auto | tum | kitti | euroc
+
+
+def parse_resize(spec: str | None, native: tuple[int, int]) -> tuple[int, int]:
+    """(W, H) from ``"WxH"``; ``native``/``none``/``0`` keep the input size."""
+    s = (spec or "").strip().lower()
+    if s in ("", "native", "none", "0", "orig", "original"):
+        return native
+    parts = s.replace("*", "x").split("x")
+    try:
+        w, h = int(parts[0]), int(parts[1])
+        if len(parts) != 2 or w <= 0 or h <= 0:
+            raise ValueError
+    except (ValueError, IndexError):
+        raise InputError(f"--resize: expected WxH such as 320x256, got {spec!r}") from None
+    return w, h
+
+
+def _input_dirs(inp: Path) -> list[Path]:
+    """Folders where a calibration / ground truth beside the input is looked for."""
+    base = inp if inp.is_dir() else inp.parent
+    dirs = [base]
+    if (base / "metadata.yaml").is_file():  # a ROS2 bag folder: calibration usually sits beside it
+        dirs.append(base.parent)
+    img = find_image_folder(base) if base.is_dir() else None
+    if img is not None:
+        p = img
+        while p != base and p not in dirs:
+            dirs.append(p)
+            p = p.parent
+    return dirs
+
+
+def resolve_calibration(cfg: IngestConfig) -> tuple[Path, Calibration]:
+    if cfg.calib:
+        p = Path(cfg.calib)
+        return p, read_calibration(p)
+    for d in _input_dirs(Path(cfg.input)):
+        p = find_calibration(d)
+        if p is not None:
+            return p, read_calibration(p)
+    raise InputError(f"{cfg.input}: no calibration file found (calib.yaml, camera_info.yaml, *.yaml); "
+                     f"pass one with --calib FILE")
+
+
+def resolve_groundtruth(cfg: IngestConfig) -> Path | None:
+    if cfg.gt:
+        p = Path(cfg.gt)
+        if not p.is_file():
+            raise InputError(f"{p}: ground-truth file not found")
+        return p
+    for d in _input_dirs(Path(cfg.input)):
+        for name in GT_NAMES:
+            if (d / name).is_file():
+                return d / name
+        csv = sorted(d.glob("*_gt.csv"))  # RRXIO: <sequence>_gt.csv beside the bag
+        if len(csv) == 1:
+            return csv[0]
+    return None
+
+
+def _warn(msg: str, notes: list[str]) -> None:
+    notes.append(msg)
+    _console.print(f"[yellow]warning:[/yellow] {msg}", highlight=False, soft_wrap=True)
+
+
+def _resize(img: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np.ndarray:
+    h, w = img.shape[:2]
+    if (w, h) == tuple(size):
+        return img
+    if nearest:
+        interp = cv2.INTER_NEAREST
+    elif size[0] <= w and size[1] <= h:
+        interp = cv2.INTER_AREA
+    else:
+        interp = cv2.INTER_LINEAR
+    return cv2.resize(img, tuple(size), interpolation=interp)
+
+
+def _clear(ws: Workspace) -> None:
+    """Remove ingest artifacts of an earlier run, so a failure leaves no half-matching set."""
+    for p in (ws.frames_json, ws.camera_json, ws.mask_png, ws.gt_trajectory):
+        p.unlink(missing_ok=True)
+
+
+def _check_frame(i, t, src, img, first, prev_t, where):
+    """Size / bit depth against the first frame, and strictly increasing time (InputError otherwise)."""
+    f_shape, f_dtype, f_src = first
+    if img.shape != f_shape:
+        raise InputError(f"{src}: frame is {img.shape[1]}x{img.shape[0]}, earlier frames ({f_src}) are "
+                         f"{f_shape[1]}x{f_shape[0]} (mixed image sizes)")
+    if img.dtype != f_dtype:
+        raise InputError(f"{src}: frame is {img.dtype}, earlier frames are {f_dtype} (mixed bit depths)")
+    if prev_t is not None and not t > prev_t:
+        kind = "duplicate" if t == prev_t else "non-monotonic"
+        raise InputError(f"{where}: {kind} timestamp {float(t)!r} at frame {i} ({src}), previous {float(prev_t)!r}")
+
+
+def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibration,
+           gt_path: Path | None) -> dict:
+    """The work of the stage (``seq`` opened by :func:`run`)."""
+    t0 = time.perf_counter()
+    notes: list[str] = []
+    gt = traj_io.read_groundtruth(gt_path, cfg.gt_format) if gt_path is not None else None
+    frames = iter(seq.iter_frames())
+    head = next(frames, None)
+    if head is None:
+        raise InputError(f"{seq.where}: no frames")
+    _, first_src, first_img = head
+    fh, fw = first_img.shape
+    if not cal.has_size:
+        cal = cal.with_size(fw, fh)
+        notes.append(f"{calib_path}: no image size in the calibration, using the frames' {fw}x{fh}")
+    if (fh, fw) != (cal.height, cal.width):
+        raise InputError(f"{calib_path}: calibration is {cal.width}x{cal.height} but frame "
+                         f"{first_src} is {fw}x{fh}")
+    if first_img.dtype == np.uint8:
+        _warn(f"{seq.where}: 8-bit frames (thermal cameras usually give 14/16-bit raw); accepted as is", notes)
+    und = build_undistorter(cal)
+    work_size = parse_resize(cfg.resize, (cal.width, cal.height))
+    if abs(work_size[0] / work_size[1] - cal.width / cal.height) > 0.01 * cal.width / cal.height:
+        _warn(f"--resize {work_size[0]}x{work_size[1]} changes the aspect ratio of the "
+              f"{cal.width}x{cal.height} input (fx and fy scale differently)", notes)
+    cam = und.camera.resized(*work_size)
+
+    mask = None
+    if cfg.mask:
+        m = read_image(cfg.mask)
+        if m.shape != (cal.height, cal.width):
+            raise InputError(f"{cfg.mask}: mask is {m.shape[1]}x{m.shape[0]}, frames are {cal.width}x{cal.height}")
+        mask = np.where(_resize(und.apply(m, nearest=True), work_size, nearest=True) > 0, 255, 0).astype(np.uint8)
+
+    _clear(ws)
+    records: list[FrameRecord] = []
+    first = (first_img.shape, first_img.dtype, first_src)
+    with atomic_dir(ws.raw_dir) as tmp, Progress(console=_console, transient=True,
+                                                   disable=not _console.is_terminal) as bar:
+        task = bar.add_task("ingest", total=len(seq))
+        for i, (t, src, img) in enumerate(itertools.chain([head], frames)):
+            _check_frame(i, t, src, img, first, records[-1].timestamp if records else None, seq.where)
+            name = f"{frame_stem(i)}.png"
+            write_png(Path(tmp) / name, _resize(und.apply(img), work_size))
+            records.append(FrameRecord(i, name, float(t), src, []))
+            bar.advance(task)
+    if mask is not None:
+        write_png(ws.mask_png, mask)
+    n_gt = 0
+    if gt is not None:
+        t_gt, T_wc = gt
+        if t_gt is None:  # KITTI: index-aligned with the frames
+            if len(T_wc) != len(records):
+                raise InputError(f"{gt_path}: {len(T_wc)} KITTI poses for {len(records)} frames")
+            t_gt = np.array([r.timestamp for r in records])
+        traj_io.write_tum(ws.gt_trajectory, t_gt, T_wc)
+        n_gt = len(T_wc)
+    original = {**cal.to_dict(), "source": str(calib_path),
+                "undistorted": und.camera.to_dict(),
+                "undistortion": ("none" if und.map1 is None else
+                                 "cv2.fisheye balance=0" if cal.distortion_model == "equidistant"
+                                 else "cv2.getOptimalNewCameraMatrix alpha=0 (isotropic)")}
+    write_camera(ws, cam, original)
+    write_frames(ws, records)  # last: its presence marks a finished ingest
+
+    ts = np.array([r.timestamp for r in records])
+    dt = time.perf_counter() - t0
+    figs = {
+        "frames": len(records), "input": seq.kind, "source": seq.where,
+        "input_size": f"{cal.width}x{cal.height}", "size": f"{work_size[0]}x{work_size[1]}",
+        "bits": 16 if first_img.dtype == np.uint16 else 8, "undistorted": und.map1 is not None,
+        "duration_s": round(float(ts[-1] - ts[0]), 3),
+        "fps": round(float((len(ts) - 1) / (ts[-1] - ts[0])), 2) if len(ts) > 1 else 0.0,
+        "mask": mask is not None, "gt_poses": n_gt, "ms_per_frame": round(1000 * dt / len(records), 2),
+    }
+    if notes:
+        figs["warnings"] = notes
+    return figs
+
+
+def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
+    inp = Path(cfg.input)
+    if not inp.exists():
+        raise InputError(f"{inp}: input not found")
+    seq = open_input(inp, topic=cfg.topic, fps=cfg.fps)
+    calib_path, cal = resolve_calibration(cfg)
+    gt_path = resolve_groundtruth(cfg)
+    if isinstance(seq, ImageFolderSequence):
+        inputs = [seq.folder] + ([Path(seq.time_source)] if Path(seq.time_source).is_file() else [])
+    else:
+        inputs = [find_bag(inp) or inp]
+    inputs += [calib_path] + ([Path(cfg.mask)] if cfg.mask else []) + ([gt_path] if gt_path else [])
+    outputs = [ws.frames_json, ws.camera_json, ws.raw_dir] + ([ws.mask_png] if cfg.mask else []) + \
+        ([ws.gt_trajectory] if gt_path else [])
+    params = {**asdict(cfg), "resolved_calib": str(calib_path), "resolved_gt": str(gt_path) if gt_path else None,
+              "topic_used": getattr(seq, "topic", None)}
+    ws.root.mkdir(parents=True, exist_ok=True)
+    clean_stale_tmp(ws.root)  # leftovers of a killed earlier run
+    return run_stage(ws, "ingest", params, inputs=inputs, outputs=outputs,
+                     work=lambda: ingest(ws, cfg, seq, calib_path, cal, gt_path), force=force)
