@@ -1,5 +1,5 @@
 """COLMAP model writer/reader: pycolmap and an independent parser of graphdeco's binary layout."""
-import struct
+
 
 import numpy as np
 import pycolmap
@@ -7,6 +7,7 @@ import pytest
 
 from tomgs_formats.colmap import read_colmap_model, write_colmap_model
 from tomgs_recon.errors import InputError
+from _independent_readers import parse_cameras_bin as _parse_cameras_bin, parse_images_bin as _parse_images_bin, parse_points_bin as _parse_points_bin
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose, quat_wxyz_to_matrix
 
 
@@ -18,57 +19,6 @@ def _scene(n=4, m=9, seed=0):
     cam = PinholeCamera(300.0, 302.0, 159.5, 127.5, 320, 256)
     names = [f"{i:06d}.png" for i in range(n)]
     return cam, names, invert_pose(T_wc), rng.normal(size=(m, 3)) * 4, rng.uniform(0, 1, m)
-
-
-# --- independent reader of the classic binary layout (reference splatting.md §8) ---------
-def _parse_cameras_bin(path):
-    b = path.read_bytes()
-    (n,) = struct.unpack_from("<Q", b, 0)
-    off, cams = 8, {}
-    for _ in range(n):
-        cid, model, w, h = struct.unpack_from("<iiQQ", b, off)
-        off += 24
-        assert model == 1  # PINHOLE
-        params = struct.unpack_from("<4d", b, off)
-        off += 32
-        cams[cid] = (w, h, params)
-    assert off == len(b)
-    return cams
-
-
-def _parse_images_bin(path):
-    b = path.read_bytes()
-    (n,) = struct.unpack_from("<Q", b, 0)
-    off, imgs = 8, {}
-    for _ in range(n):
-        iid = struct.unpack_from("<i", b, off)[0]
-        q = struct.unpack_from("<4d", b, off + 4)
-        t = struct.unpack_from("<3d", b, off + 36)
-        cid = struct.unpack_from("<i", b, off + 60)[0]
-        off += 64
-        end = b.index(b"\x00", off)
-        name = b[off:end].decode()
-        off = end + 1
-        (npts,) = struct.unpack_from("<Q", b, off)
-        off += 8 + npts * 24
-        imgs[iid] = (q, t, cid, name)
-    assert off == len(b)
-    return imgs
-
-
-def _parse_points_bin(path):
-    b = path.read_bytes()
-    (n,) = struct.unpack_from("<Q", b, 0)
-    off, pts = 8, {}
-    for _ in range(n):
-        pid = struct.unpack_from("<Q", b, off)[0]
-        xyz = struct.unpack_from("<3d", b, off + 8)
-        rgb = struct.unpack_from("<3B", b, off + 32)
-        (tl,) = struct.unpack_from("<Q", b, off + 43)
-        off += 51 + tl * 8
-        pts[pid] = (xyz, rgb)
-    assert off == len(b)
-    return pts
 
 
 def test_binary_model_classic_layout(tmp_path):

@@ -7,7 +7,7 @@ those targets. Two operators implement it:
 
 * ``flow`` (:mod:`tomgs_recon.tracking.flow_operator`): checkpoint-free dense optical flow,
   the default;
-* ``droid`` (:mod:`tomgs_recon.tracking.droid`): the DROID-SLAM learned ConvGRU operator, for
+* ``droid`` (:mod:`tomgs_recon.tracking.droid_operator`): the DROID-SLAM learned ConvGRU operator, for
   users who have ``droid.pth``.
 
 Grid conventions: the tracking grid has ``h = H // 8`` rows and ``w = W // 8`` columns; grid cell
