@@ -39,7 +39,7 @@ def command(
                    "gt": str(gt) if gt else None},
         "enhance": {"method": enhance_method},
         "track": {"operator": operator},
-        "map": {"backend": backend},
+        "map": {"mapper.backend": backend},
         "render": {"backend": backend},
     }
     if depth_weights:
@@ -47,7 +47,7 @@ def command(
     if droid_weights:
         ov["track"]["weights"] = str(droid_weights)
     if iterations is not None:
-        ov["map"]["iterations"] = iterations
+        ov["map"]["mapper.iters_per_keyframe"] = iterations
     if gt:
         ov["eval"] = {"gt": str(gt)}
     cfg = PipelineConfig(input=str(input), mesh=mesh, depth_model=depth_model, overrides=ov, force=force)

@@ -333,6 +333,18 @@ def hf_weight_files(folder: str | Path) -> tuple[list[Path], list[str]]:
     return present, missing
 
 
+def read_hf_config(folder: str | Path) -> dict:
+    """``config.json`` of a Hugging Face model folder (to check ``model_type`` before loading)."""
+    p = Path(folder) / "config.json"
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"{p}: unreadable model config ({e})") from e
+    if not isinstance(d, dict):
+        raise InputError(f"{p}: model config must be a JSON object")
+    return d
+
+
 def resolve_hf_weights(model: str, model_id: str, weights: str | Path | None) -> Path:
     """The local HF model folder for ``model`` (``--weights`` or the cache), checked complete.
 

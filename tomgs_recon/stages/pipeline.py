@@ -36,19 +36,37 @@ def stage_module(name: str):
 def config_class(name: str):
     """The config dataclass a stage runner takes (from ``run``'s type hints)."""
     mod = stage_module(name)
-    return typing.get_type_hints(mod.run)["cfg"]
+    hint = typing.get_type_hints(mod.run)["cfg"]
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return args[0] if args else hint  # unwrap ``Config | None``
+
+
+def _build(cls, overrides: dict, where: str):
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    flat = {k: v for k, v in overrides.items() if "." not in k}
+    nested: dict[str, dict] = {}
+    for k, v in overrides.items():
+        if "." in k:
+            head, rest = k.split(".", 1)
+            nested.setdefault(head, {})[rest] = v
+    unknown = (set(flat) | set(nested)) - set(names)
+    if unknown:
+        raise ValueError(f"stage {where!r} has no option(s) {sorted(unknown)} (known: {sorted(names)})")
+    kwargs = {f.name: None for f in names.values()
+              if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    kwargs.update(flat)
+    hints = typing.get_type_hints(cls)
+    for head, sub in nested.items():
+        kwargs[head] = _build(hints[head], sub, f"{where}.{head}")
+    return cls(**kwargs)
 
 
 def make_config(name: str, **overrides):
-    """A stage config with its documented defaults and the given overrides (unknown keys rejected)."""
-    cls = config_class(name)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(overrides) - names
-    if unknown:
-        raise ValueError(f"stage {name!r} has no option(s) {sorted(unknown)} (known: {sorted(names)})")
-    required = {f.name: None for f in dataclasses.fields(cls)
-                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
-    return cls(**{**required, **overrides})
+    """A stage config with its documented defaults and the given overrides.
+
+    Nested config fields are addressed with dots (``"mapper.backend"``); unknown keys are rejected.
+    """
+    return _build(config_class(name), overrides, name)
 
 
 def default_overrides(cfg: PipelineConfig) -> dict[str, dict]:
