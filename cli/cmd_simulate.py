@@ -1,12 +1,49 @@
 """`tomgs simulate` command."""
 from __future__ import annotations
 
+import shlex
+import sys
+from pathlib import Path
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, print_result
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'640x512' -> (640, 512)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"--size {text!r}: expected WxH, e.g. 320x256") from None
+    return w, h
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("simulate", "pending")
+def command(
+    out: Path = typer.Argument(..., help="output sequence folder (created; replaced if it is an older simulation)"),
+    scene: str = typer.Option("room", "--scene", help="room | corridor | office"),
+    motion: str = typer.Option("smooth", "--motion", help="smooth | aggressive (fast pans and shake)"),
+    frames: int = typer.Option(240, "--frames", help="number of frames"),
+    size: str = typer.Option("640x512", "--size", help="image size WxH"),
+    fps: float = typer.Option(30.0, "--fps", help="frame rate (Hz)"),
+    seed: int = typer.Option(0, "--seed", help="random seed (output is bit-identical per seed)"),
+    ffc: bool = typer.Option(False, "--ffc", help="flat-field corrections: bursts of frozen frames (ffc.txt)"),
+    distortion: bool = typer.Option(False, "--distortion", help="render through radtan lens distortion"),
+    prior_format: str = typer.Option("npy", "--prior-format", help="npy (float32) | png16 (uint16, value = png / scale)"),
+    depth_every: int = typer.Option(1, "--depth-every", help="write GT depth for every k-th frame only"),
+    depth_preview: bool = typer.Option(False, "--depth-preview", help="colour PNG preview beside each depth map"),
+    force: bool = typer.Option(False, "--force", help="redo even if OUT holds a simulation with the same settings"),
+) -> None:
+    """Render a synthetic raw thermal sequence (14-bit frames, GT poses and depth, calibration, prior)."""
+    from tomgs_recon.simulate import SimConfig
+    from tomgs_recon.stages.simulate import SimulateConfig, run
+
+    w, h = parse_size(size)
+    sim = SimConfig(scene=scene, motion=motion, frames=frames, width=w, height=h, fps=fps, seed=seed,
+                    ffc=ffc, distortion=distortion)
+    argv = sys.argv[1:]
+    cmdline = "tomgs " + " ".join(shlex.quote(a) for a in argv) if argv[:1] == ["simulate"] else ""
+    cfg = SimulateConfig(sim=sim, prior_format=prior_format, depth_every=depth_every,
+                         depth_preview=depth_preview, command=cmdline)
+    print_result(run(out, cfg, force=force))

@@ -1,0 +1,115 @@
+"""Camera paths for the synthetic sequences: smooth (hand-held walk) and aggressive (fast pans,
+shake), as camera-to-world poses ``T_wc`` in the conventions of ``tomgs_recon.geometry.camera``
+(camera x right, y down, z forward; world z up).
+
+Paths are sums of sinusoids with seed-dependent phases, so they are C-infinity smooth, bounded
+(they stay inside the free space of the scene) and deterministic per seed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tomgs_recon.errors import InputError
+from tomgs_recon.simulate.scene import Scene
+
+MOTIONS = ("smooth", "aggressive")
+
+
+@dataclass(frozen=True)
+class MotionProfile:
+    """Speeds of a path. Defaults give ~0.5 m/s and ~30 deg/s pans (smooth)."""
+
+    speed_scale: float       # multiplies the translation frequencies
+    yaw_amp: float           # rad, amplitude of the panning
+    yaw_freq: float          # rad/s
+    shake_rot_deg: float     # amplitude of high-frequency rotational shake
+    shake_trans_m: float     # amplitude of high-frequency translational shake
+    corridor_speed: float    # m/s forward speed in the corridor
+
+
+PROFILES = {
+    "smooth": MotionProfile(1.0, 0.8, 0.35, 0.0, 0.0, 0.6),
+    "aggressive": MotionProfile(2.2, 1.2, 1.1, 1.2, 0.006, 1.3),
+}
+
+
+def profile(motion: str) -> MotionProfile:
+    if motion not in PROFILES:
+        raise InputError(f"unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
+    return PROFILES[motion]
+
+
+def corridor_path_length(motion: str, duration: float) -> float:
+    """Metres travelled along the corridor in ``duration`` seconds."""
+    return profile(motion).corridor_speed * duration
+
+
+def look_rotation(forward: np.ndarray, roll: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Camera-to-world rotations (N, 3, 3) whose z axis is ``forward`` (N, 3), y axis points
+    down (as far as ``up`` allows), rotated by ``roll`` (N,) radians about the optical axis."""
+    f = forward / np.linalg.norm(forward, axis=1, keepdims=True)
+    r = np.cross(f, np.asarray(up, float))
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    d = np.cross(f, r)
+    c, s = np.cos(roll)[:, None], np.sin(roll)[:, None]
+    r2 = c * r + s * d
+    d2 = -s * r + c * d
+    return np.stack([r2, d2, f], axis=2)
+
+
+def _axis_angle(v: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3) (Rodrigues)."""
+    th = np.linalg.norm(v, axis=1)
+    k = v / np.maximum(th, 1e-12)[:, None]
+    K = np.zeros((len(v), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
+
+
+def _shake(rng: np.random.Generator, t: np.ndarray, amp: float, dims: int = 3) -> np.ndarray:
+    """Sum of three sinusoids per dimension between 2 and 7 Hz (hand shake), amplitude ``amp``."""
+    out = np.zeros((len(t), dims))
+    for _ in range(3):
+        f = rng.uniform(2.0, 7.0, dims)
+        ph = rng.uniform(0, 2 * np.pi, dims)
+        out += amp / 3.0 * np.sin(2 * np.pi * f * t[:, None] + ph)
+    return out
+
+
+def camera_path(scene: Scene, motion: str, timestamps: np.ndarray, seed: int = 0) -> np.ndarray:
+    """``T_wc`` (N, 4, 4) of the camera at ``timestamps`` (s) for ``scene`` and ``motion``."""
+    prof = profile(motion)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 23]))
+    t = np.asarray(timestamps, float) - float(timestamps[0])
+    ph = rng.uniform(0, 2 * np.pi, 8)
+    W, D, H = scene.hi - scene.lo
+    if scene.name == "corridor":
+        v = prof.corridor_speed
+        x = W / 2 + 0.22 * W / 2.4 * np.sin(0.6 * prof.speed_scale * t + ph[0])
+        y = 1.6 + v * t
+        z = 1.45 + 0.06 * np.sin(0.9 * prof.speed_scale * t + ph[1])
+        yaw = np.pi / 2 + 0.35 * prof.yaw_amp * np.sin(prof.yaw_freq * 1.2 * t + ph[2])
+        pitch = -0.06 + 0.06 * np.sin(0.5 * prof.yaw_freq * t + ph[3])
+    else:
+        s = prof.speed_scale
+        x = W / 2 + 0.15 * W * np.sin(0.45 * s * t + ph[0])
+        y = D / 2 + 0.13 * D * np.sin(0.37 * s * t + ph[1])
+        z = 1.35 + 0.12 * np.sin(0.6 * s * t + ph[2])
+        yaw = ph[3] + prof.yaw_amp * np.sin(prof.yaw_freq * t + ph[4]) + 0.15 * prof.yaw_freq * t
+        pitch = -0.12 + 0.1 * np.sin(0.5 * prof.yaw_freq * t + ph[5])
+    roll = 0.03 * np.sin(0.7 * t + ph[6])
+    fwd = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], axis=1)
+    R = look_rotation(fwd, roll)
+    pos = np.stack([x, y, z], axis=1)
+    if prof.shake_rot_deg > 0:
+        R = R @ _axis_angle(_shake(rng, t, np.deg2rad(prof.shake_rot_deg)))
+        pos = pos + _shake(rng, t, prof.shake_trans_m)
+    T = np.zeros((len(t), 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = pos
+    T[:, 3, 3] = 1.0
+    return T

@@ -1,0 +1,200 @@
+"""Stage runner of ``tomgs simulate``: render a synthetic raw thermal sequence into a folder.
+
+Layout of ``OUT`` (what ``tomgs ingest OUT WS`` and the evaluation read)::
+
+    OUT/thermal/NNNNNN.png     raw 14-bit counts, uint16 PNG
+    OUT/times.txt              one timestamp (s) per line
+    OUT/calib.yaml             plain YAML: fx fy cx cy width height distortion_model radtan k1 k2 p1 p2
+    OUT/groundtruth.txt        TUM ``t tx ty tz qx qy qz qw``, camera-to-world
+    OUT/depth/NNNNNN.npy       float32 z-depth GT (m) of the rendered pixels (every ``depth_every``-th frame)
+    OUT/prior/NNNNNN.npy|png   simulated monocular disparity (+ meta.json: kind, metric, format, scale)
+    OUT/ffc.txt                FFC bursts: first and last frozen frame per line (empty without --ffc)
+    OUT/sim.json               full configuration + figures (lets a rerun with equal settings skip)
+    OUT/README.md, OUT/LICENSE
+
+The whole folder is written inside :func:`atomic_dir`, so a killed run leaves no ``OUT``.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+from tomgs_formats.calibration import Calibration, write_calibration
+from tomgs_formats.depthmaps import write_depth
+from tomgs_formats.images import write_png
+from tomgs_formats.manifest import StageResult
+from tomgs_formats.trajectory import write_tum
+from tomgs_formats.workspace import atomic_dir, frame_stem, write_text_atomic
+from tomgs_recon.errors import InputError
+from tomgs_recon.simulate import SimConfig, SimSequence, simulate_sequence
+
+PRIOR_FORMATS = ("npy", "png16")
+PNG16_LEVELS = 2000.0   # png16 priors: stored value of the largest disparity is at most this
+SIM_MARKER = "sim.json"
+
+
+@dataclass
+class SimulateConfig:
+    """Stage options on top of :class:`SimConfig` (file formats, what to write)."""
+
+    sim: SimConfig = field(default_factory=SimConfig)
+    prior_format: str = "npy"        # "npy" float32 or "png16" (value = png / scale, see meta.json)
+    depth_every: int = 1             # write GT depth for every k-th frame (1 = all); keeps samples small
+    depth_preview: bool = False      # colour PNG beside each depth .npy
+    command: str = ""                # the command line, recorded in README.md
+
+
+def png16_scale(max_value: float, levels: float = PNG16_LEVELS) -> float:
+    """Round scale (1, 2 or 5 x 10^k) with ``max_value * scale <= levels``: disparity is stored
+    to ~1/``levels`` of its maximum, far below a network's error, and the PNG stays compact."""
+    if not np.isfinite(max_value) or max_value <= 0:
+        return 1.0
+    target = levels / max_value
+    k = np.floor(np.log10(target))
+    cands = [m * 10.0 ** e for e in (k - 1, k) for m in (1.0, 2.0, 5.0)]
+    return float(max(c for c in cands if c <= target))
+
+
+def _progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TimeRemainingColumn(), transient=True)
+
+
+def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = False) -> StageResult:
+    """Simulate ``cfg.sim`` and write the sequence folder ``out_dir`` atomically (a bare
+    :class:`SimConfig` is accepted and written with the default file options)."""
+    if isinstance(cfg, SimConfig):
+        cfg = SimulateConfig(sim=cfg)
+    out = Path(out_dir)
+    if cfg.prior_format not in PRIOR_FORMATS:
+        raise InputError(f"--prior-format {cfg.prior_format!r}: choose from {', '.join(PRIOR_FORMATS)}")
+    if cfg.depth_every < 1:
+        raise InputError(f"--depth-every {cfg.depth_every}: must be >= 1")
+    params = _params(cfg)
+    if out.exists():
+        if not out.is_dir():
+            raise InputError(f"{out}: exists and is not a folder")
+        marker = out / SIM_MARKER
+        if marker.exists():
+            try:
+                prev = json.loads(marker.read_text())
+            except json.JSONDecodeError:
+                prev = {}
+            if not force and prev.get("params") == params:
+                return StageResult("simulate", dict(prev.get("figures", {})), skipped=True)
+        elif any(out.iterdir()):
+            raise InputError(f"{out}: folder exists and is not a simulated sequence (no {SIM_MARKER}); "
+                             "choose a new OUT")
+    t0 = time.perf_counter()
+    with _progress() as prog:
+        task = prog.add_task("simulate: render", total=cfg.sim.frames)
+        seq = simulate_sequence(cfg.sim, progress=lambda i: prog.update(task, completed=i + 1))
+    t_render = time.perf_counter() - t0
+    with atomic_dir(out) as tmp:
+        write_sequence(tmp, seq, cfg)
+        figures = dict(seq.figures)
+        figures["render_s"] = round(t_render, 2)
+        figures["ms_per_frame"] = round(1000 * t_render / cfg.sim.frames, 1)
+        figures["total_s"] = round(time.perf_counter() - t0, 2)
+        write_text_atomic(tmp / SIM_MARKER, json.dumps({"params": params, "figures": figures}, indent=1) + "\n")
+    return StageResult("simulate", figures, skipped=False, seconds=time.perf_counter() - t0)
+
+
+def _params(cfg: SimulateConfig) -> dict:
+    d = asdict(cfg)
+    d.pop("command", None)
+    d["sim"].pop("workers", None)      # thread count never changes the output
+    return json.loads(json.dumps(d))   # tuples -> lists, so it compares equal to the JSON round trip
+
+
+def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
+    """Write every file of the sequence under ``root`` (already a temporary folder)."""
+    n = len(seq.raw)
+    cam = seq.camera
+    scale = png16_scale(float(seq.prior_disp.max())) if cfg.prior_format == "png16" else None
+    with _progress() as prog:
+        task = prog.add_task("simulate: write", total=n)
+        for i in range(n):
+            stem = frame_stem(i)
+            write_png(root / "thermal" / f"{stem}.png", seq.raw[i])
+            if i % cfg.depth_every == 0:
+                write_depth(root / "depth" / f"{stem}.npy", seq.depth[i], preview=cfg.depth_preview)
+            if scale is None:   # float32 .npy (the depth-map writer; values are disparity here)
+                write_depth(root / "prior" / f"{stem}.npy", seq.prior_disp[i], preview=False)
+            else:
+                q = np.clip(np.rint(seq.prior_disp[i] * scale), 1, 65535).astype(np.uint16)
+                write_png(root / "prior" / f"{stem}.png", q)
+            prog.update(task, completed=i + 1)
+    meta = {"model": "simulated", "kind": "disparity", "metric": False, "format": cfg.prior_format,
+            "weights_sha1": None,
+            "note": "simulated relative-depth network: per-frame affine (scale, shift) of blurred, noisy "
+                    "inverse depth with a smooth shape error; frozen frames repeat the previous prior"}
+    if scale is not None:
+        meta["scale"] = scale
+        meta["value"] = "disparity = png / scale"
+    write_text_atomic(root / "prior" / "meta.json", json.dumps(meta, indent=1) + "\n")
+    write_text_atomic(root / "times.txt", "".join(f"{t:.9f}\n" for t in seq.timestamps))
+    k = seq.distortion
+    write_calibration(root / "calib.yaml", Calibration(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                                                       "radtan", [float(x) for x in k]))
+    write_tum(root / "groundtruth.txt", seq.timestamps, seq.T_wc)
+    lines = ["# FFC bursts (0-based, inclusive): first_frozen last_frozen; a frozen frame repeats the "
+             "frame before first_frozen"]
+    lines += [f"{a} {b}" for a, b in seq.ffc_events]
+    write_text_atomic(root / "ffc.txt", "\n".join(lines) + "\n")
+    write_text_atomic(root / "README.md", readme_text(seq, cfg))
+    write_text_atomic(root / "LICENSE", "Synthetic data generated by tomgs (no real sensor data). "
+                                        "Released under the MIT license of the tomgs project.\n")
+
+
+def readme_text(seq: SimSequence, cfg: SimulateConfig) -> str:
+    s = cfg.sim
+    f = seq.figures
+    depth_note = ("every frame" if cfg.depth_every == 1 else
+                  f"every {cfg.depth_every}th frame (frames 0, {cfg.depth_every}, {2 * cfg.depth_every}, ...)")
+    prior_file = "NNNNNN.npy (float32)" if cfg.prior_format == "npy" else "NNNNNN.png (uint16, disparity = png / scale)"
+    cmd = cfg.command or (f"tomgs simulate OUT --scene {s.scene} --motion {s.motion} --frames {s.frames} "
+                          f"--size {s.width}x{s.height} --seed {s.seed}" + (" --ffc" if s.ffc else "")
+                          + (" --distortion" if s.distortion else "") + f" --prior-format {cfg.prior_format}"
+                          + (f" --depth-every {cfg.depth_every}" if cfg.depth_every != 1 else ""))
+    dist_note = ("" if not any(seq.distortion) else
+                 "\nThe frames, depth and prior were rendered *through* the radtan distortion of `calib.yaml`: "
+                 "undistort depth and prior with the same maps as the frames (nearest-neighbour for depth) "
+                 "before comparing them with undistorted workspace frames.")
+    return f"""# Synthetic thermal sequence ({s.scene}, {s.motion} motion)
+
+**Synthetic data**: rendered by `tomgs simulate` (ray-cast 3-D scene + microbolometer sensor model);
+no real camera was involved. Made with:
+
+```
+{cmd}
+```
+
+- {s.frames} frames, {s.width}x{s.height}, {s.fps:g} Hz, seed {s.seed}; scene `{s.scene}`, motion `{s.motion}`;
+  camera path {f.get('path_m')} m, depth {f.get('depth_min_m')} m (min) / {f.get('depth_median_m')} m (median).
+- Raw counts p1..p99: {f.get('raw_p1')}..{f.get('raw_p99')} (14-bit, low contrast); fixed-pattern noise (column
+  stripes, per-pixel gain/offset), vignetting, temporal noise, slow offset drift.
+- Frozen frames (FFC): {f.get('frozen_frames')} in {f.get('ffc_bursts')} bursts (see `ffc.txt`).
+
+| File | Content |
+|---|---|
+| `thermal/NNNNNN.png` | raw 14-bit counts, uint16 PNG |
+| `times.txt` | timestamp of each frame, seconds |
+| `calib.yaml` | pinhole intrinsics + radtan k1 k2 p1 p2 (non-zero only when rendered through the lens) |
+| `groundtruth.txt` | TUM `t tx ty tz qx qy qz qw`, camera-to-world (world z up, metres) |
+| `depth/NNNNNN.npy` | float32 z-depth ground truth (m) of the rendered pixels, {depth_note} |
+| `prior/{prior_file}` | simulated monocular prior: relative disparity, arbitrary per-frame scale and shift (`prior/meta.json`) |
+| `ffc.txt` | flat-field-correction bursts: first and last frozen frame index per line |
+| `sim.json` | every simulation parameter and key figures |
+
+Conventions: camera x right, y down, z forward; z-depth (not ray length); pixel centres at integer
+coordinates (OpenCV). A frozen frame repeats the previous image (and its prior), while its pose and
+depth are the true ones at its timestamp.{dist_note}
+
+Use: `tomgs ingest <this folder> WS` (or `tomgs run <this folder> WS`).
+"""
