@@ -1,0 +1,111 @@
+"""numba cpu rasterizer vs the torch reference: values, gradients, absgrad; cache-dir fallback."""
+import numpy as np
+import pytest
+import torch
+
+from tomgs_recon.mapping.raster import rasterize, random_scene
+from tomgs_recon.mapping.raster_cpu_kernels import choose_cache_dir
+
+
+def _run(backend, scene, w, h, bg, seed=0):
+    dt = scene[0].dtype
+    ins = [x.clone().requires_grad_(True) for x in scene[:5]]
+    out = rasterize(*ins, scene[5], scene[6], w, h, backend=backend, bg=bg)
+    g = torch.Generator().manual_seed(seed)
+    wts = [torch.randn(h, w, generator=g, dtype=dt) for _ in range(3)]
+    ((out.gray * wts[0]).sum() + (out.depth * wts[1]).sum() + (out.alpha * wts[2]).sum()).backward()
+    vals = [out.gray, out.depth, out.alpha, out.depth_acc, out.means2d]
+    grads = [out.means2d.grad, out.absgrad()] + [x.grad for x in ins]
+    return [v.detach() for v in vals], grads, out.radii
+
+
+@pytest.mark.parametrize("dtype,seed,n,w,h", [
+    (torch.float64, 0, 300, 48, 40),     # non-multiple-of-16 size, dense overlap
+    (torch.float64, 1, 60, 37, 23),
+    (torch.float32, 2, 400, 64, 48),
+])
+def test_cpu_matches_torch(dtype, seed, n, w, h):
+    scene = random_scene(n, w, h, seed=seed, dtype=dtype, focal=float(w), px_sigma=(0.6, 4.0),
+                         opacity_range=(0.05, 0.99))
+    tv, tg, tr = _run("torch", scene, w, h, 0.3)
+    cv, cg, cr = _run("cpu", scene, w, h, 0.3)
+    assert torch.equal(tr, cr) and (tr > 0).sum() > n // 2
+    # float64: kernels are exact to rounding; float32: cpu composites in float64, torch in float32
+    rtol, atol = (1e-9, 1e-11) if dtype == torch.float64 else (1e-4, 2e-5)
+    for a, b in zip(tv, cv):
+        torch.testing.assert_close(b, a, rtol=rtol, atol=atol)
+    for k, (a, b) in enumerate(zip(tg, cg)):
+        scale = a.abs().max().item()
+        torch.testing.assert_close(b, a, rtol=rtol, atol=atol * max(1.0, scale), msg=f"grad {k}")
+    assert tv[2].max() > 0.5 and (tv[2] == 0).sum() < tv[2].numel()
+
+
+def test_cpu_saturated_pixels_terminate_like_torch():
+    """Many opaque layers: transmittance falls below 1e-4, exercising early termination."""
+    scene = random_scene(800, 32, 32, seed=4, dtype=torch.float64, focal=32.0, px_sigma=(2.0, 5.0),
+                         opacity_range=(0.9, 1.0))
+    tv, tg, _ = _run("torch", scene, 32, 32, 0.0)
+    cv, cg, _ = _run("cpu", scene, 32, 32, 0.0)
+    assert ((1 - tv[2]) < 2e-4).float().mean() > 0.5
+    for a, b in zip(tv + tg, cv + cg):
+        torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-9)
+
+
+def test_cpu_empty_and_culled():
+    e = torch.zeros((0, 3), requires_grad=True)
+    K = np.array([[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]])
+    out = rasterize(e, torch.zeros((0, 4)), torch.zeros((0, 3)), torch.zeros(0), torch.zeros(0),
+                    np.eye(4), K, 32, 24, backend="cpu", bg=0.5)
+    assert torch.all(out.gray == 0.5) and torch.all(out.depth == 0)
+    m = torch.tensor([[0.0, 0, -2.0]], requires_grad=True)        # behind the camera
+    out = rasterize(m, torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.1), torch.tensor([0.9]),
+                    torch.tensor([1.0]), np.eye(4), K, 32, 24, backend="cpu")
+    out.gray.sum().backward()
+    assert out.radii.item() == 0 and torch.all(out.alpha == 0)
+    assert torch.all(m.grad == 0) and torch.all(out.absgrad() == 0)
+
+
+def test_numba_cache_dir_fallback(tmp_path, monkeypatch):
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    assert choose_cache_dir(tmp_path) is None                     # writable: numba's default
+    blocker = tmp_path / "file"
+    blocker.write_text("x")                                       # a file where a folder must go
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    got = choose_cache_dir(blocker / "pkg")
+    assert got == str(tmp_path / "xdg" / "tomgs" / "numba")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "explicit"))
+    assert choose_cache_dir(blocker / "pkg") == str(tmp_path / "explicit")
+
+
+def test_numba_projection_vjp_matches_torch_autograd():
+    """Hand-written projection gradients vs torch autograd, incl. Gaussians beyond the FoV clamp."""
+    from tomgs_recon.mapping.raster import RasterConfig, project_gaussians
+    from tomgs_recon.mapping.raster_cpu_project import project_gaussians_cpu
+    w, h = 40, 30
+    sc = random_scene(50, w, h, seed=9, dtype=torch.float64, focal=40.0)
+    far = torch.tensor([[3.0, 0.2, 2.0], [-2.5, -1.9, 2.0], [0.1, 2.2, 1.5]], dtype=torch.float64)
+    means = torch.cat([sc[0], far])                           # x/z = 1.5, -1.25; y/z = 1.47: clamped
+    quats = torch.cat([sc[1], torch.randn(3, 4, dtype=torch.float64)])
+    scales = torch.cat([sc[2], torch.full((3, 3), 1.5, dtype=torch.float64)])
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, 3] = torch.tensor([0.05, -0.02, 0.1])
+    cfg = RasterConfig()
+    res = []
+    for fn in (project_gaussians, project_gaussians_cpu):
+        ins = [x.clone().requires_grad_(True) for x in (means, quats, scales)]
+        p = fn(*ins, T, sc[6], w, h, cfg)
+        g = torch.Generator().manual_seed(3)
+        wm, wc, wz = (torch.randn(p.means2d.shape, generator=g, dtype=torch.float64),
+                      torch.randn(p.conics.shape, generator=g, dtype=torch.float64),
+                      torch.randn(p.depths.shape, generator=g, dtype=torch.float64))
+        v = p.valid[:, None].double()
+        ((p.means2d * wm * v).sum() + (p.conics * wc * v).sum() + (p.depths * wz * v[:, 0]).sum()).backward()
+        res.append((p, [x.grad for x in ins]))
+    (pt, gt), (pc, gc) = res
+    assert torch.equal(pt.valid, pc.valid) and pt.valid[-3:].all()
+    assert torch.equal(pt.radius_xy, pc.radius_xy)
+    v = pt.valid
+    for a, b in ((pt.means2d, pc.means2d), (pt.conics, pc.conics), (pt.depths, pc.depths)):
+        torch.testing.assert_close(b[v], a[v], rtol=1e-10, atol=1e-12)
+    for a, b in zip(gt, gc):
+        torch.testing.assert_close(b, a, rtol=1e-8, atol=1e-10)

@@ -1,0 +1,94 @@
+"""Fast CPU rasterizer: numba forward and hand-written backward compositing behind autograd.
+
+The EWA projection (means2d, conics, depths) is a numba kernel with a hand-written
+vector-Jacobian product (:mod:`.raster_cpu_project`, checked against the torch autograd projection
+of the reference backend). The per-pixel compositing -- the hot part -- is
+:class:`CompositeCPU`, a ``torch.autograd.Function`` whose forward bins the visible Gaussians into
+16x16 tiles by a counting sort over their global depth order and composites each tile front to back
+(early termination at T <= 1e-4), and whose backward walks every pixel's list back to front,
+reconstructing the transmittance (3DGS), in numba kernels parallel over tiles
+(:mod:`.raster_cpu_kernels`). The AbsGS |per-pixel gradient| sums come out of the same backward.
+
+Kernels compute in float64 whatever the input dtype (results are cast back), so float32 renders
+match the float64 reference to float32 rounding.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from . import raster_cpu_kernels as kern
+from .raster import AbsGradBuffer, Projection, RasterConfig, RenderOutput, finish_output, tile_grid
+from .raster_cpu_project import project_gaussians_cpu
+
+PARALLEL_CHUNK = 2   # tiles per dynamic-scheduling chunk (load balance between threads)
+
+
+def _np64(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
+
+
+class CompositeCPU(torch.autograd.Function):
+    """(means2d, conics, opacities, colors, depths) -> (color_acc, depth_acc, alpha) images."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, colors, depths, valid, radius_xy, width, height,
+                cfg: RasterConfig, buf: AbsGradBuffer):
+        n = means2d.shape[0]
+        ts = cfg.tile_size
+        ntx, nty = tile_grid(width, height, ts)
+        m2 = _np64(means2d)
+        con = _np64(conics)
+        z = _np64(depths)
+        vis = np.flatnonzero(valid.cpu().numpy())
+        order = vis[np.argsort(z[vis], kind="stable")].astype(np.int64)
+        r = radius_xy.cpu().numpy().astype(np.float64)
+        offsets, entries = kern.bin_gaussians(m2[:, 0], m2[:, 1], r[:, 0], r[:, 1], order, ts, ntx, nty)
+        prm = kern.gather_entries(entries, m2[:, 0], m2[:, 1], con[:, 0], con[:, 1], con[:, 2],
+                                  _np64(opacities), _np64(colors), z, cfg.alpha_min)
+        out_c = np.empty((height, width))
+        out_d = np.empty((height, width))
+        out_t = np.empty((height, width))
+        ends = np.empty((height, width), np.int64)
+        tile_order = np.arange(ntx * nty, dtype=np.int64)
+        with kern.numba.parallel_chunksize(PARALLEL_CHUNK):
+            kern.forward_tiles(offsets, prm, width, height, ts, ntx, tile_order, cfg.alpha_max,
+                               cfg.alpha_min, cfg.t_min, out_c, out_d, out_t, ends)
+        ctx.saved = (offsets, entries, prm, out_t, ends, tile_order)
+        ctx.meta = (n, width, height, ts, ntx, cfg, buf)
+        dt, dev = means2d.dtype, means2d.device
+        as_t = lambda a: torch.from_numpy(a).to(device=dev, dtype=dt)  # noqa: E731
+        return as_t(out_c), as_t(out_d), as_t(1.0 - out_t)
+
+    @staticmethod
+    def backward(ctx, v_c, v_d, v_a):
+        offsets, entries, prm, t_fin, ends, tile_order = ctx.saved
+        n, width, height, ts, ntx, cfg, buf = ctx.meta
+        like = lambda v: np.zeros((height, width)) if v is None else _np64(v)  # noqa: E731
+        g = np.empty((entries.shape[0], 10))
+        with kern.numba.parallel_chunksize(PARALLEL_CHUNK):
+            kern.backward_tiles(offsets, prm, width, height, ts, ntx, tile_order, cfg.alpha_max,
+                                cfg.alpha_min, t_fin, ends, like(v_c), like(v_d), like(v_a), g)
+        gg = torch.from_numpy(kern.reduce_entries(entries, g, n))
+        ref = v_c if v_c is not None else (v_d if v_d is not None else v_a)
+        gg = gg.to(device=ref.device, dtype=ref.dtype)
+        buf.value.add_(gg[:, 8:10].to(buf.value.dtype))
+        buf.filled = True
+        return (gg[:, 0:2], gg[:, 2:5], gg[:, 5], gg[:, 6], gg[:, 7],
+                None, None, None, None, None, None)
+
+
+def composite_cpu(proj: Projection, opacities: torch.Tensor, gray: torch.Tensor, width: int,
+                  height: int, cfg: RasterConfig, buf: AbsGradBuffer):
+    """Same contract as :func:`.raster_torch.composite_torch` -> (color_acc, depth_acc, alpha)."""
+    return CompositeCPU.apply(proj.means2d, proj.conics, opacities, gray, proj.depths, proj.valid,
+                              proj.radius_xy, width, height, cfg, buf)
+
+
+def rasterize_cpu(means, quats, scales, opacities, gray, T_cw, K, width, height, bg,
+                  cfg: RasterConfig) -> RenderOutput:
+    """numba backend; same signature and outputs as :func:`.raster_torch.rasterize_torch`."""
+    proj = project_gaussians_cpu(means, quats, scales, T_cw, K, width, height, cfg)
+    buf = AbsGradBuffer(means.shape[0], means.dtype, means.device)
+    color, depth_acc, alpha = composite_cpu(proj, opacities, gray, width, height, cfg, buf)
+    return finish_output(color, depth_acc, alpha, proj, bg, "cpu", buf)
