@@ -1,12 +1,39 @@
 """`tomgs track` command."""
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, print_result
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("track", "pending")
+def command(
+    ws: Path = typer.Argument(..., help="workspace folder"),
+    operator: str = typer.Option("flow", "--operator", help="update operator: flow (default) | droid"),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="droid.pth for --operator droid"),
+    device: str = typer.Option("cpu", "--device", help="cpu | cuda (droid operator)"),
+    no_prior: bool = typer.Option(False, "--no-prior", help="ignore WS/priors (no DSO layer)"),
+    filter_thresh: Optional[float] = typer.Option(None, "--filter-thresh",
+                                                  help="motion filter threshold, grid px at DROID size (2.4)"),
+    keyframe_thresh: Optional[float] = typer.Option(None, "--keyframe-thresh",
+                                                    help="redundant-keyframe threshold (4.0)"),
+    no_backend: bool = typer.Option(False, "--no-backend", help="skip the final global BA"),
+    text: bool = typer.Option(False, "--text", help="write the COLMAP model as text"),
+    force: bool = typer.Option(False, "--force", help="redo even if up to date"),
+) -> None:
+    """TIO odometry: factor graph + dense BA + DSO -> WS/tracking (trajectory.txt, sparse/0, depth/)."""
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.stages.track import TrackConfig, run
+
+    cfg = TrackConfig(operator=operator, weights=str(weights) if weights else None, device=device,
+                      use_prior=not no_prior, text=text)
+    if filter_thresh is not None:
+        cfg.tracker.frontend.filter_thresh = filter_thresh
+    if keyframe_thresh is not None:
+        cfg.tracker.frontend.keyframe_thresh = keyframe_thresh
+    if no_backend:
+        cfg.tracker.backend.enabled = False
+    print_result(run(Workspace(ws), cfg, force=force))

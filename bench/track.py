@@ -1,0 +1,155 @@
+"""Benchmark: the TIO tracker (default ``flow`` operator) vs COLMAP on simulated sequences.
+
+    python bench/track.py [--size 320x256] [--frames 120] [--motions smooth aggressive]
+                          [--no-colmap] [--no-prior] [--write-results]
+
+For each motion: simulate (``tomgs_recon.simulate``), enhance (Fieldscale), track without and
+with the simulated depth prior (DSO layer), and run COLMAP (pycolmap: SIFT, sequential matching,
+incremental mapping, known PINHOLE intrinsics, the largest model). Reports ATE RMSE after Sim(3)
+Umeyama alignment (absolute and % of path length), fraction of frames posed, time per frame and
+the median relative keyframe-depth error (after median scaling) with and without the prior.
+Targets (issue 5): every frame posed, ATE <= 0.5 % (smooth) / 1 % (aggressive) of the path,
+<= 0.2 s/frame on 2 cores, DSO lowering ATE or keyframe depth error.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tomgs_recon.enhance import enhance_sequence
+from tomgs_recon.evaluation.ate import ate
+from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.simulate import SimConfig, simulate_sequence
+from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
+
+
+def kf_depth_error(res, seq) -> float:
+    errs = []
+    for k, f in enumerate(res.keyframes):
+        d, gt = res.kf_depth[k], seq.depth[f]
+        v = (d > 0) & (gt > 0)
+        if v.sum() < 10:
+            continue
+        s = np.median(gt[v] / d[v])
+        errs.append(np.median(np.abs(s * d[v] - gt[v]) / gt[v]))
+    return float(np.median(errs)) if errs else float("nan")
+
+
+def run_tracker(seq, images, prior: bool) -> dict:
+    t = time.perf_counter()
+    res = track_sequence(images, seq.camera, seq.timestamps, seq.frozen,
+                         seq.prior_disp if prior else None, None, TrackerConfig())
+    dt = time.perf_counter() - t
+    a = ate(camera_to_world(res.T_cw)[:, :3, 3], seq.T_wc[:, :3, 3])
+    return {"ate": a.rmse, "ate_pct": a.rmse_percent_of_path, "posed": 1.0, "s_per_frame": dt / len(images),
+            "keyframes": len(res.keyframes), "depth_err": kf_depth_error(res, seq),
+            "failures": res.figures["failures"]}
+
+
+def run_colmap(seq, images) -> dict:
+    import pycolmap
+    tmp = Path(tempfile.mkdtemp(prefix="tomgs-colmap-"))
+    try:
+        img_dir = tmp / "images"
+        img_dir.mkdir()
+        names = []
+        for i, im in enumerate(images):
+            n = f"{i:06d}.png"
+            cv2.imwrite(str(img_dir / n), im)
+            names.append(n)
+        t = time.perf_counter()
+        db = tmp / "db.db"
+        cam = seq.camera
+        ro = pycolmap.ImageReaderOptions()
+        ro.camera_model = "PINHOLE"
+        ro.camera_params = f"{cam.fx},{cam.fy},{cam.cx + 0.5},{cam.cy + 0.5}"
+        eo = pycolmap.FeatureExtractionOptions()
+        eo.num_threads = 2
+        pycolmap.extract_features(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro,
+                                  extraction_options=eo, device=pycolmap.Device.cpu)
+        mo = pycolmap.FeatureMatchingOptions()
+        mo.num_threads = 2
+        pycolmap.match_sequential(db, matching_options=mo, device=pycolmap.Device.cpu)
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = 2
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
+        recs = pycolmap.incremental_mapping(db, img_dir, tmp / "sparse", options=opts)
+        dt = time.perf_counter() - t
+        if not recs:
+            return {"ate": float("nan"), "ate_pct": float("nan"), "posed": 0.0, "s_per_frame": dt / len(images)}
+        rec = max(recs.values(), key=lambda r: r.num_reg_images())
+        idx, pos = [], []
+        for im in rec.images.values():
+            if not im.has_pose:
+                continue
+            T_cw = np.eye(4)
+            T_cw[:3, :4] = im.cam_from_world().matrix()
+            idx.append(names.index(im.name))
+            pos.append(invert_pose(T_cw)[:3, 3])
+        order = np.argsort(idx)
+        idx = np.asarray(idx)[order]
+        pos = np.asarray(pos)[order]
+        a = ate(pos, seq.T_wc[idx, :3, 3]) if len(idx) >= 3 else None
+        full_path = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
+        return {"ate": a.rmse if a else float("nan"),
+                "ate_pct": 100 * a.rmse / full_path if a else float("nan"),
+                "posed": len(idx) / len(images), "s_per_frame": dt / len(images)}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="320x256")
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--motions", nargs="+", default=["smooth", "aggressive"])
+    ap.add_argument("--scene", default="room")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-colmap", action="store_true")
+    ap.add_argument("--no-prior", action="store_true")
+    ap.add_argument("--write-results", action="store_true", help="append the table to bench/RESULTS.md")
+    args = ap.parse_args(argv)
+    W, H = (int(v) for v in args.size.lower().split("x"))
+    rows = []
+    for motion in args.motions:
+        seq = simulate_sequence(SimConfig(scene=args.scene, motion=motion, frames=args.frames, width=W,
+                                          height=H, seed=args.seed))
+        images = np.stack(enhance_sequence(list(seq.raw)))
+        path = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
+        runs = [("tio flow", run_tracker(seq, images, prior=False))]
+        if not args.no_prior:
+            runs.append(("tio flow + DSO prior", run_tracker(seq, images, prior=True)))
+        if not args.no_colmap:
+            runs.append(("colmap", run_colmap(seq, images)))
+        for name, r in runs:
+            rows.append((motion, name, path, r))
+            print(f"{motion:10s} {name:22s} ATE {r['ate']:.4f} ({r['ate_pct']:.2f} % of {path:.2f}) "
+                  f"posed {100 * r['posed']:.0f} %  {r['s_per_frame']:.3f} s/frame"
+                  + (f"  kf-depth err {100 * r['depth_err']:.1f} %" if "depth_err" in r else ""), flush=True)
+    lines = [f"### Tracking ({args.scene}, {W}x{H}, {args.frames} frames, seed {args.seed})", "",
+             "| motion | method | ATE RMSE | % of path | posed | s/frame | kf depth err |",
+             "|---|---|---|---|---|---|---|"]
+    for motion, name, path, r in rows:
+        de = f"{100 * r['depth_err']:.1f} %" if "depth_err" in r else "-"
+        lines.append(f"| {motion} | {name} | {r['ate']:.4f} | {r['ate_pct']:.2f} % | {100 * r['posed']:.0f} % | "
+                     f"{r['s_per_frame']:.3f} | {de} |")
+    table = "\n".join(lines) + "\n"
+    print(table)
+    if args.write_results:
+        p = Path(__file__).with_name("RESULTS.md")
+        with open(p, "a") as f:
+            f.write("\n" + table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Projective Jacobians vs finite differences; dense BA (eq. 2) recovers poses and depths of a
+synthetic scene from exact-but-noisy correspondences; motion-only BA recovers a frame pose."""
+import torch
+
+from tomgs_recon.geometry.lie import se3_exp
+from tomgs_recon.tracking.ba import dense_ba, motion_only_ba
+from tomgs_recon.tracking.projective import projective_transform
+
+torch.manual_seed(1)
+H, W = 12, 16
+INTR = torch.tensor([14.0, 14.0, 7.5, 5.5], dtype=torch.float64)
+
+
+def _scene(K=5):
+    xi = torch.zeros(K, 6, dtype=torch.float64)
+    xi[:, 0] = torch.linspace(0, 0.4, K)          # sideways translation
+    xi[:, 2] = torch.linspace(0, 0.15, K)
+    xi[:, 4] = torch.linspace(0, 0.08, K)         # yaw
+    poses = se3_exp(xi)
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, dtype=torch.float64),
+                            torch.linspace(-1, 1, W, dtype=torch.float64), indexing="ij")
+    base = 1.0 / (2.0 + 0.6 * torch.sin(2 * xx) + 0.4 * yy)
+    disps = torch.stack([base * (1 + 0.05 * k) for k in range(K)])
+    ii, jj = torch.meshgrid(torch.arange(K), torch.arange(K), indexing="ij")
+    m = ((ii - jj).abs() >= 1) & ((ii - jj).abs() <= 2)
+    return poses, disps, ii[m], jj[m]
+
+
+def test_projective_jacobians_match_finite_differences():
+    poses, disps, ii, jj = _scene()
+    _, _, Ji, Jj, Jz = projective_transform(poses, disps, INTR, ii, jj, jacobian=True)
+    h = 1e-6
+    for k in range(6):
+        for which, J in (("i", Ji), ("j", Jj)):
+            d = torch.zeros(6, dtype=torch.float64)
+            d[k] = h
+            out = []
+            for sgn in (1, -1):
+                P = poses.clone()
+                idx = ii if which == "i" else jj
+                # perturb each edge's frame separately: evaluate edge by edge through a copy
+                res = []
+                for e in range(ii.numel()):
+                    Pe = poses.clone()
+                    Pe[idx[e]] = se3_exp(sgn * d) @ Pe[idx[e]]
+                    c, _ = projective_transform(Pe, disps, INTR, ii[e:e + 1], jj[e:e + 1])
+                    res.append(c)
+                out.append(torch.cat(res))
+            num = (out[0] - out[1]) / (2 * h)
+            assert torch.allclose(num, J[..., k], atol=1e-5), (which, k)
+    dd = 1e-6
+    c1, _ = projective_transform(poses, disps + dd, INTR, ii, jj)
+    c0, _ = projective_transform(poses, disps - dd, INTR, ii, jj)
+    assert torch.allclose((c1 - c0) / (2 * dd), Jz, atol=1e-5)
+
+
+def test_dense_ba_recovers_poses_and_depths_from_noisy_correspondences():
+    poses, disps, ii, jj = _scene()
+    target, valid = projective_transform(poses, disps, INTR, ii, jj)
+    assert bool(valid.all())
+    target = target + 0.02 * torch.randn_like(target)
+    weight = torch.ones_like(target)
+    # two poses fixed => gauge (incl. scale) fixed, everything else is observable
+    p0 = poses.clone()
+    p0[2:] = se3_exp(0.03 * torch.randn(3, 6, dtype=torch.float64)) @ poses[2:]
+    d0 = disps * (1 + 0.2 * torch.randn_like(disps)).clamp(0.6, 1.4)
+    P, D, info = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=2, t1=5, iters=12, lm=1e-4, ep=1e-3,
+                          eta=1e-6)
+    assert info.solved and info.rms_after < info.rms_before
+    assert info.rms_after < 0.05
+    terr = (P[:, :3, 3] - poses[:, :3, 3]).norm(dim=-1).max()
+    assert terr < 5e-3, terr
+    rel = ((D - disps).abs() / disps).median()
+    assert rel < 0.01, rel
+    # sparse solver path gives the same answer
+    P2, D2, _ = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=2, t1=5, iters=12, lm=1e-4, ep=1e-3,
+                         eta=1e-6, sparse_threshold=0)
+    assert torch.allclose(P, P2, atol=1e-8) and torch.allclose(D, D2, atol=1e-8)
+
+
+def test_motion_only_ba_recovers_frame_pose():
+    poses, disps, _, _ = _scene()
+    true = se3_exp(torch.tensor([[0.2, 0.05, 0.1, 0.01, 0.04, 0.0]], dtype=torch.float64))
+    allp = torch.cat([poses[:2], true])
+    ii = torch.tensor([0, 1])
+    jj = torch.tensor([2, 2])
+    dd = torch.cat([disps[:2], torch.ones(1, H, W, dtype=torch.float64)])
+    target, _ = projective_transform(allp, dd, INTR, ii, jj)
+    init = se3_exp(torch.tensor([[0.15, 0.0, 0.05, 0.0, 0.0, 0.0]], dtype=torch.float64))
+    out = motion_only_ba(poses[:2], disps[:2], init, INTR, target, torch.ones_like(target), ii,
+                         torch.tensor([0, 0]), iters=8, ep=1e-6)
+    assert (out - true).abs().max() < 1e-6

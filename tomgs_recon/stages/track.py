@@ -1,0 +1,154 @@
+"""``tomgs track``: TIO odometry on the enhanced frames -> ``WS/tracking/``.
+
+Reads ``WS/enhanced/``, ``WS/frames.json`` (timestamps, frozen flags), ``WS/camera.json``, the
+optional ``WS/priors/`` (DSO layer) and ``WS/mask.png``. Writes, atomically:
+
+* ``trajectory.txt`` -- TUM, camera-to-world, every frame, the input timestamps;
+* ``sparse/0/`` -- COLMAP model (PINHOLE working camera, one image per frame named like its
+  enhanced file, points3D from subsampled multi-view-consistent keyframe depths, gray colours);
+* ``keyframes.json`` -- ``{"keyframes": [{"index", "name", "timestamp", "consistent_fraction"}],
+  "failures": [...]}``;
+* ``depth/NNNNNN.npy`` keyframe z-depth at working resolution (+ preview) and
+  ``NNNNNN_valid.png`` its multi-view-consistency mask (255 = consistent).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from tomgs_formats.colmap import write_colmap_model
+from tomgs_formats.depthmaps import write_depth
+from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.images import read_image, write_png
+from tomgs_formats.manifest import StageResult, run_stage
+from tomgs_formats.priors import read_priors
+from tomgs_formats.trajectory import write_tum
+from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
+from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
+
+
+@dataclass
+class TrackConfig:
+    """``tomgs track`` options; the algorithm's parameters are in ``tracker``."""
+
+    operator: str = "flow"            # flow (default, checkpoint-free) | droid
+    weights: str | None = None        # droid.pth for --operator droid
+    device: str = "cpu"               # droid operator device
+    use_prior: bool = True            # DSO layer when WS/priors exists
+    point_stride: int = 4             # subsample keyframe depth every N pixels for points3D
+    text: bool = False                # COLMAP text instead of binary
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+
+
+def _load(ws: Workspace):
+    if not ws.frames_json.exists():
+        raise MissingArtifactError(f"{ws.frames_json}: missing (run `tomgs ingest` first)")
+    if not ws.enhanced_dir.is_dir():
+        raise MissingArtifactError(f"{ws.enhanced_dir}: missing (run `tomgs enhance` first)")
+    frames = read_frames(ws)
+    camera = read_camera(ws)
+    imgs = []
+    for f in frames:
+        p = ws.enhanced_frame(f.index)
+        if not p.exists():
+            raise MissingArtifactError(f"{p}: enhanced frame {f.index} missing (rerun `tomgs enhance`)")
+        im = read_image(p)
+        if im.dtype != np.uint8:
+            raise InputError(f"{p}: enhanced frames must be 8-bit, got {im.dtype}")
+        imgs.append(im)
+    images = np.stack(imgs)
+    mask = None
+    if ws.mask_png.exists():
+        m = read_image(ws.mask_png)
+        if m.shape != images.shape[1:]:
+            raise InputError(f"{ws.mask_png}: mask is {m.shape[1]}x{m.shape[0]}, frames are "
+                             f"{images.shape[2]}x{images.shape[1]}")
+        mask = (m > 0).astype(np.uint8)
+    return frames, camera, images, mask
+
+
+def _load_prior(ws: Workspace, n: int, shape) -> np.ndarray | None:
+    got = read_priors(ws, list(range(n)))
+    if got is None:
+        return None
+    maps, meta = got
+    if maps.shape[1:] != tuple(shape):
+        raise InputError(f"{ws.priors_dir}: priors are {maps.shape[2]}x{maps.shape[1]}, frames are "
+                         f"{shape[1]}x{shape[0]}")
+    from tomgs_recon.depth.base import to_disparity
+    return to_disparity(maps, meta["kind"])
+
+
+def keyframe_points(result: TrackResult, camera, images: np.ndarray, stride: int):
+    """World points + gray values from subsampled consistent keyframe depths."""
+    T_wc = camera_to_world(result.T_cw[result.keyframes])
+    pts, gray = [], []
+    for k, f in enumerate(result.keyframes):
+        d = result.kf_depth[k][::stride, ::stride]
+        v = result.kf_valid[k][::stride, ::stride] & (d > 0)
+        if not v.any():
+            continue
+        P = camera.unproject(result.kf_depth[k])[::stride, ::stride][v]
+        pts.append(P @ T_wc[k][:3, :3].T + T_wc[k][:3, 3])
+        gray.append(images[f][::stride, ::stride][v])
+    if not pts:
+        return np.zeros((0, 3)), np.zeros(0, np.uint8)
+    return np.concatenate(pts), np.concatenate(gray)
+
+
+def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> StageResult:
+    cfg = cfg or TrackConfig()
+    ws = ws if isinstance(ws, Workspace) else Workspace(ws)
+    tcfg = cfg.tracker
+    tcfg.operator, tcfg.weights, tcfg.device = cfg.operator, cfg.weights, cfg.device
+    tcfg.use_prior = cfg.use_prior
+    inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir]
+    if ws.priors_dir.exists():
+        inputs.append(ws.priors_dir)
+    if ws.mask_png.exists():
+        inputs.append(ws.mask_png)
+    outputs = [ws.trajectory_txt, ws.sparse_dir, ws.keyframes_json, ws.tracking_depth_dir]
+
+    def work() -> dict:
+        frames, camera, images, mask = _load(ws)
+        prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.use_prior else None
+        ts = np.array([f.timestamp for f in frames])
+        frozen = np.array([f.frozen for f in frames])
+        with Progress(TextColumn("track {task.fields[phase]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TimeElapsedColumn(), transient=True) as prog:
+            task = prog.add_task("track", total=len(frames), phase="frontend")
+            res = track_sequence(images, camera, ts, frozen, prior, mask, tcfg,
+                                 progress=lambda ph, i, n: prog.update(task, completed=i, phase=ph))
+        names = [f"{frame_stem(f.index)}.png" for f in frames]
+        xyz, gray = keyframe_points(res, camera, images, max(1, cfg.point_stride))
+        with atomic_dir(ws.tracking_dir) as tmp:
+            write_tum(tmp / ws.trajectory_txt.name, ts, camera_to_world(res.T_cw))
+            write_colmap_model(tmp / "sparse" / "0", camera, names, res.T_cw, xyz, gray, text=cfg.text)
+            ddir = tmp / ws.tracking_depth_dir.name
+            ddir.mkdir()
+            kfs = []
+            for k, f in enumerate(res.keyframes.tolist()):
+                stem = frame_stem(f)
+                write_depth(ddir / f"{stem}.npy", res.kf_depth[k])
+                write_png(ddir / f"{stem}_valid.png", (res.kf_valid[k] * 255).astype(np.uint8))
+                kfs.append({"index": int(f), "name": names[f], "timestamp": float(ts[f]),
+                            "consistent_fraction": round(float(res.kf_valid[k].mean()), 4)})
+            doc = {"keyframes": kfs, "failures": [{"first": a, "last": b, "reason": r}
+                                                  for a, b, r in res.failures],
+                   "working_camera": camera.to_dict()}
+            write_text_atomic(tmp / ws.keyframes_json.name, json.dumps(doc, indent=1))
+        figs = dict(res.figures)
+        figs["points3D"] = int(len(xyz))
+        if res.failures:
+            from rich.console import Console
+            console = Console(stderr=True)
+            for a, b, r in res.failures:
+                console.print(f"[yellow]track: tracking failure in frames {a}-{b}: {r} "
+                              "(poses there are interpolated)[/yellow]", highlight=False)
+        return figs
+
+    return run_stage(ws, "track", asdict(cfg), inputs=inputs, outputs=outputs, work=work, force=force)

@@ -1,0 +1,267 @@
+"""The checkpoint-free ``flow`` update operator (default): dense optical flow between enhanced
+8-bit frames, initialised from the current reprojection so it refines as poses and depths improve.
+
+Per edge (i, j) the operator upsamples the reprojection flow of i's 1/8 grid to full resolution,
+runs OpenCV DIS optical flow from I_i to I_j starting from it, and scores every pixel with
+
+* photometric consistency after warping I_j back onto I_i with the flow,
+* image-gradient strength of I_i (flow is unreliable in flat thermal regions),
+* forward-backward consistency when the reverse edge (j, i) is estimated in the same step,
+* the static mask (both ends) and occlusion / leaving the image.
+
+The full-resolution flow is pooled to the grid by confidence-weighted averaging within each 8x8
+block; the grid weight is the block's mean confidence in [0, 1] (the same range as DROID's
+sigmoid confidences, so DROID's 0.001 BA weight scale applies unchanged). Flows are cached per
+edge and re-estimated only when the reprojection moved by more than ``refine_thresh`` grid pixels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from tomgs_recon.tracking.operator import UpdateOperator, UpdateOut
+
+_PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
+
+
+@dataclass
+class FlowOperatorConfig:
+    """Parameters of the dense-flow operator (project values, tuned on simulated sequences)."""
+
+    preset: str = "medium"          # OpenCV DIS preset: ultrafast | fast | medium
+    finest_scale: int = 1           # DIS finest pyramid level (0 = full resolution, 1 = half)
+    patch_size: int = 12            # DIS patch size (px)
+    patch_stride: int = 6           # DIS patch stride (px)
+    variational_iters: int = 5      # DIS variational refinement iterations
+    presmooth: float = 1.0          # px: Gaussian blur of the frames before DIS (sensor noise)
+    warp_init: bool = True          # warp I_j by the reprojection and estimate the residual flow
+                                    # (else: DIS started from the reprojection flow)
+    refine_thresh: float = 0.75     # grid px the reprojection must move to re-estimate a cached flow
+    photo_sigma: float = 12.0       # gray levels: photometric error scale of the confidence
+    grad_ref: float = 3.0           # gray levels / px: gradient magnitude giving confidence 0.5
+    fb_sigma: float = 0.7           # px: forward-backward error scale of the confidence
+    blur_sigma: float = 2.0         # px: Gaussian pre-blur of the frames for the confidence terms
+    border: int = 2                 # px: targets closer than this to the border get weight 0
+
+
+def _pool(x: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Sum over 8x8 blocks of the top-left (8h, 8w) region: (H, W, ...) -> (h, w, ...)."""
+    x = x[: 8 * h, : 8 * w]
+    return x.reshape((h, 8, w, 8) + x.shape[2:]).sum(axis=(1, 3))
+
+
+def remove_static_pattern(images: np.ndarray, sigma: float = 4.0, max_samples: int = 100,
+                          min_frames: int = 20) -> tuple[np.ndarray, float]:
+    """Subtract the camera-fixed pattern (microbolometer FPN: column stripes, pixel offsets) from
+    8-bit frames (N, H, W): the temporal median of each frame's high-pass ``I - G_sigma * I``
+    over up to ``max_samples`` evenly spaced frames. A moving camera averages the scene out of
+    the median while the sensor pattern stays; left in, the pattern pulls the flow towards zero.
+    Returns the corrected frames and the pattern's standard deviation (0 when skipped)."""
+    n = len(images)
+    if n < min_frames or sigma <= 0:
+        return images, 0.0
+    idx = np.linspace(0, n - 1, min(n, max_samples)).round().astype(int)
+    hp = np.stack([f - cv2.GaussianBlur(f, (0, 0), sigma) for f in images[idx].astype(np.float32)])
+    pattern = np.median(hp, axis=0)
+    out = np.clip(images.astype(np.float32) - pattern[None], 0, 255).round().astype(np.uint8)
+    return out, float(pattern.std())
+
+
+class DenseFlow:
+    """DIS flow + per-pixel confidence for pairs of 8-bit frames (pure arrays in, arrays out)."""
+
+    def __init__(self, cfg: FlowOperatorConfig):
+        self.cfg = cfg
+        self.dis = cv2.DISOpticalFlow_create(_PRESETS[cfg.preset])
+        self.dis.setFinestScale(int(cfg.finest_scale))
+        self.dis.setVariationalRefinementIterations(int(cfg.variational_iters))
+        self.dis.setPatchSize(int(cfg.patch_size))
+        self.dis.setPatchStride(int(cfg.patch_stride))
+        self.dis.setUseSpatialPropagation(True)
+
+    def prepare(self, img: np.ndarray) -> np.ndarray:
+        """The DIS input for a frame (pre-smoothed 8-bit)."""
+        img = np.ascontiguousarray(img, dtype=np.uint8)
+        if self.cfg.presmooth > 0:
+            img = cv2.GaussianBlur(img, (0, 0), self.cfg.presmooth)
+        return img
+
+    def flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+        """Flow (H, W, 2) float32 taking pixels of ``a`` to ``b`` (optionally from ``init``)."""
+        f = None if init is None else np.ascontiguousarray(init, dtype=np.float32).copy()
+        return self.dis.calc(a, b, f)
+
+    def residual_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
+        """Flow a -> b as ``init`` composed with the residual flow between ``a`` and ``b`` warped
+        back by ``init``: f(x) = r(x) + init(x + r(x)). Anything fixed to the sensor (pattern
+        noise) no longer sits at zero residual, so it stops pulling the flow towards zero."""
+        H, W = a.shape
+        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        warped = cv2.remap(b, xx + init[..., 0], yy + init[..., 1], cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        r = self.flow(a, warped)
+        mx, my = xx + r[..., 0], yy + r[..., 1]
+        ix = cv2.remap(init[..., 0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        iy = cv2.remap(init[..., 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return np.stack([r[..., 0] + ix, r[..., 1] + iy], -1).astype(np.float32)
+
+    @staticmethod
+    def gradient_magnitude(img: np.ndarray, sigma: float) -> np.ndarray:
+        g = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma) if sigma > 0 else img.astype(np.float32)
+        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        return np.sqrt(gx * gx + gy * gy)
+
+    def confidence(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray, grad_a: np.ndarray,
+                   mask_a: np.ndarray | None, mask_b: np.ndarray | None,
+                   back: np.ndarray | None = None) -> np.ndarray:
+        """Per-pixel confidence (H, W) in [0, 1] of ``flow`` from ``a`` to ``b``."""
+        cfg = self.cfg
+        H, W = a.shape
+        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        mx = xx + flow[..., 0]
+        my = yy + flow[..., 1]
+        inside = ((mx >= cfg.border) & (mx <= W - 1 - cfg.border) & (my >= cfg.border)
+                  & (my <= H - 1 - cfg.border)).astype(np.float32)
+        fa = cv2.GaussianBlur(a.astype(np.float32), (0, 0), cfg.blur_sigma)
+        fb = cv2.GaussianBlur(b.astype(np.float32), (0, 0), cfg.blur_sigma)
+        warped = cv2.remap(fb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        photo = np.exp(-((fa - warped) / cfg.photo_sigma) ** 2)
+        g2 = grad_a * grad_a
+        grad = g2 / (g2 + cfg.grad_ref ** 2)
+        c = inside * photo * grad
+        if back is not None:
+            bx = cv2.remap(back[..., 0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            by = cv2.remap(back[..., 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            err2 = (flow[..., 0] + bx) ** 2 + (flow[..., 1] + by) ** 2
+            c = c * np.exp(-err2 / cfg.fb_sigma ** 2)
+        if mask_a is not None:
+            c = c * (mask_a > 0)
+        if mask_b is not None:
+            mb = cv2.remap((mask_b > 0).astype(np.float32), mx, my, cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            c = c * mb
+        return c.astype(np.float32)
+
+
+def pool_to_grid(flow: np.ndarray, conf: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Confidence-weighted 8x8 block average of a full-resolution flow.
+
+    Returns the grid target coordinates (h, w, 2) (cell centre + mean flow / 8) and the grid
+    confidence (h, w) = mean pixel confidence of the block.
+    """
+    wsum = _pool(conf, h, w)
+    fsum = _pool(flow * conf[..., None], h, w)
+    fmean = fsum / np.maximum(wsum, 1e-9)[..., None]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    target = np.stack([xx, yy], -1) + fmean / 8.0
+    return target.astype(np.float32), (wsum / 64.0).astype(np.float32)
+
+
+def grid_flow_to_full(coords1: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Upsample a grid reprojection (h, w, 2) to a full-resolution flow (H, W, 2) in pixels."""
+    h, w = coords1.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    fg = (coords1 - np.stack([xx, yy], -1)).astype(np.float32) * 8.0
+    full = cv2.resize(fg, (8 * w, 8 * h), interpolation=cv2.INTER_LINEAR)
+    if full.shape[0] != H or full.shape[1] != W:
+        full = cv2.copyMakeBorder(full, 0, H - 8 * h, 0, W - 8 * w, cv2.BORDER_REPLICATE)
+    return full
+
+
+class FlowOperator(UpdateOperator):
+    """Dense-flow update operator (see module docstring)."""
+
+    name = "flow"
+
+    def __init__(self, cfg: FlowOperatorConfig | None = None):
+        self.cfg = cfg or FlowOperatorConfig()
+        self.engine = DenseFlow(self.cfg)
+        self.images: dict[int, np.ndarray] = {}
+        self.inputs: dict[int, np.ndarray] = {}
+        self.grads: dict[int, np.ndarray] = {}
+        self.mask: np.ndarray | None = None
+        self.cache: dict[tuple[int, int], dict] = {}
+        self.flow_calls = 0
+
+    def add_frames(self, ids, images_u8, mask=None) -> None:
+        if mask is not None:
+            self.mask = np.asarray(mask)
+        for k, img in zip(ids, images_u8):
+            img = np.ascontiguousarray(img, dtype=np.uint8)
+            self.images[int(k)] = img
+            self.inputs[int(k)] = self.engine.prepare(img)
+            self.grads[int(k)] = DenseFlow.gradient_magnitude(img, self.cfg.blur_sigma)
+
+    def remove_frames(self, ids) -> None:
+        ids = {int(k) for k in ids}
+        for k in ids:
+            self.images.pop(k, None)
+            self.inputs.pop(k, None)
+            self.grads.pop(k, None)
+        for key in [e for e in self.cache if e[0] in ids or e[1] in ids]:
+            del self.cache[key]
+
+    def reset_edges(self, ii, jj) -> None:
+        for i, j in zip(ii.tolist(), jj.tolist()):
+            self.cache.pop((int(i), int(j)), None)
+
+    def _estimate(self, i: int, j: int, c1: np.ndarray) -> dict:
+        a, b = self.inputs[i], self.inputs[j]
+        H, W = a.shape
+        init = grid_flow_to_full(c1, H, W)
+        if self.cfg.warp_init:
+            f = self.engine.residual_flow(a, b, init)
+        else:
+            f = self.engine.flow(a, b, init)
+        self.flow_calls += 1
+        return {"init": c1.copy(), "flow": f, "fresh": True}
+
+    def step(self, ii, jj, coords1) -> UpdateOut:
+        E = ii.numel()
+        h, w = coords1.shape[1:3]
+        c1_all = coords1.detach().cpu().numpy().astype(np.float32)
+        pairs = [(int(a), int(b)) for a, b in zip(ii.tolist(), jj.tolist())]
+        for e, (i, j) in enumerate(pairs):
+            c = self.cache.get((i, j))
+            move = np.inf if c is None else float(np.abs(c["init"] - c1_all[e]).mean())
+            if move > self.cfg.refine_thresh:
+                self.cache[(i, j)] = self._estimate(i, j, c1_all[e])
+        tgt = np.zeros((E, h, w, 2), np.float32)
+        wgt = np.zeros((E, h, w), np.float32)
+        for e, (i, j) in enumerate(pairs):
+            c = self.cache[(i, j)]
+            if c["fresh"] or "target" not in c:
+                rev = self.cache.get((j, i))
+                back = rev["flow"] if rev is not None else None
+                conf = self.engine.confidence(self.images[i], self.images[j], c["flow"], self.grads[i],
+                                              self.mask, self.mask, back)
+                c["target"], c["weight"] = pool_to_grid(c["flow"], conf, h, w)
+                c["fresh"] = False
+            tgt[e] = c["target"]
+            wgt[e] = c["weight"]
+        target = torch.from_numpy(tgt)
+        weight = torch.from_numpy(np.repeat(wgt[..., None], 2, axis=-1))
+        return UpdateOut(target=target, weight=weight, eta=None)
+
+    def frame_motion(self, a_id: int, img_b: np.ndarray) -> float:
+        """Mean flow magnitude (grid pixels) from registered frame ``a_id`` to image ``img_b``,
+        averaged over textured pixels (the motion filter's distance). Consecutive calls against
+        the same keyframe start from the previous call's flow, so growing motion is followed."""
+        a = self.inputs[a_id]
+        ref = getattr(self, "_motion_ref", None)
+        init = ref[1] if ref is not None and ref[0] == a_id else None
+        f = self.engine.flow(a, self.engine.prepare(img_b), init)
+        self._motion_ref = (a_id, f)   # chained: the next frame starts from this flow
+        self.flow_calls += 1
+        g = self.grads[a_id]
+        wt = (g * g) / (g * g + self.cfg.grad_ref ** 2)
+        if self.mask is not None:
+            wt = wt * (self.mask > 0)
+        s = float(wt.sum())
+        if s < 1e-6:
+            return 0.0
+        return float((np.linalg.norm(f, axis=-1) * wt).sum() / s) / 8.0

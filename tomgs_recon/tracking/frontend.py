@@ -1,0 +1,190 @@
+"""TIO frontend (DROID-SLAM ``droid_frontend.py`` / ``motion_filter.py`` semantics, odometry.md § 2.5).
+
+For every non-frozen frame: motion filter (mean flow to the last keyframe, grid pixels); a frame
+whose motion exceeds ``filter_thresh`` becomes a keyframe, initialised by the damped linear motion
+model and the previous keyframe's median disparity, linked both ways to its ``radius + 1``
+previous keyframes. Edges leaving the window go to the inactive store. After ``iters1`` updates the
+redundancy test removes keyframe t1-2 when it is closer than ``keyframe_thresh`` to t1-3 (2021
+rule), otherwise ``iters2`` more updates run. Divergence is detected after every keyframe and
+handled by a local re-initialisation (see :class:`FailureConfig`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
+from tomgs_recon.tracking.graph import BAOptions, FactorGraph
+from tomgs_recon.tracking.projective import frame_distance
+
+
+@dataclass
+class FrontendConfig:
+    """Frontend parameters; thresholds in 1/8-grid pixels (odometry.md § 2.5)."""
+
+    filter_thresh: float = 2.4     # motion filter: new keyframe above this mean flow (DROID demo 2.4)
+    keyframe_thresh: float = 4.0   # redundancy: remove t1-2 if d(t1-3, t1-2) below (DROID demo 4.0)
+    warmup: int = 8                # keyframes before the window starts moving (DROID demo 8)
+    window: int = 25               # frontend_window: poses optimised / edges kept active (DROID 25)
+    radius: int = 2                # link each new keyframe both ways to radius + 1 previous (DROID 2)
+    beta: float = 0.3              # frame distance mix full / translation-only flow (DROID 0.3)
+    iters1: int = 3                # updates after adding a keyframe (DROID 2025: 3; 2021: 4)
+    iters2: int = 2                # updates after the redundancy test (DROID: 2)
+    init_iters: int = 8            # updates at initialisation (DROID: 8)
+    motion_damping: float = 0.5    # damped constant-velocity initialisation (DROID eval scripts 0.5)
+    reference_grid_width: int = 64  # thresholds are for DROID's 512-px-wide input (64 grid columns);
+                                    # they scale by w / reference_grid_width (0 disables scaling)
+    ba: BAOptions = field(default_factory=BAOptions)
+
+
+@dataclass
+class FailureConfig:
+    """Divergence detection (project values)."""
+
+    max_rms: float = 2.0           # grid px: confidence-weighted residual RMS above -> divergence
+    min_conf_fraction: float = 0.05  # fraction of grid cells of the new keyframe's edges with weight > 0.1
+    max_scale_change: float = 5.0  # median-disparity ratio of new vs previous keyframe beyond -> collapse
+    max_failed_fraction: float = 0.25  # more frames in failed ranges than this -> TrackingFailure
+
+
+@dataclass
+class FrontendResult:
+    failures: list = field(default_factory=list)   # [(first_frame, last_frame, reason)]
+    frames_skipped_motion: int = 0
+
+
+def _median_disp(d: torch.Tensor) -> float:
+    return float(d.reshape(-1).median())
+
+
+class Frontend:
+    def __init__(self, graph: FactorGraph, cfg: FrontendConfig, fail: FailureConfig):
+        self.g = graph
+        self.cfg = cfg
+        self.fail = fail
+        self.initialized = False
+        self.result = FrontendResult()
+        self.s = graph.w / cfg.reference_grid_width if cfg.reference_grid_width else 1.0
+
+    # --- helpers -------------------------------------------------------------------------
+    def _motion_model(self) -> torch.Tensor:
+        P = self.g.poses
+        if P.shape[0] < 2 or self.cfg.motion_damping <= 0:
+            return P[-1].clone()
+        vel = se3_log(P[-1] @ se3_inv(P[-2]))
+        return se3_exp(self.cfg.motion_damping * vel) @ P[-1]
+
+    def _init_disp(self) -> torch.Tensor:
+        d = self.g.disps[-1]
+        return torch.full_like(d, _median_disp(d))
+
+    def _link_new(self) -> None:
+        k = self.g.K - 1
+        pairs = []
+        for o in range(1, self.cfg.radius + 2):
+            if k - o >= 0:
+                pairs += [(k, k - o), (k - o, k)]
+        self.g.add_edges(pairs)
+
+    def _check(self, info, new_pos: int) -> str | None:
+        """Divergence reason for the newest keyframe, or None when healthy."""
+        g = self.g
+        if info is None:
+            return None
+        if not np.isfinite(info.rms_after) or not bool(torch.isfinite(g.poses).all()):
+            return "non-finite state"
+        if info.rms_after > self.fail.max_rms:
+            return f"residual rms {info.rms_after:.2f} grid px"
+        new_slot = g.slots[new_pos]
+        ws = [g.last_meas[e][1] for e in g.edges if new_slot in e and e in g.last_meas]
+        if ws:
+            frac = float((torch.stack(ws)[..., 0] > 0.1).double().mean())
+            if frac < self.fail.min_conf_fraction:
+                return f"only {100 * frac:.1f}% confident pixels"
+        if new_pos >= 1:
+            r = _median_disp(g.disps[new_pos]) / max(_median_disp(g.disps[new_pos - 1]), 1e-9)
+            if not (1.0 / self.fail.max_scale_change < r < self.fail.max_scale_change):
+                return f"scale collapse (disparity ratio {r:.2f})"
+        return None
+
+    # --- main entry ----------------------------------------------------------------------
+    def add_frame(self, t: int, image: np.ndarray, prior: torch.Tensor | None) -> bool:
+        """Feed frame ``t``; returns True when it became a keyframe."""
+        g = self.g
+        cfg = self.cfg
+        if g.K == 0:
+            disp = torch.ones(g.h, g.w, dtype=torch.float64)
+            g.add_keyframe(t, image, torch.eye(4, dtype=torch.float64), disp, prior)
+            return True
+        motion = g.op.frame_motion(g.slots[-1], image)
+        if motion < cfg.filter_thresh * self.s:
+            self.result.frames_skipped_motion += 1
+            return False
+        saved = self._snapshot()
+        g.add_keyframe(t, image, self._motion_model(), self._init_disp(), prior)
+        reason = self._process_new()
+        if reason is not None:
+            # local re-initialisation: restore, restart from the previous pose without velocity
+            self._restore(saved)
+            g.add_keyframe(t, image, g.poses[-1].clone(), self._init_disp(), prior)
+            reason2 = self._process_new(extra_iters=cfg.init_iters)
+            if reason2 is not None:
+                self._restore(saved)
+                self.result.failures.append((int(g.frames[-1]), int(t), reason2))
+                return False
+        return True
+
+    def _process_new(self, extra_iters: int = 0) -> str | None:
+        g = self.g
+        cfg = self.cfg
+        self._link_new()
+        k = g.K - 1
+        use_dso = g.prior is not None
+        if not self.initialized:
+            # warmup: optimise everything seen so far (t0 = 1 fixes the first pose)
+            n = cfg.init_iters if g.K >= cfg.warmup else cfg.iters1
+            info = g.update(n + extra_iters, 1, g.K, cfg.ba, use_dso=use_dso and g.K >= cfg.warmup)
+            if g.K >= cfg.warmup:
+                self.initialized = True
+            return self._check(info, k)
+        g.retire_edges(g.K - cfg.window)
+        t0 = max(1, g.K - cfg.window)
+        info = g.update(cfg.iters1 + extra_iters, t0, g.K, cfg.ba, use_dso=use_dso)
+        reason = self._check(info, k)
+        if reason is not None:
+            return reason
+        if g.K >= 4:
+            a = torch.tensor([g.K - 3])
+            b = torch.tensor([g.K - 2])
+            d = float(frame_distance(g.poses, g.disps, g.intr, a, b, beta=cfg.beta)[0])
+            if d < cfg.keyframe_thresh * self.s:
+                g.remove_keyframe(g.K - 2)
+                g.add_edges([(g.K - 1, g.K - 1 - o) for o in range(1, cfg.radius + 2) if g.K - 1 - o >= 0]
+                            + [(g.K - 1 - o, g.K - 1) for o in range(1, cfg.radius + 2) if g.K - 1 - o >= 0])
+                return None
+        info = g.update(cfg.iters2, t0, g.K, cfg.ba, use_dso=use_dso)
+        return self._check(info, g.K - 1)
+
+    # --- state snapshots for local re-initialisation -----------------------------------------
+    def _snapshot(self):
+        g = self.g
+        return dict(n=g.K, poses=g.poses.clone(), disps=g.disps.clone(), edges=list(g.edges),
+                    inactive=dict(g.inactive), theta=g.theta.clone(), gamma=g.gamma.clone(),
+                    good=g.dso_good.clone(), slots=list(g.slots), frames=list(g.frames),
+                    prior=None if g.prior is None else g.prior.clone(), age=dict(g.age),
+                    last_meas=dict(g.last_meas), init=self.initialized)
+
+    def _restore(self, s) -> None:
+        g = self.g
+        removed = [sl for sl in g.slots if sl not in s["slots"]]
+        if removed:
+            g.op.remove_frames(removed)
+        g.slots, g.frames = list(s["slots"]), list(s["frames"])
+        g.poses, g.disps = s["poses"].clone(), s["disps"].clone()
+        g.edges, g.inactive = list(s["edges"]), dict(s["inactive"])
+        g.theta, g.gamma, g.dso_good = s["theta"].clone(), s["gamma"].clone(), s["good"].clone()
+        g.prior = None if s["prior"] is None else s["prior"].clone()
+        g.age, g.last_meas = dict(s["age"]), dict(s["last_meas"])
+        self.initialized = s["init"]

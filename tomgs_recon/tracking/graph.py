@@ -1,0 +1,223 @@
+"""Co-visibility factor graph over keyframes (DROID-SLAM ``factor_graph.py`` semantics).
+
+State: keyframe poses ``T_cw`` (K, 4, 4) float64, 1/8-grid disparities (K, h, w), optional prior
+disparities and per-keyframe DSO affine (theta, gamma). Keyframes are addressed by *slot ids*
+(unique, never reused: what the update operator sees) and by *positions* (their order in time,
+what the solver indexes). Edges live as slot-id pairs:
+
+* **active** edges are re-estimated by the update operator at every update;
+* **inactive** edges (older than the window) keep their last target and weight and are reused as
+  fixed measurements when both endpoints are inside the optimisation window (minus 3).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from tomgs_recon.tracking.ba import BAInfo, dense_ba
+from tomgs_recon.tracking.dso import DSOConfig, align_scale_shift, dso_step, multiview_consistency
+from tomgs_recon.tracking.operator import UpdateOperator
+from tomgs_recon.tracking.projective import projective_transform
+
+
+@dataclass
+class BAOptions:
+    """Solver settings of one update (DROID frontend defaults, odometry.md § 2.4)."""
+
+    ba_iters: int = 2             # Gauss-Newton iterations per update (DROID itrs=2)
+    lm: float = 1e-4              # multiplicative pose damping (frontend 1e-4, backend 1e-5)
+    ep: float = 0.1               # additive pose damping (frontend 0.1, backend 1e-2)
+    disp_damping: float = 1e-3    # disparity damping eta when the operator gives none (DROID 0.2*eta+1e-7)
+    weight_scale: float = 1e-3    # confidence -> BA weight (DROID x0.001)
+    robust_delta: float | None = 1.0  # Huber threshold in grid px on the reprojection residual
+    sparse_threshold: int = 150   # above this many free poses solve the reduced system sparse
+
+
+@dataclass
+class UpdateStats:
+    iterations: int = 0
+    last: BAInfo | None = None
+    history: list = field(default_factory=list)
+
+
+class FactorGraph:
+    """Keyframe state + edges + the update loop (operator step, DBA, optional DSO)."""
+
+    def __init__(self, operator: UpdateOperator, intr: torch.Tensor, h: int, w: int,
+                 dso: DSOConfig | None = None, mask: np.ndarray | None = None):
+        self.op = operator
+        self.intr = intr.to(torch.float64)
+        self.h, self.w = h, w
+        self.dso_cfg = dso
+        self.mask = mask
+        self.slots: list[int] = []          # slot id per position
+        self.frames: list[int] = []         # frame index per position
+        self.poses = torch.zeros(0, 4, 4, dtype=torch.float64)
+        self.disps = torch.zeros(0, h, w, dtype=torch.float64)
+        self.prior: torch.Tensor | None = None
+        self.theta = torch.zeros(0, dtype=torch.float64)
+        self.gamma = torch.zeros(0, dtype=torch.float64)
+        self.dso_good = torch.zeros(0, dtype=torch.bool)
+        self.edges: list[tuple[int, int]] = []              # active, slot ids
+        self.inactive: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+        self.last_meas: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+        self.age: dict[tuple[int, int], int] = {}
+        self._next_slot = 0
+        self.stats = UpdateStats()
+
+    # --- keyframes -----------------------------------------------------------------------
+    @property
+    def K(self) -> int:
+        return len(self.slots)
+
+    def pos(self, slot: int) -> int:
+        return self.slots.index(slot)
+
+    def add_keyframe(self, frame: int, image: np.ndarray, pose: torch.Tensor, disp: torch.Tensor,
+                     prior: torch.Tensor | None = None) -> int:
+        slot = self._next_slot
+        self._next_slot += 1
+        self.op.add_frames([slot], image[None], self.mask)
+        self.slots.append(slot)
+        self.frames.append(int(frame))
+        self.poses = torch.cat([self.poses, pose.to(torch.float64)[None]])
+        self.disps = torch.cat([self.disps, disp.to(torch.float64)[None]])
+        if prior is not None:
+            p = prior.to(torch.float64)[None]
+            self.prior = p if self.prior is None else torch.cat([self.prior, p])
+        self.theta = torch.cat([self.theta, torch.tensor([float("nan")], dtype=torch.float64)])
+        self.gamma = torch.cat([self.gamma, torch.zeros(1, dtype=torch.float64)])
+        self.dso_good = torch.cat([self.dso_good, torch.zeros(1, dtype=torch.bool)])
+        return slot
+
+    def remove_keyframe(self, position: int) -> None:
+        slot = self.slots[position]
+        keep = [k for k in range(self.K) if k != position]
+        self.slots.pop(position)
+        self.frames.pop(position)
+        self.poses = self.poses[keep]
+        self.disps = self.disps[keep]
+        if self.prior is not None:
+            self.prior = self.prior[keep]
+        self.theta, self.gamma, self.dso_good = self.theta[keep], self.gamma[keep], self.dso_good[keep]
+        self.edges = [e for e in self.edges if slot not in e]
+        for d in (self.inactive, self.last_meas, self.age):
+            for e in [e for e in d if slot in e]:
+                del d[e]
+        self.op.remove_frames([slot])
+
+    # --- edges ---------------------------------------------------------------------------
+    def add_edges(self, pairs: list[tuple[int, int]]) -> None:
+        """Add active edges between positions (both given directions), skipping duplicates."""
+        have = set(self.edges)
+        for a, b in pairs:
+            e = (self.slots[a], self.slots[b])
+            if a != b and e not in have:
+                self.edges.append(e)
+                self.age[e] = 0
+                have.add(e)
+                self.inactive.pop(e, None)
+
+    def retire_edges(self, min_position: int) -> None:
+        """Move active edges with an endpoint older than ``min_position`` to the inactive store."""
+        old_slots = set(self.slots[:max(0, min_position)])
+        keep = []
+        for e in self.edges:
+            if e[0] in old_slots or e[1] in old_slots:
+                if e in self.last_meas:
+                    self.inactive[e] = self.last_meas[e]
+                self.op.reset_edges(torch.tensor([e[0]]), torch.tensor([e[1]]))
+            else:
+                keep.append(e)
+        self.edges = keep
+
+    def edge_positions(self, edges: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
+        idx = {s: k for k, s in enumerate(self.slots)}
+        ii = torch.tensor([idx[a] for a, _ in edges], dtype=torch.long)
+        jj = torch.tensor([idx[b] for _, b in edges], dtype=torch.long)
+        return ii, jj
+
+    # --- update --------------------------------------------------------------------------
+    def operator_step(self):
+        """Operator update on the active edges -> (ii, jj, target, weight, eta per keyframe | None)."""
+        ii, jj = self.edge_positions(self.edges)
+        coords, _ = projective_transform(self.poses, self.disps, self.intr, ii, jj)
+        sl_i = torch.tensor([self.slots[k] for k in ii.tolist()], dtype=torch.long)
+        sl_j = torch.tensor([self.slots[k] for k in jj.tolist()], dtype=torch.long)
+        out = self.op.step(sl_i, sl_j, coords.to(torch.float32))
+        for e, edge in enumerate(self.edges):
+            self.last_meas[edge] = (out.target[e].to(torch.float64), out.weight[e].to(torch.float64))
+        eta = None
+        if out.eta is not None:
+            eta = torch.zeros(self.K, self.h, self.w, dtype=torch.float64)
+            cnt = torch.zeros(self.K, dtype=torch.float64)
+            eta.index_add_(0, ii, out.eta.to(torch.float64))
+            cnt.index_add_(0, ii, torch.ones(ii.numel(), dtype=torch.float64))
+            eta = eta / cnt.clamp_min(1)[:, None, None]
+            eta = 0.2 * eta + 1e-7
+        return ii, jj, out.target.to(torch.float64), out.weight.to(torch.float64), eta
+
+    def measurements(self, t0: int, ii, jj, target, weight):
+        """Active measurements plus inactive ones with both endpoints >= t0 - 3."""
+        if not self.inactive:
+            return ii, jj, target, weight
+        idx = {s: k for k, s in enumerate(self.slots)}
+        use = [e for e in self.inactive if idx[e[0]] >= t0 - 3 and idx[e[1]] >= t0 - 3]
+        if not use:
+            return ii, jj, target, weight
+        ii2 = torch.tensor([idx[a] for a, _ in use])
+        jj2 = torch.tensor([idx[b] for _, b in use])
+        t2 = torch.stack([self.inactive[e][0] for e in use])
+        w2 = torch.stack([self.inactive[e][1] for e in use])
+        return (torch.cat([ii, ii2]), torch.cat([jj, jj2]), torch.cat([target, t2]), torch.cat([weight, w2]))
+
+    def update(self, n: int, t0: int, t1: int, opts: BAOptions, use_dso: bool = False) -> BAInfo | None:
+        """``n`` updates: operator step on the active edges, then DBA over poses [t0, t1) (and on
+        odd updates, when priors exist, the DSO step eq. (3) alternating with DBA, § 3.3)."""
+        info = None
+        if not self.edges:
+            return None
+        t0 = max(1, t0)
+        for it in range(n):
+            ii, jj, target, weight, eta = self.operator_step()
+            ii, jj, target, weight = self.measurements(t0, ii, jj, target, weight)
+            damp = eta if eta is not None else opts.disp_damping
+            if eta is not None and eta.shape[0] != self.K:
+                damp = opts.disp_damping
+            if use_dso and self.prior is not None and self.stats.iterations % 2 == 1:
+                self.dso_update(ii, jj, target, weight, opts, damp)
+            else:
+                self.poses, self.disps, info = dense_ba(
+                    self.poses, self.disps, self.intr, target, weight, ii, jj, t0, t1,
+                    iters=opts.ba_iters, lm=opts.lm, ep=opts.ep, eta=damp,
+                    weight_scale=opts.weight_scale, robust_delta=opts.robust_delta,
+                    sparse_threshold=opts.sparse_threshold)
+                self.stats.last = info
+            self.stats.iterations += 1
+        return info if info is not None else self.stats.last
+
+    # --- DSO -----------------------------------------------------------------------------
+    def consistency(self) -> torch.Tensor:
+        cfg = self.dso_cfg or DSOConfig()
+        return multiview_consistency(self.poses, self.disps, self.intr, cfg.eta, cfg.visible_num,
+                                     cfg.neighbours, cfg.max_depth_ratio)
+
+    def dso_update(self, ii, jj, target, weight, opts: BAOptions, damp) -> None:
+        cfg = self.dso_cfg or DSOConfig()
+        cons = self.consistency()
+        new = ~torch.isfinite(self.theta)
+        if bool(new.any()):
+            th, ga, _, bad = align_scale_shift(self.prior, self.disps, cons, mono_thres=cfg.mono_thres,
+                                               min_valid=cfg.min_valid)
+            self.theta = torch.where(new, th, self.theta)
+            self.gamma = torch.where(new, ga, self.gamma)
+            self.dso_good = torch.where(new, ~bad, self.dso_good)
+        active = self.dso_good & torch.isfinite(self.theta)
+        eta = damp if isinstance(damp, float) else 1e-3
+        self.disps, self.theta, self.gamma = dso_step(
+            self.poses, self.disps, self.intr, target, weight, ii, jj, self.prior,
+            self.theta, self.gamma, cons, active, cfg, lm=opts.lm, ep=opts.ep, eta=eta,
+            weight_scale=opts.weight_scale, robust_delta=opts.robust_delta)
+        self.theta = torch.where(active, self.theta, torch.full_like(self.theta, float("nan")))

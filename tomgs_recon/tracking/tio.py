@@ -1,0 +1,223 @@
+"""TIO: thermal-inertial-free odometry of the paper (§ II-A) -- ``track_sequence``.
+
+Frontend (motion filter, keyframes, local DBA + DSO) -> backend (global DBA + DSO) -> trajectory
+filler (every frame posed). The update operator is pluggable (:mod:`.operator`): the default
+checkpoint-free ``flow`` operator or the ``droid`` network. Pure arrays in, arrays out.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+import torch
+
+from tomgs_recon.errors import InputError, TrackingFailure
+from tomgs_recon.geometry.camera import PinholeCamera
+from tomgs_recon.geometry.lie import se3_inv
+from tomgs_recon.tracking.backend import BackendConfig, global_ba
+from tomgs_recon.tracking.dso import DSOConfig
+from tomgs_recon.tracking.filler import FillerConfig, fill_trajectory
+from tomgs_recon.tracking.flow_operator import FlowOperator, FlowOperatorConfig, remove_static_pattern
+from tomgs_recon.tracking.frontend import FailureConfig, Frontend, FrontendConfig
+from tomgs_recon.tracking.graph import FactorGraph
+from tomgs_recon.tracking.operator import UpdateOperator
+
+
+@dataclass
+class TrackerConfig:
+    """Every tracker parameter, grouped by component (defaults cite DROID/GlORIE values)."""
+
+    operator: str = "flow"              # "flow" (default, checkpoint-free) | "droid"
+    weights: str | None = None          # droid.pth for the droid operator
+    device: str = "cpu"                 # droid operator device
+    use_prior: bool = True              # DSO layer when priors are given
+    min_frame_std: float = 1.0          # gray levels: frames flatter than this carry no information
+    static_pattern_sigma: float = 4.0   # px: high-pass scale of the fixed-pattern removal (0 = off)
+    static_pattern_min_frames: int = 20  # fewer frames: no pattern removal (median unreliable)
+    torch_threads: int = 1              # intra-op threads while tracking (small tensors: 1 is fastest)
+    flow: FlowOperatorConfig = field(default_factory=FlowOperatorConfig)
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    filler: FillerConfig = field(default_factory=FillerConfig)
+    dso: DSOConfig = field(default_factory=DSOConfig)
+    failure: FailureConfig = field(default_factory=FailureConfig)
+
+
+@dataclass
+class TrackResult:
+    """Tracking output (see docs/ARCHITECTURE.md, Tracking)."""
+
+    T_cw: np.ndarray          # (N, 4, 4) world-to-camera, every frame
+    keyframes: np.ndarray     # (K,) frame indices
+    kf_depth: np.ndarray      # (K, H, W) z-depth at working resolution (0 = invalid)
+    kf_valid: np.ndarray      # (K, H, W) bool multi-view-consistent mask
+    figures: dict
+    failures: list = field(default_factory=list)  # [(first_frame, last_frame, reason)]
+    kf_disp_grid: np.ndarray | None = None        # (K, h, w) 1/8-grid disparity
+
+
+def make_operator(cfg: TrackerConfig) -> UpdateOperator:
+    """The configured update operator."""
+    if cfg.operator == "flow":
+        return FlowOperator(cfg.flow)
+    if cfg.operator == "droid":
+        from tomgs_recon.tracking.droid_operator import DroidOperator, DroidOperatorConfig
+        return DroidOperator(DroidOperatorConfig(weights=cfg.weights, device=cfg.device))
+    raise InputError(f"unknown tracking operator {cfg.operator!r} (choose flow or droid)")
+
+
+def grid_intrinsics(camera: PinholeCamera) -> torch.Tensor:
+    """(fx, fy, cx, cy) of the 1/8 grid (resizing rule of geometry/camera.py with s = 1/8)."""
+    c = camera.scaled(1.0 / 8.0)
+    return torch.tensor([c.fx, c.fy, c.cx, c.cy], dtype=torch.float64)
+
+
+def pool_disparity(prior: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Mean of valid (> 0) disparities in each 8x8 block: (N, H, W) -> (N, h, w)."""
+    p = np.asarray(prior, dtype=np.float64)[:, : 8 * h, : 8 * w]
+    p = np.where(np.isfinite(p) & (p > 0), p, 0.0)
+    v = (p > 0).reshape(p.shape[0], h, 8, w, 8).sum((2, 4))
+    s = p.reshape(p.shape[0], h, 8, w, 8).sum((2, 4))
+    return np.where(v > 0, s / np.maximum(v, 1), 0.0)
+
+
+def upsample_grid(x: np.ndarray, H: int, W: int, nearest: bool = False) -> np.ndarray:
+    """(h, w) grid map -> (H, W) (pixel-centre aligned resize, borders replicated)."""
+    h, w = x.shape
+    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    up = cv2.resize(x.astype(np.float32), (8 * w, 8 * h), interpolation=interp)
+    if up.shape != (H, W):
+        up = cv2.copyMakeBorder(up, 0, H - 8 * h, 0, W - 8 * w, cv2.BORDER_REPLICATE)
+    return up
+
+
+def _ranges(frames: list[int]) -> list[tuple[int, int]]:
+    out: list[list[int]] = []
+    for f in sorted(frames):
+        if out and f == out[-1][1] + 1:
+            out[-1][1] = f
+        else:
+            out.append([f, f])
+    return [(a, b) for a, b in out]
+
+
+def track_sequence(images_u8: np.ndarray, camera: PinholeCamera, timestamps, frozen=None,
+                   prior: np.ndarray | None = None, mask: np.ndarray | None = None,
+                   cfg: TrackerConfig | None = None, operator: UpdateOperator | None = None,
+                   progress: Callable[[str, int, int], None] | None = None) -> TrackResult:
+    """Track a sequence of enhanced 8-bit frames (N, H, W); see :class:`TrackResult`.
+
+    ``prior`` is a monocular disparity (N, H, W) enabling the DSO layer; ``mask`` (H, W) marks
+    static-mask pixels to ignore (0). Raises :class:`TrackingFailure` when the sequence cannot be
+    tracked (e.g. constant frames) or failed ranges exceed ``failure.max_failed_fraction``.
+    """
+    cfg = cfg or TrackerConfig()
+    threads = torch.get_num_threads()
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
+    try:
+        return _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, progress) -> TrackResult:
+    t_start = time.perf_counter()
+    images = np.asarray(images_u8)
+    if images.ndim != 3 or images.dtype != np.uint8:
+        raise InputError(f"track: expected uint8 frames (N, H, W), got {images.dtype} {images.shape}")
+    N, H, W = images.shape
+    if (camera.width, camera.height) != (W, H):
+        raise InputError(f"track: camera is {camera.width}x{camera.height} but frames are {W}x{H}")
+    h, w = H // 8, W // 8
+    if h < 4 or w < 4:
+        raise InputError(f"track: frames of {W}x{H} are too small (need at least 32x32)")
+    ts = np.asarray(timestamps, dtype=np.float64)
+    if ts.shape != (N,) or np.any(np.diff(ts) <= 0):
+        raise InputError("track: timestamps must be strictly increasing, one per frame")
+    frozen = np.zeros(N, bool) if frozen is None else np.asarray(frozen, bool)
+    std = images.reshape(N, -1).std(axis=1)
+    flat = std < cfg.min_frame_std
+    no_info = frozen | flat
+    if no_info.all():
+        raise TrackingFailure(f"track: frames 0-{N - 1} are all constant or frozen (max std "
+                              f"{std.max():.2f} gray levels): nothing to track")
+    if mask is not None and mask.shape != (H, W):
+        raise InputError(f"track: mask is {mask.shape[1]}x{mask.shape[0]}, frames are {W}x{H}")
+    use_prior = prior is not None and cfg.use_prior
+    prior_grid = torch.from_numpy(pool_disparity(prior, h, w)) if use_prior else None
+
+    pattern_std = 0.0
+    if cfg.operator == "flow" and operator is None:
+        images, pattern_std = remove_static_pattern(images, cfg.static_pattern_sigma,
+                                                    min_frames=cfg.static_pattern_min_frames)
+    op = operator or make_operator(cfg)
+    graph = FactorGraph(op, grid_intrinsics(camera), h, w, dso=cfg.dso, mask=mask)
+    fe = Frontend(graph, cfg.frontend, cfg.failure)
+    for t in range(N):
+        if no_info[t]:
+            continue
+        fe.add_frame(t, images[t], None if prior_grid is None else prior_grid[t])
+        if progress is not None:
+            progress("frontend", t + 1, N)
+    t_front = time.perf_counter()
+    if graph.K < 2:
+        raise TrackingFailure(f"track: no camera motion could be measured in frames 0-{N - 1} "
+                              f"({graph.K} keyframe); the sequence has too little texture or motion")
+    back = global_ba(graph, cfg.backend) if graph.K >= 3 else {"backend_edges": 0}
+    t_back = time.perf_counter()
+    T_cw, fill = fill_trajectory(graph, images, ts, no_info, cfg.filler)
+    t_fill = time.perf_counter()
+
+    failures = list(fe.result.failures)
+    failed_frames = sorted({f for a, b, _ in failures for f in range(a + 1, b + 1)})
+    if not torch.isfinite(T_cw).all():
+        raise TrackingFailure("track: the optimisation diverged (non-finite poses)")
+    if len(failed_frames) > cfg.failure.max_failed_fraction * N:
+        rng = ", ".join(f"{a}-{b}" for a, b in _ranges(failed_frames)[:5])
+        raise TrackingFailure(f"track: lost tracking in {len(failed_frames)} of {N} frames "
+                              f"(frames {rng}): {failures[0][2]}")
+
+    cons = graph.consistency().numpy() if graph.K >= 2 else np.zeros((graph.K, h, w), bool)
+    disp = graph.disps.numpy()
+    kf_depth = np.zeros((graph.K, H, W), np.float32)
+    kf_valid = np.zeros((graph.K, H, W), bool)
+    for k in range(graph.K):
+        up = upsample_grid(disp[k], H, W)
+        kf_depth[k] = np.where(up > 0, 1.0 / np.maximum(up, 1e-6), 0.0)
+        kf_valid[k] = upsample_grid(cons[k].astype(np.float32), H, W, nearest=True) > 0.5
+    elapsed = time.perf_counter() - t_start
+    figures = {
+        "frames": int(N),
+        "keyframes": int(graph.K),
+        "edges": int(back.get("backend_edges") or len(graph.edges)),
+        "iterations": int(graph.stats.iterations),
+        "s_per_frame": round(elapsed / N, 4),
+        "frontend_s": round(t_front - t_start, 2),
+        "backend_s": round(t_back - t_front, 2),
+        "filler_s": round(t_fill - t_back, 2),
+        "failures": len(failures),
+        "failed_frames": len(failed_frames),
+        "failure_ranges": [[a, b] for a, b in _ranges(failed_frames)],
+        "no_info_frames": int(no_info.sum()),
+        "filler_refined": fill["refined"],
+        "filler_fallback": fill["fallback"],
+        "dso": bool(use_prior),
+        "static_pattern_std": round(pattern_std, 2),
+        "operator": op.name,
+        "consistent_fraction": round(float(cons.mean()) if cons.size else 0.0, 3),
+        "backend_rms": back.get("backend_rms"),
+    }
+    if hasattr(op, "flow_calls"):
+        figures["flow_calls"] = int(op.flow_calls)
+    return TrackResult(T_cw=T_cw.numpy(), keyframes=np.asarray(graph.frames, dtype=np.int64),
+                       kf_depth=kf_depth, kf_valid=kf_valid, figures=figures, failures=failures,
+                       kf_disp_grid=disp.astype(np.float32))
+
+
+def camera_to_world(T_cw: np.ndarray) -> np.ndarray:
+    """T_wc of world-to-camera poses (N, 4, 4)."""
+    return se3_inv(torch.from_numpy(np.asarray(T_cw, dtype=np.float64))).numpy()
