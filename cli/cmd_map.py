@@ -1,12 +1,40 @@
 """`tomgs map` command."""
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
-from tomgs_cli.common import cli_errors, not_implemented
+from tomgs_cli.common import cli_errors, print_result
 
 
 @cli_errors
-def command(ws: str = typer.Argument(..., help="workspace folder")) -> None:
-    """(not implemented yet)"""
-    not_implemented("map", "pending")
+def command(
+    ws: Path = typer.Argument(..., help="workspace folder"),
+    backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
+    iterations: Optional[int] = typer.Option(None, "--iterations", help="optimisation iterations per new keyframe (default 15)"),
+    init_iterations: Optional[int] = typer.Option(None, "--init-iterations", help="iterations on the first keyframe (default 100)"),
+    final_iterations: Optional[int] = typer.Option(None, "--final-iterations", help="refinement iterations over all keyframes (default 600)"),
+    max_gaussians: Optional[int] = typer.Option(None, "--max-gaussians", help="cap on the number of Gaussians (default 300000)"),
+    no_prior: bool = typer.Option(False, "--no-prior", help="ignore WS/priors (proxy depth = tracked depth, high-error pixels masked)"),
+    no_covis: bool = typer.Option(False, "--no-covis-filter", help="keep every tracker keyframe"),
+    seed: int = typer.Option(0, "--seed", help="random seed"),
+    force: bool = typer.Option(False, "--force", help="redo even if up to date (discards a checkpoint)"),
+) -> None:
+    """Proxy depth + Gaussian map with the tracked poses fixed -> WS/proxy_depth, WS/map/splats.ply."""
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.mapping.mapper import MapConfig
+    from tomgs_recon.stages.map import MapStageConfig, run
+
+    mc = MapConfig(backend=backend, seed=seed, covis_filter=not no_covis)
+    if iterations is not None:
+        mc.iters_per_keyframe = iterations
+    if init_iterations is not None:
+        mc.init_iterations = init_iterations
+    if final_iterations is not None:
+        mc.final_iterations = final_iterations
+    if max_gaussians is not None:
+        mc.strategy.max_gaussians = max_gaussians
+    cfg = MapStageConfig(use_prior=not no_prior, mapper=mc)
+    print_result(run(Workspace(ws), cfg, force=force))

@@ -1,0 +1,162 @@
+"""Benchmark: mapping a simulated sequence with fixed poses; held-out PSNR/SSIM, time, throughput.
+
+    python bench/map.py [--frames 240] [--size 320x256] [--backend cpu] [--kf-every 4]
+                        [--invalid 0.3] [--iterations N] [--final-iterations N] [--out DIR]
+
+Data: ``simulate_sequence`` (room scene, smooth motion) at the given size; raw frames enhanced with
+Fieldscale (sequence mode). "Tracked" inputs are emulated from ground truth: poses = GT, keyframes =
+every ``--kf-every``-th frame that is not a held-out candidate (multiples of 5), tracked depth = GT
+depth with a fraction ``--invalid`` of pixels marked high-error (random blobs), which the proxy depth
+(eq. 12–13) fills from the simulated disparity prior. Held-out protocol (MonoGS): every 5th frame not
+used as a mapping keyframe, rendered and compared with its enhanced frame (PSNR/SSIM in [0, 1]).
+
+Targets (issue 6): held-out PSNR >= 30 dB; mapping <= 10 min on 2 cores with the cpu backend.
+Timings on a shared machine are noisy.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from tomgs_recon.evaluation.image_metrics import psnr, ssim
+from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mapping.mapper import MapConfig, train_map
+from tomgs_recon.mapping.proxy_depth import proxy_depth
+from tomgs_recon.mapping.raster import rasterize
+from tomgs_recon.simulate.sequence import SimConfig, simulate_sequence
+
+
+def _blobs(shape, frac, rng):
+    """Random smooth blobs covering about ``frac`` of the image (the 'high-error' pixels)."""
+    if frac <= 0:
+        return np.zeros(shape, bool)
+    noise = cv2.GaussianBlur(rng.normal(size=shape).astype(np.float32), (0, 0), max(shape) / 30)
+    return noise > np.quantile(noise, 1 - frac)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=240)
+    ap.add_argument("--size", default="320x256")
+    ap.add_argument("--scene", default="room")
+    ap.add_argument("--backend", default="cpu")
+    ap.add_argument("--kf-every", type=int, default=4)
+    ap.add_argument("--invalid", type=float, default=0.3, help="fraction of high-error tracked-depth pixels")
+    ap.add_argument("--iterations", type=int, default=None, help="iterations per keyframe")
+    ap.add_argument("--init-iterations", type=int, default=None)
+    ap.add_argument("--final-iterations", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads outside mapping (numba uses its own)")
+    ap.add_argument("--images", default="fieldscale", choices=["fieldscale", "clean"],
+                    help="fieldscale: enhanced raw frames; clean: noise-free temperature, one global stretch "
+                         "(separates mapper quality from sensor noise / fixed pattern that no static map can fit)")
+    ap.add_argument("--out", type=Path, default=None, help="write results.json, loss curve and renders here")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    w, h = (int(v) for v in a.size.lower().split("x"))
+
+    t0 = time.perf_counter()
+    seq = simulate_sequence(SimConfig(scene=a.scene, frames=a.frames, width=w, height=h, seed=0,
+                                      keep_temperature=a.images == "clean"))
+    if a.images == "clean":
+        tmp = seq.temperature.astype(np.float64)
+        lo, hi = np.percentile(tmp, 0.5), np.percentile(tmp, 99.5)
+        enh = np.clip((tmp - lo) / (hi - lo), 0, 1).astype(np.float32)
+    else:
+        from tomgs_recon.enhance import enhance_sequence
+        enh = np.stack(enhance_sequence(list(seq.raw), "fieldscale")).astype(np.float32) / 255.0
+    t_sim = time.perf_counter() - t0
+    T_cw = invert_pose(seq.T_wc)
+    n = a.frames
+    kfs = [i for i in range(0, n, a.kf_every) if i % 5 != 0]
+    if 1 not in kfs and 0 not in kfs:
+        kfs = [1] + kfs
+    rng = np.random.default_rng(0)
+    prox, val, res, errs = [], [], [], []
+    for k in kfs:
+        bad = _blobs((h, w), a.invalid, rng)
+        r = proxy_depth(np.where(bad, 0, seq.depth[k]), ~bad, seq.prior_disp[k], "disparity")
+        prox.append(r.depth), val.append(r.valid), res.append(r.residual)
+        fill = bad & (r.depth > 0)
+        if fill.any():   # relative error of the prior-filled pixels (eq. 13) vs ground truth
+            errs.append(np.median(np.abs(r.depth[fill] - seq.depth[k][fill]) / seq.depth[k][fill]))
+    filled_err = float(np.median(errs)) if errs else float("nan")
+    cfg = MapConfig(backend=a.backend)
+    if a.iterations is not None:
+        cfg.iters_per_keyframe = a.iterations
+    if a.init_iterations is not None:
+        cfg.init_iterations = a.init_iterations
+    if a.final_iterations is not None:
+        cfg.final_iterations = a.final_iterations
+    t1 = time.perf_counter()
+    def _report(st: dict) -> None:   # plain progress lines (rich bars do not show in a log file)
+        print(f"  [{time.perf_counter() - t1:7.1f} s] phase {st['phase']}, keyframe {st['next_cand']}/{len(kfs)}, "
+              f"refinement {st['final_iter']}/{cfg.final_iterations}, {st['model']['means'].shape[0]} Gaussians",
+              flush=True)
+
+    model, log = train_map(enh[kfs], T_cw[kfs], np.stack(prox), np.stack(val), seq.camera, cfg,
+                           progress=False, checkpoint_cb=_report)
+    t_map = time.perf_counter() - t1
+
+    used = {kfs[i] for i in log["keyframes_used"]}
+    held = [i for i in range(n) if i % 5 == 0 and i not in used]
+    ps, ss, tr = [], [], []
+    m = model
+    for i in held:
+        with torch.no_grad():
+            out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, T_cw[i], seq.camera.K, w, h,
+                            backend=a.backend)
+        g = out.gray.clamp(0, 1).numpy()
+        ps.append(psnr(g, enh[i]))
+        ss.append(ssim(g, enh[i]))
+    for k in sorted(used)[:10]:
+        with torch.no_grad():
+            out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, T_cw[k], seq.camera.K, w, h,
+                            backend=a.backend)
+        tr.append(psnr(out.gray.clamp(0, 1).numpy(), enh[k]))
+    # rasterizer throughput on the final map (forward + backward, one view)
+    p = {k: getattr(m, k).detach().clone().requires_grad_(True) for k in ("means", "quats", "log_scales", "opacity_logits", "gray")}
+    ts = []
+    for _ in range(3):
+        tt = time.perf_counter()
+        out = rasterize(p["means"], p["quats"], p["log_scales"].exp(), torch.sigmoid(p["opacity_logits"]), p["gray"],
+                        T_cw[kfs[0]], seq.camera.K, w, h, backend=a.backend)
+        (out.gray.mean() + out.depth.mean()).backward()
+        ts.append(time.perf_counter() - tt)
+    fb = float(np.median(ts))
+    results = {
+        "frames": n, "size": f"{w}x{h}", "images": a.images, "backend": log["backend"], "tracker_keyframes": len(kfs),
+        "keyframes_used": len(used), "heldout_views": len(held),
+        "psnr_heldout": float(np.mean(ps)), "ssim_heldout": float(np.mean(ss)), "psnr_train": float(np.mean(tr)),
+        "psnr_heldout_min": float(np.min(ps)), "gaussians": len(model), "map_seconds": t_map,
+        "sim_enhance_seconds": t_sim, "iterations": len(log["iter"]), "renders": log["renders"],
+        "render_ms_mean_training": log["render_ms"], "fwd_bwd_ms_final_map": 1000 * fb,
+        "proxy_prior_fit_residual_median": float(np.nanmedian(res)), "proxy_rel_depth_err_median": filled_err,
+        "messages": log["messages"], "config": asdict(cfg),
+    }
+    print(f"\nmap bench ({n} frames {w}x{h}, images {a.images}, backend {log['backend']}; shared CPU, timings noisy)")
+    print(f"  keyframes: {len(kfs)} from the 'tracker', {len(used)} kept by covisibility; held-out views {len(held)}")
+    print(f"  held-out PSNR {results['psnr_heldout']:.2f} dB (min {results['psnr_heldout_min']:.2f}), "
+          f"SSIM {results['ssim_heldout']:.4f}; train-view PSNR {results['psnr_train']:.2f} dB   [target >= 30 dB]")
+    print(f"  Gaussians {len(model)}; mapping {t_map:.1f} s [target <= 600 s], {len(log['iter'])} iterations, "
+          f"{log['renders']} renders")
+    print(f"  rasterizer: {log['render_ms']:.1f} ms per training render (fwd+bwd share), "
+          f"{1000 * fb:.1f} ms fwd+bwd on the final map ({len(model) / fb / 1e6:.2f} M Gaussians/s)")
+    print(f"  proxy depth: prior fit residual {results['proxy_prior_fit_residual_median']:.3f} (median, relative), "
+          f"filled-pixel depth error {results['proxy_rel_depth_err_median']:.3f} (median, relative)")
+    for msg in log["messages"]:
+        print("  note:", msg)
+    if a.out:
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+        (a.out / "train_log.json").write_text(json.dumps(log, default=float))
+
+
+if __name__ == "__main__":
+    main()

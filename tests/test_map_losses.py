@@ -1,0 +1,59 @@
+"""Mapping losses: eq. (11) composition, SSIM properties and reference values, isotropic term."""
+import numpy as np
+import pytest
+import torch
+
+from tomgs_recon.mapping.losses import LossWeights, isotropic_loss, mapping_loss, ssim, ssim_map
+
+
+def test_ssim_identity_and_gradients():
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(40, 48, generator=g)
+    assert float(ssim(a, a)) == pytest.approx(1.0, abs=1e-6)
+    b = (a + 0.1 * torch.randn(40, 48, generator=g)).clamp(0, 1).requires_grad_()
+    s = ssim(b, a)
+    assert 0.0 < float(s) < 0.99
+    s.backward()
+    assert torch.isfinite(b.grad).all() and b.grad.abs().sum() > 0
+
+
+def test_ssim_matches_numpy_formula_on_constant_images():
+    # constant images x=c1, y=c2: interior SSIM = (2 c1 c2 + C1) / (c1^2 + c2^2 + C1) (zero variance)
+    x = torch.full((32, 32), 0.3)
+    y = torch.full((32, 32), 0.6)
+    m = ssim_map(x, y)
+    c1 = 0.01 ** 2
+    expect = (2 * 0.3 * 0.6 + c1) / (0.3 ** 2 + 0.6 ** 2 + c1)
+    assert float(m[16, 16]) == pytest.approx(expect, rel=2e-4)
+
+
+def test_ssim_agrees_with_evaluation_module():
+    ev = pytest.importorskip("tomgs_recon.evaluation.image_metrics")
+    rng = np.random.default_rng(1)
+    a = rng.uniform(size=(30, 40))
+    b = np.clip(a + rng.normal(0, 0.05, a.shape), 0, 1)
+    assert float(ssim(torch.tensor(a), torch.tensor(b))) == pytest.approx(ev.ssim(a, b), abs=2e-3)
+
+
+def test_mapping_loss_eq11_weights():
+    img = torch.zeros(20, 20)
+    ren = torch.full((20, 20), 0.1)
+    d_gt = torch.full((20, 20), 2.0)
+    d_r = torch.full((20, 20), 2.5)
+    valid = torch.zeros(20, 20, dtype=torch.bool)
+    valid[:, :10] = True
+    d_r[:, 10:] = 100.0                           # invalid pixels must not count
+    loss, parts = mapping_loss(ren, d_r, img, d_gt, valid, LossWeights())
+    s = float(ssim(ren, img))
+    expect = 0.8 * 0.1 + 0.2 * (1 - s) + 0.2 * 0.5
+    assert float(loss) == pytest.approx(expect, rel=1e-5)
+    assert parts["depth_l1"] == pytest.approx(0.5)
+    loss0, _ = mapping_loss(ren, d_r, img, d_gt, torch.zeros_like(valid), LossWeights())
+    assert float(loss0) == pytest.approx(0.8 * 0.1 + 0.2 * (1 - s), rel=1e-5)
+
+
+def test_isotropic_loss():
+    iso = torch.log(torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2]]))
+    assert float(isotropic_loss(iso)) == pytest.approx(0.0, abs=1e-7)
+    an = torch.log(torch.tensor([[0.1, 0.1, 0.4]]))   # mean 0.2 -> |dev| = 0.1, 0.1, 0.2
+    assert float(isotropic_loss(an)) == pytest.approx(0.4 / 3, rel=1e-5)

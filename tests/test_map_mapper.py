@@ -1,0 +1,180 @@
+"""Mapper: a short run on a tiny simulated sequence (GT poses + GT depth as if tracked) lowers the
+loss and reaches a held-out PSNR bound; `tomgs map` stage writes every artifact, the PLY has the
+exact standard header and loads with plyfile, reruns skip, a killed run resumes from the checkpoint."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from plyfile import PlyData
+
+from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mapping.mapper import MapConfig, is_new_keyframe, train_map, update_window
+from tomgs_recon.mapping.raster import rasterize
+
+
+def _backend():
+    try:
+        from tomgs_recon.mapping import raster_cpu  # noqa: F401
+        return "cpu"
+    except ImportError:
+        return "torch"
+
+
+def _sequence(n=16, w=80, h=64):
+    from tomgs_recon.simulate.sequence import SimConfig, simulate_sequence
+    s = simulate_sequence(SimConfig(frames=n, width=w, height=h, seed=0))
+    raw = s.raw.astype(np.float64)
+    lo, hi = np.percentile(raw, 1), np.percentile(raw, 99)         # one global linear stretch
+    img = np.clip((raw - lo) / (hi - lo), 0, 1).astype(np.float32)
+    return img, s.depth.astype(np.float32), invert_pose(s.T_wc), s.camera, s
+
+
+def _psnr(a, b):
+    return float(-10 * np.log10(np.mean((np.clip(a, 0, 1) - b) ** 2)))
+
+
+@pytest.fixture(scope="module")
+def short_run():
+    torch.manual_seed(0)
+    img, depth, T_cw, cam, _ = _sequence(n=16, w=64, h=48)
+    kf = [i for i in range(len(img)) if i % 5 != 0][::2]            # 7 keyframes, none held out
+    cfg = MapConfig(backend=_backend(), init_iterations=40, iters_per_keyframe=6, final_iterations=50,
+                    views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
+                    spawn_downsample_first=4, spawn_downsample=8)
+    model, log = train_map(img[kf], T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg, progress=False)
+    return img, T_cw, cam, kf, model, log
+
+
+def test_short_run_lowers_loss_and_reaches_psnr(short_run):
+    img, T_cw, cam, kf, model, log = short_run
+    loss = np.asarray(log["loss"])
+    assert loss[-20:].mean() < 0.6 * loss[:10].mean()
+    assert len(model) > 100 and np.isfinite(model.means.numpy()).all()
+    held = [i for i in range(len(img)) if i % 5 == 0 and i not in kf]
+    ps = []
+    for i in held:
+        with torch.no_grad():
+            out = rasterize(model.means, model.quats, model.scales, model.opacities, model.gray,
+                            T_cw[i], cam.K, cam.width, cam.height, backend=_backend())
+        ps.append(_psnr(out.gray.numpy(), img[i]))
+    assert np.mean(ps) >= 21.0, ps
+    assert set(log["keyframes_used"]) | set(log["keyframes_dropped"]) == set(range(len(kf)))
+    assert log["keyframes_used"][0] == 0
+    assert log["render_ms"] > 0 and log["renders"] > 0
+    assert any("densify" in e for e in log["events"])
+
+
+def test_keyframe_test_and_window_rules():
+    cfg = MapConfig()
+    assert is_new_keyframe(0.05, 1.0, 0.99, cfg)            # far (> 0.04 x median depth)
+    assert not is_new_keyframe(0.03, 1.0, 0.99, cfg)        # near and overlapping
+    assert is_new_keyframe(0.03, 1.0, 0.5, cfg)             # little overlap and moved > 0.02
+    assert not is_new_keyframe(0.01, 1.0, 0.5, cfg)         # barely moved
+    n = 20
+    vis = {k: torch.zeros(n, dtype=torch.bool) for k in range(4)}
+    vis[0][:10] = True; vis[1][:10] = True; vis[2][:10] = True; vis[3][5:15] = True
+    vis[0][:] = False; vis[0][15:] = True                     # kf 0 shares nothing with the new kf 3
+    centres = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]], float)
+    win, removed = update_window([2, 1, 0], 3, vis, centres, cfg)
+    assert win == [3, 2, 1] and removed == [0]               # overlap coefficient 0 <= 0.3 cutoff
+    cfg.window_size = 2
+    vis[0][:] = True
+    win, removed = update_window([2, 1, 0], 3, vis, centres, cfg)
+    # one removal per insertion (MonoGS): DSO score sqrt(d(i,new))·Σ1/d(i,j) is largest for kf 0
+    assert win == [3, 2, 1] and removed == [0]
+
+
+# ----------------------------------------------------------------------------------------------
+def _make_workspace(root):
+    from tomgs_formats.depthmaps import write_depth
+    from tomgs_formats.frames import FrameRecord, write_camera, write_frames
+    from tomgs_formats.images import write_png
+    from tomgs_formats.trajectory import write_tum
+    from tomgs_formats.workspace import Workspace, frame_stem
+
+    img, depth, T_cw, cam, s = _sequence(n=10, w=64, h=48)
+    ws = Workspace(root)
+    frames = [FrameRecord(i, f"{frame_stem(i)}.png", float(s.timestamps[i])) for i in range(len(img))]
+    write_frames(ws, frames)
+    write_camera(ws, cam)
+    for i in range(len(img)):
+        write_png(ws.enhanced_frame(i), (img[i] * 255).round().astype(np.uint8))
+    kfs = [1, 3, 4, 7, 9]
+    write_tum(ws.trajectory_txt, s.timestamps, s.T_wc)
+    ws.keyframes_json.write_text(json.dumps({"keyframes": [{"index": k, "name": frames[k].name} for k in kfs]}))
+    rng = np.random.default_rng(0)
+    for k in kfs:
+        valid = rng.uniform(size=depth[k].shape) > 0.3
+        write_depth(ws.tracking_depth_dir / f"{frame_stem(k)}.npy", np.where(valid, depth[k], 0), preview=False)
+        write_png(ws.tracking_depth_dir / f"{frame_stem(k)}_valid.png", (valid * 255).astype(np.uint8))
+        write_depth(ws.prior_frame(k), s.prior_disp[k], preview=False)
+    ws.priors_meta_json.write_text(json.dumps({"model": "sim", "kind": "disparity", "metric": False}))
+    return ws, kfs
+
+
+def _stage_cfg():
+    from tomgs_recon.stages.map import MapStageConfig
+    mc = MapConfig(backend=_backend(), init_iterations=12, iters_per_keyframe=4, final_iterations=12,
+                   densify_every=10, densify_from=5, checkpoint_every_keyframes=1, checkpoint_every_iters=4)
+    return MapStageConfig(progress=False, mapper=mc)
+
+
+def test_map_stage_artifacts_ply_and_resume(tmp_path, monkeypatch):
+    from tomgs_formats.splat_ply import splat_property_names
+    import tomgs_recon.stages.map as stage
+
+    ws, kfs = _make_workspace(tmp_path / "ws")
+
+    # 1) a run killed after its second checkpoint
+    real = stage.train_map
+    calls = {"n": 0}
+
+    class Killed(Exception):
+        pass
+
+    def killing(*a, checkpoint_cb=None, **kw):
+        def cb(st):
+            checkpoint_cb(st)
+            calls["n"] += 1
+            if calls["n"] == 2:
+                raise Killed()
+        return real(*a, checkpoint_cb=cb, **kw)
+
+    monkeypatch.setattr(stage, "train_map", killing)
+    with pytest.raises(Killed):
+        stage.run(ws, _stage_cfg())
+    assert ws.map_checkpoint.exists() and not ws.splats_ply.exists()
+    monkeypatch.setattr(stage, "train_map", real)
+
+    # 2) the rerun resumes and completes
+    res = stage.run(ws, _stage_cfg())
+    assert not res.skipped and res.figures["resumed"] is True
+    log = json.loads((ws.map_dir / "train_log.json").read_text())
+    assert log["resumed"] and len(log["iter"]) == log["iter"][-1] + 1   # no iteration lost or repeated
+    for p in (ws.splats_ply, ws.map_dir / "loss_curve.png", ws.map_dir / "frames.json", ws.map_checkpoint):
+        assert p.exists(), p
+    used = json.loads((ws.map_dir / "frames.json").read_text())["frames"]
+    assert set(used) <= set(kfs) and used[0] == kfs[0]
+    for k in kfs:
+        assert (ws.proxy_depth_dir / f"{k:06d}.npy").exists() and (ws.proxy_depth_dir / f"{k:06d}.png").exists()
+    meta = json.loads((ws.proxy_depth_dir / "meta.json").read_text())
+    assert meta["prior_kind"] == "disparity" and all(f["used_prior"] for f in meta["keyframes"])
+    pd = np.load(ws.proxy_depth_dir / f"{kfs[0]:06d}.npy")
+    assert (pd > 0).mean() > 0.95                                 # holes filled from the aligned prior
+
+    # 3) exact PLY header and plyfile load
+    raw = ws.splats_ply.read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    n = res.figures["gaussians"]
+    names = splat_property_names(False)
+    expect = ("ply\nformat binary_little_endian 1.0\n" + f"element vertex {n}\n"
+              + "".join(f"property float {k}\n" for k in names) + "end_header\n").encode()
+    assert raw[:end] == expect and len(raw) - end == n * 4 * len(names)
+    v = PlyData.read(str(ws.splats_ply))["vertex"]
+    assert v.count == n and [p.name for p in v.properties] == names
+    g = 0.5 + 0.28209479177387814 * np.asarray(v["f_dc_0"])
+    assert g.min() >= -1e-5 and g.max() <= 1 + 1e-5
+
+    # 4) unchanged rerun is skipped
+    assert stage.run(ws, _stage_cfg()).skipped

@@ -1,0 +1,98 @@
+"""Mapping losses: paper eq. (11), differentiable SSIM, MonoGS isotropic regulariser.
+
+SSIM follows MonoGS/graphdeco ``loss_utils.ssim``: 11x11 Gaussian window with σ = 1.5, constants
+C1 = 0.01², C2 = 0.03² (data range 1), zero padding of half the window ("same" size), mean over
+pixels. It is a separable torch convolution, so it is differentiable and fast on CPU.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+import torch.nn.functional as F
+
+SSIM_WINDOW = 11
+SSIM_SIGMA = 1.5
+SSIM_C1 = 0.01 ** 2
+SSIM_C2 = 0.03 ** 2
+
+
+@lru_cache(maxsize=4)
+def _gauss_1d(size: int, sigma: float) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2.0
+    g = torch.exp(-(x ** 2) / (2 * sigma ** 2))
+    return g / g.sum()
+
+
+def _blur(x: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
+    """Separable Gaussian filter of every channel of x [B,C,H,W], zero padding (same output size)."""
+    c = x.shape[1]
+    g = _gauss_1d(size, sigma).to(device=x.device, dtype=x.dtype)
+    pad = size // 2
+    x = F.conv2d(x, g.view(1, 1, 1, size).expand(c, 1, 1, size), padding=(0, pad), groups=c)
+    return F.conv2d(x, g.view(1, 1, size, 1).expand(c, 1, size, 1), padding=(pad, 0), groups=c)
+
+
+def ssim_map(a: torch.Tensor, b: torch.Tensor, window: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA) -> torch.Tensor:
+    """Per-pixel SSIM of two images [H,W] or [B,H,W] (values in [0,1]); same shape as the input."""
+    squeeze = a.dim() == 2
+    x = (a[None] if squeeze else a)[:, None].float()
+    y = (b[None] if squeeze else b)[:, None].float()
+    # one grouped convolution for the five moments (x, y, x², y², xy)
+    m = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), window, sigma)
+    mu_x, mu_y = m[:, 0:1], m[:, 1:2]
+    sxx = m[:, 2:3] - mu_x ** 2
+    syy = m[:, 3:4] - mu_y ** 2
+    sxy = m[:, 4:5] - mu_x * mu_y
+    num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sxy + SSIM_C2)
+    den = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sxx + syy + SSIM_C2)
+    out = (num / den)[:, 0]
+    return out[0] if squeeze else out
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM (11x11 Gaussian window, σ 1.5, C1 = 0.01², C2 = 0.03²), differentiable."""
+    return ssim_map(a, b).mean()
+
+
+@dataclass
+class LossWeights:
+    """Weights of eq. (11) and the regulariser."""
+
+    lambda_ssim: float = 0.2   # eq. (11): (1 − 0.2)·L1 + 0.2·(1 − SSIM) on gray (paper)
+    lambda_depth: float = 0.2  # eq. (11): + 0.2·L1 depth vs proxy depth (paper; Splat-SLAM 0.2)
+    lambda_iso: float = 10.0   # MonoGS isotropic regulariser weight (×10 during mapping)
+
+
+def mapping_loss(render_gray: torch.Tensor, render_depth: torch.Tensor, gt_gray: torch.Tensor,
+                 proxy_depth: torch.Tensor, depth_valid: torch.Tensor,
+                 w: LossWeights | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """Paper eq. (11) for one view.
+
+    ``L = (1 − λ)·|I − Î|₁ + λ·(1 − SSIM(I, Î)) + λ_d·|D − D̂|₁`` with λ = λ_d = 0.2; the L1 terms
+    are means over pixels, the depth term over ``depth_valid`` pixels of the proxy depth only.
+    Returns the loss and its parts (floats) for logging.
+    """
+    w = w or LossWeights()
+    l1 = (render_gray - gt_gray).abs().mean()
+    s = ssim(render_gray, gt_gray)
+    loss = (1.0 - w.lambda_ssim) * l1 + w.lambda_ssim * (1.0 - s)
+    n_valid = depth_valid.sum()
+    if n_valid > 0 and w.lambda_depth > 0:
+        ld = ((render_depth - proxy_depth).abs() * depth_valid).sum() / n_valid
+    else:
+        ld = render_gray.new_zeros(())
+    loss = loss + w.lambda_depth * ld
+    return loss, {"l1": float(l1.detach()), "ssim": float(s.detach()), "depth_l1": float(ld.detach())}
+
+
+def isotropic_loss(log_scales: torch.Tensor) -> torch.Tensor:
+    """MonoGS isotropic regulariser: mean |s − mean(s)| over Gaussians and axes (s = exp(log_scales)).
+
+    Multiply by ``LossWeights.lambda_iso`` (10 in MonoGS/Splat-SLAM mapping, 0 in refinement).
+    """
+    if log_scales.numel() == 0:
+        return log_scales.new_zeros(())
+    s = torch.exp(log_scales)
+    return (s - s.mean(dim=1, keepdim=True)).abs().mean()

@@ -1,0 +1,487 @@
+"""Gaussian-splatting mapper with fixed poses (paper § II-B; MonoGS backend as used by Splat-SLAM).
+
+Loop (poses fixed, no pose refinement):
+
+1. Tracker keyframes are visited in order. Each candidate is rendered from the current map and kept
+   only if MonoGS's keyframe test passes (:func:`is_new_keyframe`: translation vs. median depth, or
+   IoU of the occlusion-aware visible Gaussian sets below ``kf_overlap``); redundant ones are
+   dropped (recorded in the log, so held-out selection can treat them as non-keyframes).
+2. A kept keyframe spawns Gaussians from its proxy depth (random 1/``spawn_downsample`` of its
+   pixels, restricted to pixels the map does not already explain) and enters the MonoGS window
+   (:func:`update_window`: overlap-coefficient cutoff, then DSO-style distance criterion).
+3. ``iters_per_keyframe`` optimisation iterations; each renders ``views_per_iter`` window keyframes
+   (the newest always) plus ``random_past`` random older keyframes and minimises eq. (11) plus the
+   isotropic regulariser; AbsGS densify/prune every ``densify_every`` iterations.
+4. After the keyframe's iterations: window visibility, MonoGS observation-count prune.
+5. ``final_iterations`` refinement iterations over all kept keyframes (one random view each, no
+   isotropic term, densification during the first half), as MonoGS/Splat-SLAM colour refinement.
+
+The loop is a resumable state machine: :meth:`Mapper.state_dict` holds everything needed to
+continue bit-for-bit in spirit (model, Adam state, strategy statistics, window, progress, RNG
+states, log), handed to ``checkpoint_cb`` periodically.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from tomgs_recon.geometry.camera import PinholeCamera
+from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
+from tomgs_recon.mapping.losses import LossWeights, isotropic_loss, mapping_loss
+from tomgs_recon.mapping.raster import rasterize
+from tomgs_recon.mapping.strategy import AbsGSStrategy, StrategyConfig, make_optimizer
+
+
+@dataclass
+class MapConfig:
+    """Mapper parameters. Paper/MonoGS/Splat-SLAM values are GPU-scale; the CPU defaults are scaled
+    so that a 240-frame 320x256 sequence maps in <= 10 min on 2 cores (the scaling is stated)."""
+
+    backend: str = "auto"            # rasterizer backend: auto | cpu | torch | gsplat
+    init_iterations: int = 100       # first keyframe (MonoGS 1050 at initialisation; ~1/10)
+    iters_per_keyframe: int = 15     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/4)
+    final_iterations: int = 600      # refinement over all keyframes (MonoGS/Splat-SLAM 26000; ~1/40)
+    window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
+    views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
+    random_past: int = 1             # random older keyframes per iteration (MonoGS 2)
+    covis_filter: bool = True        # drop redundant tracker keyframes with MonoGS's keyframe test
+    kf_overlap: float = 0.95         # IoU threshold (Splat-SLAM kf_overlap 0.95; MonoGS mono 0.9)
+    kf_translation: float = 0.04     # × median depth (Splat-SLAM 0.04; MonoGS mono 0.08)
+    kf_min_translation: float = 0.02  # × median depth (Splat-SLAM 0.02; MonoGS mono 0.05)
+    kf_cutoff: float = 0.3           # window overlap-coefficient cutoff (MonoGS TUM 0.3)
+    spawn_downsample_first: int = 16  # keep 1/16 of pixels on the first keyframe (Splat-SLAM 16)
+    spawn_downsample: int = 32       # ... 1/32 afterwards (Splat-SLAM pcd_downsample 32)
+    spawn_uncovered_only: bool = True  # spawn only where the map is transparent or off in depth
+    spawn_alpha: float = 0.95        # "covered" = rendered alpha above this ...
+    spawn_depth_tol: float = 0.1     # ... and |rendered − proxy| depth below this fraction
+    densify_every: int = 100         # AbsGS densify/prune interval 100 (MonoGS 150)
+    densify_from: int = 50           # first densify after this many iterations
+    visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
+    lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
+    lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
+    lr_opacity: float = 0.05         # graphdeco/MonoGS 0.05
+    lr_quats: float = 1e-3           # graphdeco/MonoGS 1e-3
+    lr_gray: float = 0.01            # f_dc 0.0025 in SH units ≈ 7e-4 in gray; ×14 for short schedules
+    torch_threads: int = 1           # torch intra-op threads while mapping (0 = leave as is). The
+    #   tensors are small and the rasterizer's numba kernels bring their own threads; on a shared
+    #   2-core CPU two OpenMP threads made SSIM forward+backward 40x slower (observed 0.84 s vs 0.02 s)
+    bg: float = 0.0                  # background gray
+    seed: int = 0
+    loss: LossWeights = field(default_factory=LossWeights)
+    strategy: StrategyConfig = field(default_factory=StrategyConfig)
+    checkpoint_every_keyframes: int = 5   # checkpoint cadence while mapping
+    checkpoint_every_iters: int = 300     # ... and during refinement
+
+
+# --------------------------------------------------------------------------------------------
+# MonoGS-style keyframe selection and window
+# --------------------------------------------------------------------------------------------
+def iou(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Intersection over union of two bool visibility masks."""
+    u = int((a | b).sum())
+    return float((a & b).sum()) / u if u else 0.0
+
+
+def overlap_coefficient(a: torch.Tensor, b: torch.Tensor) -> float:
+    """|A∩B| / min(|A|, |B|) (MonoGS ``add_to_window``)."""
+    m = min(int(a.sum()), int(b.sum()))
+    return float((a & b).sum()) / m if m else 0.0
+
+
+def is_new_keyframe(dist: float, median_depth: float, overlap_iou: float, cfg: MapConfig) -> bool:
+    """MonoGS ``is_keyframe``: far enough, or little overlap and not too close."""
+    far = dist > cfg.kf_translation * median_depth
+    moved = dist > cfg.kf_min_translation * median_depth
+    return bool(far or (overlap_iou < cfg.kf_overlap and moved))
+
+
+def update_window(window: list[int], new: int, vis: dict[int, torch.Tensor], centres: np.ndarray,
+                  cfg: MapConfig) -> tuple[list[int], list[int]]:
+    """MonoGS ``add_to_window``: returns (new window newest-first, removed keyframes).
+
+    The 2 newest are never removed; the oldest keyframe whose overlap coefficient with the new one
+    is ≤ ``kf_cutoff`` is dropped; if the window is still too long, the keyframe maximising
+    sqrt(d(i, new))·Σ_j 1/d(i, j) (DSO) is dropped.
+    """
+    win = [new] + [k for k in window if k != new]
+    removed: list[int] = []
+    keep_n = 2
+    cut = [k for k in win[keep_n:] if overlap_coefficient(vis[new], vis[k]) <= cfg.kf_cutoff]
+    if cut:
+        win.remove(cut[-1])
+        removed.append(cut[-1])
+    if len(win) > cfg.window_size:
+        cand = win[keep_n:]
+        c = centres[cand]
+        d_new = np.linalg.norm(c - centres[new], axis=1) + 1e-9
+        dij = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(cand)) * 1e30 + 1e-9
+        score = np.sqrt(d_new) * (1.0 / dij).sum(axis=1)
+        drop = cand[int(np.argmax(score))]
+        win.remove(drop)
+        removed.append(drop)
+    return win, removed
+
+
+def scene_extent(T_cw: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> float:
+    """Scene scale for thresholds: max(1.1 × camera-centre radius (graphdeco), median depth)."""
+    R = T_cw[:, :3, :3]
+    c = -np.einsum("kji,kj->ki", R, T_cw[:, :3, 3])
+    radius = float(np.linalg.norm(c - c.mean(0), axis=1).max()) * 1.1 if len(c) else 0.0
+    d = depth[valid & (depth > 0)]
+    med = float(np.median(d)) if d.size else 1.0
+    return max(radius, med, 1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+class Mapper:
+    """Resumable mapping state machine (see module docstring)."""
+
+    def __init__(self, images, T_cw, proxy, valid, camera: PinholeCamera, cfg: MapConfig):
+        self.backend = _resolve(cfg.backend)
+        # gsplat needs CUDA tensors; the CPU backends run on the CPU
+        self.device = torch.device("cuda") if self.backend == "gsplat" else torch.device("cpu")
+        self.img_np = np.asarray(images, np.float32)
+        self.img = torch.as_tensor(self.img_np).to(self.device)
+        self.T_cw = np.asarray(T_cw, np.float64)
+        self.proxy_np = np.asarray(proxy, np.float32)
+        self.valid_np = np.asarray(valid, bool) & (self.proxy_np > 0)
+        self.proxy = torch.as_tensor(self.proxy_np).to(self.device)
+        self.valid = torch.as_tensor(self.valid_np).to(self.device)
+        self.cam = camera
+        self.K = camera.K
+        self.cfg = cfg
+        n, h, w = self.img.shape
+        if (h, w) != (camera.height, camera.width):
+            raise ValueError(f"images are {w}x{h} but the camera is {camera.width}x{camera.height}")
+        if self.T_cw.shape != (n, 4, 4) or self.proxy_np.shape != (n, h, w) or self.valid_np.shape != (n, h, w):
+            raise ValueError("train_map: images, T_cw, proxy_depth and valid must describe the same K keyframes")
+        self.centres = -np.einsum("kji,kj->ki", self.T_cw[:, :3, :3], self.T_cw[:, :3, 3])
+        self.extent = scene_extent(self.T_cw, self.proxy_np, self.valid_np)
+        self.median_depth = np.array([np.median(p[v]) if v.any() else 1.0 for p, v in zip(self.proxy_np, self.valid_np)])
+        self.total_planned = cfg.init_iterations + max(n - 1, 0) * cfg.iters_per_keyframe + cfg.final_iterations
+        self.model = GaussianModel.empty().to(self.device)
+        self.strategy = AbsGSStrategy(cfg.strategy)
+        self.opt = make_optimizer(self.model, self._lrs(0))
+        self.rng = np.random.default_rng(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.next_cand = 0            # next tracker keyframe to consider
+        self.kept: list[int] = []     # accepted keyframes (indices into the K inputs)
+        self.dropped: list[int] = []  # redundant tracker keyframes
+        self.window: list[int] = []   # newest first
+        self.vis: dict[int, torch.Tensor] = {}
+        self.global_iter = 0
+        self.final_iter = 0
+        self.phase = "map"
+        self.log: dict[str, list] = {"iter": [], "phase": [], "loss": [], "l1": [], "ssim": [], "depth_l1": [],
+                                     "n_gaussians": [], "events": []}
+        self.render_seconds = 0.0
+        self.renders = 0
+
+    # --- helpers ------------------------------------------------------------------------
+    def _lrs(self, it: int) -> dict[str, float]:
+        c = self.cfg
+        frac = min(it / max(self.total_planned, 1), 1.0)
+        lr_m = c.lr_means * self.extent * math.exp(math.log(0.01) * frac)  # 1.6e-4 -> 1.6e-6
+        return {"means": lr_m, "quats": c.lr_quats, "log_scales": c.lr_log_scales,
+                "opacity_logits": c.lr_opacity, "gray": c.lr_gray}
+
+    def _set_lr(self) -> None:
+        lrs = self._lrs(self.global_iter + self.final_iter)
+        for g in self.opt.param_groups:
+            g["lr"] = lrs[g["name"]]
+
+    def render(self, k: int, grad: bool = True):
+        m = self.model
+        t0 = time.perf_counter()
+        ctx = torch.enable_grad() if grad else torch.no_grad()
+        with ctx:
+            out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, self.T_cw[k], self.K,
+                            self.cam.width, self.cam.height, backend=self.backend, bg=self.cfg.bg)
+        self.render_seconds += time.perf_counter() - t0
+        self.renders += 1
+        return out
+
+    def visibility(self, k: int, out=None) -> torch.Tensor:
+        """Occlusion-aware visible set of keyframe ``k``: projected, inside, not behind the surface."""
+        n = len(self.model)
+        if n == 0:
+            return torch.zeros(0, dtype=torch.bool)
+        out = out if out is not None else self.render(k, grad=False)
+        with torch.no_grad():
+            T = torch.as_tensor(self.T_cw[k], dtype=torch.float32)
+            z = self.model.means.detach().cpu() @ T[2, :3] + T[2, 3]
+            uv = out.means2d.detach().cpu()
+            u = uv[:, 0].round().long()
+            v = uv[:, 1].round().long()
+            inside = (out.radii.cpu() > 0) & (u >= 0) & (u < self.cam.width) & (v >= 0) & (v < self.cam.height)
+            dr = out.depth.detach().cpu()[v.clamp(0, self.cam.height - 1), u.clamp(0, self.cam.width - 1)]
+            front = (dr <= 0) | (z <= dr * (1 + self.cfg.visibility_depth_tol))
+            return inside & front
+
+    def _step(self, views: list[int], iso: bool, densify_ok: bool) -> None:
+        """One optimisation iteration over ``views`` (eq. (11) summed + isotropic term)."""
+        if len(self.model) == 0:
+            return
+        self._set_lr()
+        self.opt.zero_grad(set_to_none=True)
+        outs, parts = [], []
+        total = 0.0
+        for k in views:
+            out = self.render(k)
+            loss, p = mapping_loss(out.gray, out.depth, self.img[k], self.proxy[k], self.valid[k], self.cfg.loss)
+            total = total + loss
+            outs.append(out)
+            parts.append(p)
+        if iso and self.cfg.loss.lambda_iso > 0:
+            vis = torch.zeros(len(self.model), dtype=torch.bool)
+            for o in outs:
+                vis |= o.radii.cpu() > 0
+            if vis.any():
+                total = total + self.cfg.loss.lambda_iso * isotropic_loss(self.model.log_scales[vis.to(self.device)])
+        t0 = time.perf_counter()
+        total.backward()
+        self.render_seconds += time.perf_counter() - t0
+        for o in outs:
+            self.strategy.accumulate_render(o, self.cam.width, self.cam.height)
+        self.opt.step()
+        with torch.no_grad():
+            self.model.gray.clamp_(0.0, 1.0)
+        it = self.global_iter + self.final_iter
+        lg = self.log
+        lg["iter"].append(it)
+        lg["phase"].append(self.phase)
+        lg["loss"].append(float(total.detach()) / len(views))
+        for key in ("l1", "ssim", "depth_l1"):
+            lg[key].append(float(np.mean([p[key] for p in parts])))
+        lg["n_gaussians"].append(len(self.model))
+        if densify_ok and self.cfg.densify_every > 0 and it >= self.cfg.densify_from and (it + 1) % self.cfg.densify_every == 0:
+            info = self.strategy.densify_and_prune(self.model, self.opt, self.extent, self.gen)
+            lg["events"].append({"iter": it, "densify": info})
+
+    def _views(self) -> list[int]:
+        c = self.cfg
+        win = self.window
+        views = [win[0]]
+        rest = win[1:]
+        if rest and c.views_per_iter > 1:
+            views += list(self.rng.choice(rest, size=min(c.views_per_iter - 1, len(rest)), replace=False))
+        past = [k for k in self.kept if k not in win]
+        if past and c.random_past > 0:
+            views += list(self.rng.choice(past, size=min(c.random_past, len(past)), replace=False))
+        return [int(v) for v in views]
+
+    # --- phases -------------------------------------------------------------------------
+    def process_candidate(self, k: int) -> bool:
+        """Keyframe test + spawn + window update for tracker keyframe ``k``; True if kept."""
+        c = self.cfg
+        cand_mask = None
+        has_map = bool(self.kept) and len(self.model) > 0
+        if has_map:
+            out = self.render(k, grad=False)
+            vis_k = self.visibility(k, out)
+            last = self.kept[-1]
+            if c.covis_filter:
+                dist = float(np.linalg.norm(self.centres[k] - self.centres[last]))
+                ov = iou(vis_k, self.vis[last])
+                if not is_new_keyframe(dist, float(self.median_depth[last]), ov, c):
+                    self.dropped.append(k)
+                    self.log["events"].append({"iter": self.global_iter, "dropped_keyframe": k, "iou": ov})
+                    return False
+            if c.spawn_uncovered_only:
+                a = out.alpha.detach().cpu().numpy()
+                d = out.depth.detach().cpu().numpy()
+                p = self.proxy_np[k]
+                covered = (a > c.spawn_alpha) & (np.abs(d - p) < c.spawn_depth_tol * np.maximum(p, 1e-6))
+                cand_mask = ~covered
+        else:
+            vis_k = torch.zeros(0, dtype=torch.bool)
+        ds = c.spawn_downsample if has_map else c.spawn_downsample_first
+        new = spawn_from_depth(self.img_np[k], self.proxy_np[k], self.valid_np[k], _inv(self.T_cw[k]),
+                               self.K, ds, self.rng, kf_id=k, candidate_mask=cand_mask)
+        n_before = len(self.model)
+        added = self.strategy.add(self.model, self.opt, new, self.gen)
+        pad = lambda m: torch.cat([m, torch.zeros(len(self.model) - m.numel(), dtype=torch.bool)])  # noqa: E731
+        for kk in list(self.vis):
+            self.vis[kk] = pad(self.vis[kk])
+        vis_new = pad(vis_k)
+        vis_new[n_before:] = True
+        self.vis[k] = vis_new
+        self.kept.append(k)
+        self.window, removed = update_window(self.window, k, self.vis, self.centres, c)
+        self.log["events"].append({"iter": self.global_iter, "keyframe": k, "spawned": added,
+                                   "window": list(self.window), "removed_from_window": removed})
+        return True
+
+    def end_of_keyframe(self) -> None:
+        """Window visibility and MonoGS observation-count prune after a keyframe's iterations."""
+        for kk in self.kept:
+            if kk in self.window:
+                self.vis[kk] = self.visibility(kk)
+            elif self.vis[kk].numel() != len(self.model):
+                self.vis[kk] = torch.zeros(len(self.model), dtype=torch.bool)
+        if len(self.window) >= self.cfg.window_size:
+            n_obs = torch.stack([self.vis[kk] for kk in self.window]).sum(0)
+            newest = sorted(self.window)[-self.cfg.strategy.newest_keyframes:]
+            keep_before = len(self.model)
+            recent = torch.isin(self.model.kf_id, torch.as_tensor(newest, dtype=torch.int64))
+            mask = recent & (n_obs < self.cfg.strategy.min_observations)
+            n = self.strategy.remove(self.model, self.opt, mask)
+            if n:
+                for kk in self.vis:
+                    if self.vis[kk].numel() == keep_before:
+                        self.vis[kk] = self.vis[kk][~mask]
+                self.log["events"].append({"iter": self.global_iter, "obs_pruned": n})
+
+    def run(self, progress=None, task=None, checkpoint_cb=None) -> None:
+        c = self.cfg
+        n_kf = self.img.shape[0]
+        adv = (lambda: progress.advance(task)) if progress is not None else (lambda: None)
+        while self.phase == "map" and self.next_cand < n_kf:
+            k = self.next_cand
+            first = len(self.model) == 0
+            kept = self.process_candidate(k)
+            iters = c.init_iterations if first else c.iters_per_keyframe
+            if kept:
+                for _ in range(iters):
+                    self._step(self._views(), iso=True, densify_ok=True)
+                    self.global_iter += 1
+                    adv()
+                self.end_of_keyframe()
+            else:
+                for _ in range(iters):
+                    adv()
+            self.next_cand += 1
+            if checkpoint_cb and (self.next_cand % max(c.checkpoint_every_keyframes, 1) == 0):
+                checkpoint_cb(self.state_dict())
+        if self.phase == "map":
+            self.phase = "final"
+            if checkpoint_cb:
+                checkpoint_cb(self.state_dict())
+        while self.phase == "final" and self.final_iter < c.final_iterations:
+            view = [int(self.rng.choice(self.kept))]
+            dens = self.final_iter < c.final_iterations // 2
+            self._step(view, iso=False, densify_ok=dens)
+            self.final_iter += 1
+            adv()
+            if checkpoint_cb and self.final_iter % max(c.checkpoint_every_iters, 1) == 0:
+                checkpoint_cb(self.state_dict())
+        if self.phase == "final":
+            # last prune of transparent Gaussians (AbsGS prune rule, no densification)
+            with torch.no_grad():
+                mask = (self.model.opacities < c.strategy.min_opacity).cpu()
+            n = self.strategy.remove(self.model, self.opt, mask)
+            self.log["events"].append({"iter": self.global_iter + self.final_iter, "final_pruned": n})
+            self.phase = "done"
+            if checkpoint_cb:
+                checkpoint_cb(self.state_dict())
+
+    # --- checkpointing ------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(), "opt": self.opt.state_dict(),
+            "strategy": self.strategy.state_dict(), "rng": self.rng.bit_generator.state,
+            "gen": self.gen.get_state(), "next_cand": self.next_cand, "kept": list(self.kept),
+            "dropped": list(self.dropped), "window": list(self.window),
+            "vis": {int(k): v.clone() for k, v in self.vis.items()}, "global_iter": self.global_iter,
+            "final_iter": self.final_iter, "phase": self.phase, "log": self.log,
+            "render_seconds": self.render_seconds, "renders": self.renders, "cfg": asdict(self.cfg),
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        self.model = GaussianModel.from_state_dict(d["model"]).to(self.device)
+        self.opt = make_optimizer(self.model, self._lrs(0))
+        self.opt.load_state_dict(d["opt"])
+        self.strategy.load_state_dict(d["strategy"])
+        self.rng.bit_generator.state = d["rng"]
+        self.gen.set_state(d["gen"])
+        for key in ("next_cand", "global_iter", "final_iter", "phase", "log", "render_seconds", "renders"):
+            setattr(self, key, d[key])
+        self.kept, self.dropped, self.window = list(d["kept"]), list(d["dropped"]), list(d["window"])
+        self.vis = {int(k): v for k, v in d["vis"].items()}
+
+    def iterations_done(self) -> int:
+        """Progress units completed (for a resumed progress bar)."""
+        c = self.cfg
+        done = c.init_iterations + (self.next_cand - 1) * c.iters_per_keyframe if self.next_cand else 0
+        return done + self.final_iter
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    Ti = np.eye(4)
+    Ti[:3, :3] = T[:3, :3].T
+    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return Ti
+
+
+def _resolve(backend: str) -> str:
+    """``auto`` -> ``gsplat`` with CUDA + gsplat, else ``cpu`` when the fast CPU backend imports,
+    else ``torch``."""
+    from tomgs_recon.mapping.raster import BACKENDS
+    from tomgs_recon.errors import InputError
+    if backend == "auto":
+        from tomgs_recon.mapping.raster import gsplat_available
+        if gsplat_available():
+            return "gsplat"
+    if backend != "auto":
+        if backend not in BACKENDS:
+            raise InputError(f"map: unknown rasterizer backend {backend!r} (choose auto, {', '.join(BACKENDS)})")
+        if backend == "gsplat" and not torch.cuda.is_available():
+            raise InputError("map: --backend gsplat needs a CUDA GPU and torch with CUDA (use auto, cpu or torch)")
+        return backend
+    try:
+        from tomgs_recon.mapping import raster_cpu  # noqa: F401
+        return "cpu"
+    except ImportError:
+        return "torch"
+
+
+def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapConfig | None = None,
+              progress: bool = True, resume_state: dict | None = None, checkpoint_cb=None):
+    """Optimise a Gaussian map over K keyframes with fixed poses (paper § II-B).
+
+    ``images`` [K,H,W] float in [0,1] (enhanced keyframes), ``T_cw`` [K,4,4] world-to-camera,
+    ``proxy_depth`` [K,H,W] (eq. 12–13; 0 = invalid), ``valid`` [K,H,W] bool, ``camera`` at the
+    image resolution. ``resume_state`` is a :meth:`Mapper.state_dict` from ``checkpoint_cb``.
+    Returns ``(GaussianModel, log)``; ``log`` holds per-iteration losses, events, the kept and
+    dropped keyframe indices (into the K inputs), timing and rasterizer throughput.
+    """
+    cfg = cfg or MapConfig()
+    threads_before = torch.get_num_threads()
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
+    try:
+        return _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_state, checkpoint_cb)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_state, checkpoint_cb):
+    t0 = time.perf_counter()
+    mapper = Mapper(images, T_cw, proxy_depth, valid, camera, cfg)
+    if resume_state is not None:
+        mapper.load_state_dict(resume_state)
+    if progress:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+        with Progress(TextColumn("map"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False) as prog:
+            task = prog.add_task("map", total=mapper.total_planned, completed=mapper.iterations_done(), info="")
+
+            class _P:  # adds the Gaussian count to the bar
+                def advance(self, t):
+                    prog.update(t, advance=1, info=f"{len(mapper.model)} gaussians")
+            mapper.run(_P(), task, checkpoint_cb)
+    else:
+        mapper.run(None, None, checkpoint_cb)
+    log = dict(mapper.log)
+    log.update({
+        "keyframes_used": [int(k) for k in mapper.kept], "keyframes_dropped": [int(k) for k in mapper.dropped],
+        "gaussians": len(mapper.model), "seconds": time.perf_counter() - t0, "backend": mapper.backend,
+        "renders": mapper.renders, "render_seconds": mapper.render_seconds,
+        "render_ms": 1000.0 * mapper.render_seconds / max(mapper.renders, 1), "extent": mapper.extent,
+        "messages": list(mapper.strategy.messages), "resumed": resume_state is not None,
+    })
+    return mapper.model.detached(), log

@@ -1,0 +1,227 @@
+"""``tomgs map WS``: proxy depth (eq. 12–13) and a Gaussian map trained with the tracked poses fixed.
+
+Reads ``WS/frames.json``, ``WS/camera.json``, ``WS/enhanced/``, ``WS/tracking/`` (keyframes.json,
+trajectory.txt — or sparse/0 when the TUM file is absent — and depth/NNNNNN.npy +
+NNNNNN_valid.png) and, when present, ``WS/priors/`` (meta.json ``kind`` depth | disparity).
+
+Writes ``WS/proxy_depth/`` (NNNNNN.npy + .png preview + NNNNNN_valid.png + meta.json, in one
+``atomic_dir``), and in ``WS/map/``: ``splats.ply`` (standard 3DGS layout), ``checkpoint.pt``
+(periodic; a killed run resumes from it when parameters and inputs are unchanged),
+``train_log.json``, ``loss_curve.png`` and ``frames.json`` (``{"frames": [...]}``: the frame
+indices the mapper trained on — tracker keyframes minus the redundant ones it dropped — which the
+render/eval stages use to pick held-out frames: every 5th frame not in this list).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from tomgs_formats.depthmaps import read_depth, write_depth
+from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.images import read_image, write_png
+from tomgs_formats.manifest import StageResult, fingerprint_path, run_stage, stage_fingerprint
+from tomgs_formats.splat_ply import write_splat_ply
+from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, clean_stale_tmp, frame_stem, write_text_atomic
+from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mapping.mapper import MapConfig, train_map
+from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class MapStageConfig:
+    """``tomgs map`` options (mapper defaults documented in :class:`MapConfig`)."""
+
+    use_prior: bool = True        # fill high-error pixels with the aligned prior (eq. 13)
+    progress: bool = True
+    mapper: MapConfig = field(default_factory=MapConfig)
+    proxy: ProxyDepthConfig = field(default_factory=ProxyDepthConfig)
+
+
+def _read_valid(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    if not path.exists():
+        return np.ones(shape, bool)
+    m = read_image(path)
+    if m.shape != shape:
+        raise InputError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, depth is {shape[1]}x{shape[0]}")
+    return m > 127
+
+
+def _frame_poses(ws: Workspace, frames) -> np.ndarray:
+    """T_cw [N,4,4] for every frame, from trajectory.txt (TUM) or sparse/0 (COLMAP)."""
+    n = len(frames)
+    if ws.trajectory_txt.exists():
+        from tomgs_formats.trajectory import read_tum
+        t, T_wc = read_tum(ws.trajectory_txt)
+        if len(t) == n:
+            return invert_pose(T_wc)
+        ts = np.array([f.timestamp for f in frames])
+        j = np.abs(t[None, :] - ts[:, None]).argmin(axis=1)
+        if np.abs(t[j] - ts).max() > 1e-3:
+            raise InputError(f"{ws.trajectory_txt}: {len(t)} poses do not match the {n} frames' timestamps")
+        return invert_pose(T_wc[j])
+    if ws.sparse_dir.exists():
+        from tomgs_formats.colmap import read_colmap_model
+        m = read_colmap_model(ws.sparse_dir)
+        by_name = {nm: T for nm, T in zip(m.names, m.T_cw)}
+        out = np.tile(np.eye(4), (n, 1, 1))
+        for i, f in enumerate(frames):
+            if f.name in by_name:
+                out[i] = by_name[f.name]
+        return out
+    raise MissingArtifactError(f"{ws.trajectory_txt}: missing (run `tomgs track` first)")
+
+
+def _keyframes(ws: Workspace) -> list[int]:
+    p = ws.keyframes_json
+    if not p.exists():
+        raise MissingArtifactError(f"{p}: missing (run `tomgs track` first)")
+    try:
+        kfs = [int(k["index"]) for k in json.loads(p.read_text())["keyframes"]]
+    except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
+        raise InputError(f"{p}: malformed keyframes file ({e})") from e
+    if not kfs:
+        raise InputError(f"{p}: no keyframes")
+    return kfs
+
+
+def _prior_kind(ws: Workspace) -> str | None:
+    if not ws.priors_meta_json.exists():
+        return None
+    try:
+        kind = json.loads(ws.priors_meta_json.read_text())["kind"]
+    except (KeyError, json.JSONDecodeError) as e:
+        raise InputError(f"{ws.priors_meta_json}: malformed ({e})") from e
+    if kind not in ("depth", "disparity"):
+        raise InputError(f"{ws.priors_meta_json}: kind must be depth or disparity, got {kind!r}")
+    return kind
+
+
+def _loss_curve_png(path: Path, log: dict) -> None:
+    import matplotlib
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    it = np.asarray(log["iter"])
+    fig, ax = plt.subplots(figsize=(7, 3.8), dpi=100)
+    for key, lab in (("loss", "total (eq. 11)"), ("l1", "gray L1"), ("depth_l1", "depth L1")):
+        v = np.asarray(log[key], float)
+        if v.size:
+            ax.plot(it, np.maximum(v, 1e-8), lw=0.8, label=lab)
+    ph = np.asarray(log["phase"])
+    if (ph == "final").any():
+        ax.axvline(it[np.argmax(ph == "final")], color="k", ls="--", lw=0.8, label="refinement")
+    ax.set_yscale("log"); ax.set_xlabel("iteration"); ax.grid(alpha=0.3); ax.legend()
+    ax.set_title(f"mapping loss ({log.get('gaussians', 0)} Gaussians)")
+    fig.tight_layout()
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+
+
+def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -> StageResult:
+    cfg = cfg or MapStageConfig()
+    params = asdict(cfg)
+    params.pop("progress")
+    inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir, ws.tracking_dir]
+    if cfg.use_prior and ws.priors_dir.exists():
+        inputs.append(ws.priors_dir)
+    outputs = [ws.splats_ply, ws.proxy_depth_dir, ws.map_dir / "train_log.json", ws.map_dir / "frames.json"]
+
+    def work() -> dict:
+        t_start = time.perf_counter()
+        frames = read_frames(ws)
+        cam = read_camera(ws)
+        kfs = _keyframes(ws)
+        n = len(frames)
+        bad = [k for k in kfs if not 0 <= k < n]
+        if bad:
+            raise InputError(f"{ws.keyframes_json}: keyframe index {bad[0]} outside 0..{n - 1}")
+        T_all = _frame_poses(ws, frames)
+        kind = _prior_kind(ws) if cfg.use_prior else None
+        # --- proxy depth per keyframe (eq. 12-13) -------------------------------------------
+        imgs, T_cw, proxies, valids, fits = [], [], [], [], []
+        for k in kfs:
+            p = ws.enhanced_frame(k)
+            if not p.exists():
+                raise MissingArtifactError(f"{p}: missing (run `tomgs enhance` first)")
+            img = read_image(p).astype(np.float32)
+            img = img / (65535.0 if img.max() > 255 else 255.0)
+            if img.shape != (cam.height, cam.width):
+                raise InputError(f"{p}: {img.shape[1]}x{img.shape[0]}, camera is {cam.width}x{cam.height}")
+            dp = ws.tracking_depth_dir / f"{frame_stem(k)}.npy"
+            if not dp.exists():
+                raise MissingArtifactError(f"{dp}: missing keyframe depth (run `tomgs track` first)")
+            d = read_depth(dp)
+            if d.shape != img.shape:
+                d = cv2.resize(d, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+            v = _read_valid(ws.tracking_depth_dir / f"{frame_stem(k)}_valid.png", d.shape)
+            prior = read_depth(ws.prior_frame(k)) if kind and ws.prior_frame(k).exists() else None
+            r = proxy_depth(d, v, prior, kind or "depth", cfg.proxy)
+            imgs.append(img); T_cw.append(T_all[k]); proxies.append(r.depth); valids.append(r.valid)
+            fin = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731  (JSON has no NaN)
+            fits.append({"index": k, "scale": fin(r.scale), "shift": fin(r.shift), "residual": fin(r.residual),
+                         "fit_pixels": r.fit_pixels, "used_prior": r.used_prior,
+                         "valid_fraction": float(r.valid.mean())})
+        clean_stale_tmp(ws.root)
+        with atomic_dir(ws.proxy_depth_dir) as tmp:
+            for k, dmap, vm in zip(kfs, proxies, valids):
+                write_depth(tmp / f"{frame_stem(k)}.npy", dmap, preview=True)
+                write_png(tmp / f"{frame_stem(k)}_valid.png", (vm * 255).astype(np.uint8))
+            (tmp / "meta.json").write_text(json.dumps(
+                {"prior_kind": kind, "keyframes": fits, "eq": "12-13 (Splat-SLAM proxy depth)"}, indent=1, default=float))
+        # --- mapping with resume ------------------------------------------------------------
+        ws.map_dir.mkdir(parents=True, exist_ok=True)
+        clean_stale_tmp(ws.map_dir)
+        key = stage_fingerprint(params, {str(p): fingerprint_path(p) for p in inputs})
+        resume = None
+        ck = ws.map_checkpoint
+        if ck.exists() and not force:
+            try:
+                state = torch.load(ck, map_location="cpu", weights_only=False)
+                if state.get("version") == CHECKPOINT_VERSION and state.get("key") == key:
+                    resume = state["mapper"]
+            except Exception:  # a corrupt checkpoint is simply ignored (it is always rewritten atomically)
+                resume = None
+        elif ck.exists():
+            ck.unlink()
+
+        def save_ck(st: dict) -> None:
+            with atomic_file(ck) as tmp:
+                torch.save({"version": CHECKPOINT_VERSION, "key": key, "mapper": st}, tmp)
+
+        model, log = train_map(np.stack(imgs), np.stack(T_cw), np.stack(proxies), np.stack(valids), cam,
+                               cfg.mapper, progress=cfg.progress, resume_state=resume, checkpoint_cb=save_ck)
+        used = [kfs[i] for i in log["keyframes_used"]]
+        dropped = [kfs[i] for i in log["keyframes_dropped"]]
+        write_splat_ply(ws.splats_ply, **model.to_ply_arrays())
+        log_out = dict(log)
+        log_out.update({"frames_used": used, "frames_dropped": dropped, "tracker_keyframes": kfs,
+                        "proxy_depth": fits, "config": asdict(cfg.mapper)})
+        write_text_atomic(ws.map_dir / "train_log.json", json.dumps(log_out, default=float))
+        _loss_curve_png(ws.map_dir / "loss_curve.png", log)
+        write_text_atomic(ws.map_dir / "frames.json", json.dumps(
+            {"frames": used, "dropped": dropped, "note": "mapping keyframes (frame indices)"}, indent=1))
+        n_it = len(log["iter"])
+        tail = log["loss"][-50:] if log["loss"] else [float("nan")]
+        res = [f["residual"] for f in fits if f["used_prior"]]
+        figs = {
+            "keyframes": len(kfs), "keyframes_used": len(used), "gaussians": len(model),
+            "iterations": n_it, "final_loss": float(np.mean(tail)), "backend": log["backend"],
+            "render_ms": round(log["render_ms"], 2), "map_seconds": round(log["seconds"], 1),
+            "prior": kind or "none", "prior_fit_residual": float(np.median(res)) if res else None,
+            "resumed": bool(log["resumed"]), "seconds": round(time.perf_counter() - t_start, 1),
+        }
+        if log["messages"]:
+            figs["warning"] = log["messages"][0]
+        return figs
+
+    return run_stage(ws, "map", params, inputs, outputs, work, force=force)
