@@ -26,6 +26,8 @@ def command(
     gamma: float = typer.Option(1.5, "--gamma", help="Fieldscale gamma (reference 1.5)"),
     window: int = typer.Option(3, "--window", help="Shin's method: frames per window"),
     three_channel: bool = typer.Option(False, "--three-channel", help="write 3-channel (gray replicated) PNGs"),
+    nuc: bool = typer.Option(True, "--nuc/--no-nuc",
+                             help="scene-based removal of residual fixed-pattern noise (column stripes, pixel offsets)"),
     report: bool = typer.Option(False, "--report",
                                 help="also write WS/enhanced/report.json + a contact sheet comparing all methods"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
@@ -37,7 +39,8 @@ def command(
     if window < 1:
         raise ValueError(f"--window {window}: must be >= 1")
     cfg = EnhanceConfig(method=method, t_les=t_les, reference=fieldscale_reference, per_frame=per_frame,
-                        clahe=clahe, gamma=gamma, window=window, three_channel=three_channel, report=report)
+                        clahe=clahe, gamma=gamma, window=window, three_channel=three_channel, report=report,
+                        nuc=nuc)
     result = run(Workspace(ws), cfg, force=force)
     print_result(result)
     if report and not result.skipped:

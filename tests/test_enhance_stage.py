@@ -201,3 +201,36 @@ def test_cli_8bit_workspace_and_errors(tmp_path):
     ws.raw_frame(3).unlink()
     gone = runner.invoke(app, ["enhance", str(ws.root), "--force"])
     assert gone.exit_code == 1 and "000003" in gone.output
+
+
+def test_scene_based_nuc_removes_fixed_pattern_and_spares_static_scenes():
+    from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern, highpass
+
+    rng = np.random.default_rng(5)
+    H, W, n = 64, 80, 40
+    pattern = np.zeros((H, W), np.float32)
+    pattern += rng.normal(scale=6.0, size=(1, W)).astype(np.float32)      # column stripes
+    pattern += rng.normal(scale=2.0, size=(H, W)).astype(np.float32)      # pixel offsets
+    yy, xx = np.mgrid[0:H, 0:W]
+    moving = []
+    for k in range(n):   # a smooth scene translating across the sensor
+        scene = 7000 + 200 * np.sin((xx + 3 * k) / 5.0) * np.cos((yy - 2 * k) / 7.0)
+        moving.append(np.clip(scene + pattern + rng.normal(scale=1.0, size=(H, W)), 0, 65535).astype(np.uint16))
+    est, figs = estimate_fixed_pattern(moving, NUCConfig())
+    assert figs["nuc"] == "applied"
+    hp_true = highpass(pattern, NUCConfig().sigma)   # the part a high-pass estimate can see
+    corr = np.corrcoef(est.ravel(), hp_true.ravel())[0, 1]
+    assert corr > 0.85
+    after_img = apply_fixed_pattern(moving[10], est)
+    clean = moving[10].astype(np.float32) - pattern
+    hp_before = highpass(moving[10].astype(np.float32) - clean, 4.0)     # fine-scale pattern left
+    hp_after = highpass(after_img.astype(np.float32) - clean, 4.0)
+    assert hp_after.std() < 0.5 * hp_before.std()
+    assert after_img.dtype == np.uint16
+    # a static camera: the "pattern" would be scene detail -> not applied
+    static = [moving[0]] * n
+    est, figs = estimate_fixed_pattern(static, NUCConfig())
+    assert est is None and figs["nuc"].startswith("not applied")
+    # too few frames -> not applied
+    est, figs = estimate_fixed_pattern(moving[:5], NUCConfig())
+    assert est is None

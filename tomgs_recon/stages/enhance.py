@@ -34,6 +34,7 @@ from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
 from tomgs_recon.enhance import METHODS, EnhanceOptions, detect_frozen, iter_enhance
 from tomgs_recon.enhance.baselines import to_three_channel
+from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
 from tomgs_recon.enhance.quality import contact_sheet, frame_figures, sequence_figures
 from tomgs_recon.errors import InputError, MissingArtifactError
 
@@ -55,6 +56,8 @@ class EnhanceConfig:
     report: bool = False         # write report.json + contact sheet comparing all methods
     report_frames: int = 60      # contiguous frames (from the middle) the report compares on
     sheet_columns: int = 4       # frames shown per method in the contact sheet
+    nuc: bool = True             # scene-based removal of residual fixed-pattern noise (nuc.py)
+    nuc_sigma: float = 4.0       # px, high-pass scale of the pattern estimate
 
     def options(self) -> EnhanceOptions:
         return EnhanceOptions(t_les=self.t_les, iterations=self.iterations, gamma=self.gamma,
@@ -165,6 +168,9 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
         t0 = time.perf_counter()
         frozen, gap = detect_frozen(raw, [f.timestamp for f in frames])
         t_frozen = time.perf_counter() - t0
+        pattern, nuc_figs = estimate_fixed_pattern(raw, NUCConfig(enabled=cfg.nuc, sigma=cfg.nuc_sigma),
+                                                   usable=~np.asarray(frozen, bool))
+        raw = CorrectedFrames(raw, pattern)
         n = len(frames)
         conv_s = 0.0
         figs: list[dict] = []
@@ -199,6 +205,7 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
             "saturated_pct": round(float(np.mean([g["saturated_pct"] for g in figs])), 3),
             "flicker": round(float(np.mean(np.abs(np.diff(means)))) if n > 1 else 0.0, 4),
         }
+        out.update(nuc_figs)
         if report is not None:
             out["report"] = str(ws.enhance_report_json)
         return out
