@@ -14,7 +14,7 @@ from tomgs_recon.enhance.quality import (contact_sheet, entropy, rms_local_contr
                                          temporal_flicker)
 from tomgs_recon.enhance.shin import rearrangement_lut, shin_sequence, window_indices
 
-REAL = Path("/work/shared/data/fieldscale_real")
+REAL = Path(__file__).parent / "data" / "fieldscale_real"  # MIT frames, LICENSE beside them
 H, W = 128, 160
 
 

@@ -11,10 +11,9 @@ from tomgs_formats.imagefolder import find_image_folder, open_image_folder, pars
 from tomgs_formats.images import read_image, sniff_format, write_png
 from tomgs_recon.errors import InputError
 
-REAL = Path("/work/shared/data/fieldscale_real")
+REAL = Path(__file__).parent / "data" / "fieldscale_real"  # MIT frames, LICENSE beside them
 
 
-@pytest.mark.skipif(not REAL.is_dir(), reason="shared Fieldscale frames not present")
 def test_real_fieldscale_frames_are_16bit_pngs_named_tiff():
     files = sorted(REAL.glob("*.tiff"))
     assert len(files) == 5
