@@ -1,6 +1,6 @@
 """Benchmark: ms/frame of every 16->8-bit conversion at 640x512 and 320x256, one thread.
 
-    python bench/enhance.py [--frames 20] [--real /work/shared/data/fieldscale_real]
+    python bench/enhance.py [--frames 20] [--real tests/data/fieldscale_real]
 
 Frames: the real Fieldscale samples when present (resized for 320x256), else a synthetic scene
 with a hot object. OpenCV is limited to one thread; numpy here is single-threaded for these ops.
@@ -61,7 +61,7 @@ def _frames(real: Path, n: int, size: tuple[int, int]) -> list[np.ndarray]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20)
-    ap.add_argument("--real", type=Path, default=Path("/work/shared/data/fieldscale_real"))
+    ap.add_argument("--real", type=Path, default=Path(__file__).resolve().parent.parent / "tests" / "data" / "fieldscale_real")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     print(f"one thread (cv2.getNumThreads() = {cv2.getNumThreads()}); timings are noisy on a shared CPU")
