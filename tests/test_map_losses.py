@@ -57,3 +57,21 @@ def test_isotropic_loss():
     assert float(isotropic_loss(iso)) == pytest.approx(0.0, abs=1e-7)
     an = torch.log(torch.tensor([[0.1, 0.1, 0.4]]))   # mean 0.2 -> |dev| = 0.1, 0.1, 0.2
     assert float(isotropic_loss(an)) == pytest.approx(0.4 / 3, rel=1e-5)
+
+
+def test_static_mask_excludes_pixels_from_photometric_terms():
+    import torch
+
+    from tomgs_recon.mapping.losses import LossWeights, mapping_loss
+
+    g = torch.rand(32, 40)
+    r = g.clone()
+    r[:, :10] = 1.0 - r[:, :10]                        # large error only in the masked-out band
+    mask = torch.ones(32, 40, dtype=torch.bool)
+    mask[:, :10] = False
+    z = torch.zeros(32, 40)
+    w = LossWeights(lambda_depth=0.0)
+    full, _ = mapping_loss(r, z, g, z, mask, w)
+    masked, parts = mapping_loss(r, z, g, z, mask, w, pixel_mask=mask)
+    assert full > 0.05 and masked < 0.2 * full    # (SSIM windows still straddle the band edge)
+    assert parts["l1"] < 1e-7

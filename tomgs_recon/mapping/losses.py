@@ -67,16 +67,24 @@ class LossWeights:
 
 def mapping_loss(render_gray: torch.Tensor, render_depth: torch.Tensor, gt_gray: torch.Tensor,
                  proxy_depth: torch.Tensor, depth_valid: torch.Tensor,
-                 w: LossWeights | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+                 w: LossWeights | None = None,
+                 pixel_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """Paper eq. (11) for one view.
 
     ``L = (1 − λ)·|I − Î|₁ + λ·(1 − SSIM(I, Î)) + λ_d·|D − D̂|₁`` with λ = λ_d = 0.2; the L1 terms
     are means over pixels, the depth term over ``depth_valid`` pixels of the proxy depth only.
-    Returns the loss and its parts (floats) for logging.
+    ``pixel_mask`` (bool [H,W], the workspace's static mask) restricts the photometric terms to
+    usable pixels (e.g. not the vehicle's hood). Returns the loss and its parts (floats) for logging.
     """
     w = w or LossWeights()
-    l1 = (render_gray - gt_gray).abs().mean()
-    s = ssim(render_gray, gt_gray)
+    if pixel_mask is None:
+        l1 = (render_gray - gt_gray).abs().mean()
+        s = ssim(render_gray, gt_gray)
+    else:
+        m = pixel_mask.to(render_gray.dtype)
+        n_px = m.sum().clamp_min(1.0)
+        l1 = ((render_gray - gt_gray).abs() * m).sum() / n_px
+        s = (ssim_map(render_gray, gt_gray) * m).sum() / n_px
     loss = (1.0 - w.lambda_ssim) * l1 + w.lambda_ssim * (1.0 - s)
     n_valid = depth_valid.sum()
     if n_valid > 0 and w.lambda_depth > 0:

@@ -140,7 +140,8 @@ def scene_extent(T_cw: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> floa
 class Mapper:
     """Resumable mapping state machine (see module docstring)."""
 
-    def __init__(self, images, T_cw, proxy, valid, camera: PinholeCamera, cfg: MapConfig):
+    def __init__(self, images, T_cw, proxy, valid, camera: PinholeCamera, cfg: MapConfig,
+                 pixel_mask: np.ndarray | None = None):
         self.backend = _resolve(cfg.backend)
         # gsplat needs CUDA tensors; the CPU backends run on the CPU
         self.device = torch.device("cuda") if self.backend == "gsplat" else torch.device("cpu")
@@ -149,6 +150,12 @@ class Mapper:
         self.T_cw = np.asarray(T_cw, np.float64)
         self.proxy_np = np.asarray(proxy, np.float32)
         self.valid_np = np.asarray(valid, bool) & (self.proxy_np > 0)
+        # static mask (0 = ignore, e.g. the vehicle's hood): no photometric loss, no spawning there
+        self.pixel_mask = None
+        if pixel_mask is not None:
+            pm = np.asarray(pixel_mask, bool)
+            self.valid_np = self.valid_np & pm[None]
+            self.pixel_mask = torch.as_tensor(pm).to(self.device)
         self.proxy = torch.as_tensor(self.proxy_np).to(self.device)
         self.valid = torch.as_tensor(self.valid_np).to(self.device)
         self.cam = camera
@@ -232,7 +239,8 @@ class Mapper:
         total = 0.0
         for k in views:
             out = self.render(k)
-            loss, p = mapping_loss(out.gray, out.depth, self.img[k], self.proxy[k], self.valid[k], self.cfg.loss)
+            loss, p = mapping_loss(out.gray, out.depth, self.img[k], self.proxy[k], self.valid[k], self.cfg.loss,
+                                   pixel_mask=self.pixel_mask)
             total = total + loss
             outs.append(out)
             parts.append(p)
@@ -440,7 +448,8 @@ def _resolve(backend: str) -> str:
 
 
 def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapConfig | None = None,
-              progress: bool = True, resume_state: dict | None = None, checkpoint_cb=None):
+              progress: bool = True, resume_state: dict | None = None, checkpoint_cb=None,
+              pixel_mask: np.ndarray | None = None):
     """Optimise a Gaussian map over K keyframes with fixed poses (paper § II-B).
 
     ``images`` [K,H,W] float in [0,1] (enhanced keyframes), ``T_cw`` [K,4,4] world-to-camera,
@@ -454,14 +463,16 @@ def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapC
     if cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
     try:
-        return _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_state, checkpoint_cb)
+        return _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_state, checkpoint_cb,
+                          pixel_mask)
     finally:
         torch.set_num_threads(threads_before)
 
 
-def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_state, checkpoint_cb):
+def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_state, checkpoint_cb,
+               pixel_mask=None):
     t0 = time.perf_counter()
-    mapper = Mapper(images, T_cw, proxy_depth, valid, camera, cfg)
+    mapper = Mapper(images, T_cw, proxy_depth, valid, camera, cfg, pixel_mask)
     if resume_state is not None:
         mapper.load_state_dict(resume_state)
     if progress:

@@ -131,7 +131,7 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
     cfg = cfg or MapStageConfig()
     params = asdict(cfg)
     params.pop("progress")
-    inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir, ws.tracking_dir]
+    inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir, ws.tracking_dir, ws.mask_png]
     if cfg.use_prior and ws.priors_dir.exists():
         inputs.append(ws.priors_dir)
     outputs = [ws.splats_ply, ws.proxy_depth_dir, ws.map_dir / "train_log.json", ws.map_dir / "frames.json"]
@@ -198,8 +198,15 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             with atomic_file(ck) as tmp:
                 torch.save({"version": CHECKPOINT_VERSION, "key": key, "mapper": st}, tmp)
 
+        pixel_mask = None
+        if ws.mask_png.exists():  # static mask: 0 = ignore, non-zero = use (COLMAP convention)
+            pixel_mask = read_image(ws.mask_png) > 0
+            if pixel_mask.shape != (cam.height, cam.width):
+                raise InputError(f"{ws.mask_png}: {pixel_mask.shape[1]}x{pixel_mask.shape[0]}, "
+                                 f"camera is {cam.width}x{cam.height}")
         model, log = train_map(np.stack(imgs), np.stack(T_cw), np.stack(proxies), np.stack(valids), cam,
-                               cfg.mapper, progress=cfg.progress, resume_state=resume, checkpoint_cb=save_ck)
+                               cfg.mapper, progress=cfg.progress, resume_state=resume, checkpoint_cb=save_ck,
+                               pixel_mask=pixel_mask)
         used = [kfs[i] for i in log["keyframes_used"]]
         dropped = [kfs[i] for i in log["keyframes_dropped"]]
         write_splat_ply(ws.splats_ply, **model.to_ply_arrays())
