@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 BACKBONE_FILE = "alexnet-owt-7be5be79.pth"
 LINEAR_FILE = "alex.pth"

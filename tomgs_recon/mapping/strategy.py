@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 
 from tomgs_recon.mapping.gaussians import PARAM_NAMES, GaussianModel
+from tomgs_recon.mapping.raster import quat_to_rotmat
 
 
 @dataclass
@@ -52,16 +53,6 @@ def make_optimizer(model: GaussianModel, lrs: dict[str, float]) -> torch.optim.A
         setattr(model, k, t)
         groups.append({"params": [t], "lr": float(lrs[k]), "name": k})
     return torch.optim.Adam(groups, lr=0.0, eps=1e-15)
-
-
-def _quat_to_rot(q: torch.Tensor) -> torch.Tensor:
-    q = torch.nn.functional.normalize(q, dim=-1)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
 
 
 class AbsGSStrategy:
@@ -221,7 +212,7 @@ class AbsGSStrategy:
         k_n = cfg.split_n
         if si.numel():
             s = torch.exp(p["log_scales"][si]).repeat(k_n, 1)
-            R = _quat_to_rot(p["quats"][si]).repeat(k_n, 1, 1)
+            R = quat_to_rotmat(p["quats"][si]).repeat(k_n, 1, 1)
             eps = torch.randn(s.shape, generator=generator) * s
             new_means = (R @ eps[..., None])[..., 0] + p["means"][si].repeat(k_n, 1)
             splitted = GaussianModel(

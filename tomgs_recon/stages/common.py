@@ -8,6 +8,7 @@ import torch
 
 from tomgs_formats import trajectory as traj_io
 from tomgs_formats.frames import read_frames
+from tomgs_formats.images import read_image
 from tomgs_formats.splat_ply import read_splat_ply
 from tomgs_formats.workspace import Workspace
 from tomgs_recon.errors import InputError, MissingArtifactError
@@ -68,3 +69,14 @@ def heldout_indices(ws: Workspace, every: int = 5) -> list[int]:
     frames = read_frames(ws)
     used = set(mapping_frame_indices(ws))
     return [f.index for f in frames if f.index % every == 0 and f.index not in used and not f.frozen]
+
+
+def read_enhanced(ws: Workspace, index: int) -> np.ndarray:
+    """The 8-bit enhanced frame ``index`` (2-D uint8); clear errors when missing or not 8-bit."""
+    p = ws.enhanced_frame(index)
+    if not p.exists():
+        raise MissingArtifactError(f"{p}: enhanced frame {index} missing (run `tomgs enhance` first)")
+    im = read_image(p)
+    if im.dtype != np.uint8:
+        raise InputError(f"{p}: enhanced frames must be 8-bit, got {im.dtype}")
+    return im

@@ -18,12 +18,12 @@ import numpy as np
 from tomgs_formats import trajectory as traj_io
 from tomgs_formats.colmap import read_colmap_model, write_colmap_model
 from tomgs_formats.frames import read_camera, read_frames
-from tomgs_formats.images import read_image, write_png
+from tomgs_formats.images import write_png
 from tomgs_formats.manifest import StageResult
 from tomgs_formats.splat_ply import read_splat_ply, write_splat_ply
 from tomgs_formats.workspace import Workspace, atomic_dir
 from tomgs_recon.errors import InputError, MissingArtifactError
-from tomgs_recon.stages.common import load_trajectory
+from tomgs_recon.stages.common import load_trajectory, read_enhanced
 
 
 @dataclass
@@ -66,12 +66,7 @@ def export_colmap(ws: Workspace, cfg: ExportConfig) -> dict:
     with atomic_dir(out) as tmp:
         (tmp / "images").mkdir()
         for f, name in zip(sel, names):
-            src = ws.enhanced_frame(f.index)
-            if not src.exists():
-                raise MissingArtifactError(f"{src}: missing (run `tomgs enhance` first)")
-            g = read_image(src)
-            if g.dtype != np.uint8:
-                raise InputError(f"{src}: enhanced frame is not 8-bit")
+            g = read_enhanced(ws, f.index)
             write_png(tmp / "images" / name, cv2.cvtColor(g, cv2.COLOR_GRAY2BGR))
         write_colmap_model(tmp / "sparse" / "0", cam, names, T_cw[[f.index for f in sel]],
                            None if pts is None else pts[0], None if pts is None else pts[1])

@@ -27,6 +27,7 @@ from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.priors import read_priors
 from tomgs_formats.trajectory import write_tum
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
+from tomgs_recon.stages.common import read_enhanced
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
 
@@ -53,13 +54,7 @@ def _load(ws: Workspace):
     camera = read_camera(ws)
     imgs = []
     for f in frames:
-        p = ws.enhanced_frame(f.index)
-        if not p.exists():
-            raise MissingArtifactError(f"{p}: enhanced frame {f.index} missing (rerun `tomgs enhance`)")
-        im = read_image(p)
-        if im.dtype != np.uint8:
-            raise InputError(f"{p}: enhanced frames must be 8-bit, got {im.dtype}")
-        imgs.append(im)
+        imgs.append(read_enhanced(ws, f.index))
     images = np.stack(imgs)
     mask = None
     if ws.mask_png.exists():

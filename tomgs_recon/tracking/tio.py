@@ -69,8 +69,14 @@ def make_operator(cfg: TrackerConfig) -> UpdateOperator:
     raise InputError(f"unknown tracking operator {cfg.operator!r} (choose flow or droid)")
 
 
-def grid_intrinsics(camera: PinholeCamera) -> torch.Tensor:
-    """(fx, fy, cx, cy) of the 1/8 grid (resizing rule of geometry/camera.py with s = 1/8)."""
+def grid_intrinsics(camera: PinholeCamera, operator: str = "flow") -> torch.Tensor:
+    """(fx, fy, cx, cy) of the 1/8 grid: for the ``flow`` operator the resizing rule of
+    geometry/camera.py with s = 1/8 (cell centred on the 8x8 block it pools); for ``droid``
+    DROID's plain K/8 (:func:`droid_grid_intrinsics`, odometry.md 2.3: its stride-8 encoders
+    centre cell x on pixel 8x)."""
+    if operator == "droid":
+        from tomgs_recon.tracking.droid_operator import droid_grid_intrinsics
+        return torch.tensor(droid_grid_intrinsics(camera), dtype=torch.float64)
     c = camera.scaled(1.0 / 8.0)
     return torch.tensor([c.fx, c.fy, c.cx, c.cy], dtype=torch.float64)
 
@@ -155,7 +161,7 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         images, pattern_std = remove_static_pattern(images, cfg.static_pattern_sigma,
                                                     min_frames=cfg.static_pattern_min_frames)
     op = operator or make_operator(cfg)
-    graph = FactorGraph(op, grid_intrinsics(camera), h, w, dso=cfg.dso, mask=mask)
+    graph = FactorGraph(op, grid_intrinsics(camera, op.name), h, w, dso=cfg.dso, mask=mask)
     fe = Frontend(graph, cfg.frontend, cfg.failure)
     for t in range(N):
         if no_info[t]:
