@@ -41,7 +41,9 @@ class TrackerConfig:
     flow: FlowOperatorConfig = field(default_factory=FlowOperatorConfig)
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
-    filler: FillerConfig = field(default_factory=FillerConfig)
+    # filler: 12 motion-only updates per chunk (GlORIE-SLAM's value; DROID uses 6): on the simulated
+    # aggressive 320x256 sequence ATE 1.43 -> 1.25 % of the path, smooth unchanged (project bench)
+    filler: FillerConfig = field(default_factory=lambda: FillerConfig(updates=12))
     dso: DSOConfig = field(default_factory=DSOConfig)
     failure: FailureConfig = field(default_factory=FailureConfig)
 
