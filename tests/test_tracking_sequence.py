@@ -158,3 +158,15 @@ def test_frozen_frames_are_posed_by_interpolation():
     ref = s.T_wc[:, :3, 3]
     path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
     assert _umeyama_ate(est, ref) < 0.1 * path
+
+
+def test_grid_intrinsics_follow_each_operators_convention():
+    from tomgs_recon.geometry.camera import PinholeCamera
+    from tomgs_recon.tracking.tio import grid_intrinsics
+
+    cam = PinholeCamera(400.0, 410.0, 159.5, 127.5, 320, 256)
+    fx, fy, cx, cy = grid_intrinsics(cam, "flow").tolist()
+    assert (fx, fy) == (50.0, 51.25)
+    assert (cx, cy) == ((159.5 + 0.5) / 8 - 0.5, (127.5 + 0.5) / 8 - 0.5)   # cell centred on its 8x8 block
+    fx, fy, cx, cy = grid_intrinsics(cam, "droid").tolist()
+    assert (fx, cx, cy) == (50.0, 159.5 / 8, 127.5 / 8)                   # DROID: plain K/8
