@@ -28,7 +28,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from tomgs_formats.depthmaps import write_depth
 from tomgs_formats.frames import read_camera, read_frames
-from tomgs_formats.images import read_image
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.priors import (EXTERNAL_META, find_hf_snapshot, list_prior_maps, read_external_meta,
                                   read_prior_map, write_priors_meta)
@@ -36,6 +35,7 @@ from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.depth.base import build_backend, resolve_model
 from tomgs_recon.depth.external import match_maps, prepare_map, resolve_kind, resolve_scale
 from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.stages.common import read_enhanced
 
 _console = Console(stderr=True)
 
@@ -64,15 +64,10 @@ def _load_frames(ws: Workspace):
 
 
 def _read_enhanced(ws: Workspace, index: int, width: int, height: int) -> np.ndarray:
-    p = ws.enhanced_frame(index)
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: missing (run `tomgs enhance` first)")
-    img = read_image(p)
-    if img.dtype != np.uint8:
-        raise InputError(f"{p}: enhanced frames must be 8-bit, got {img.dtype}")
+    img = read_enhanced(ws, index)
     if img.shape != (height, width):
-        raise InputError(f"{p}: {img.shape[1]}x{img.shape[0]}, expected the working resolution "
-                         f"{width}x{height} (camera.json)")
+        raise InputError(f"{ws.enhanced_frame(index)}: {img.shape[1]}x{img.shape[0]}, expected the working "
+                         f"resolution {width}x{height} (camera.json)")
     return img
 
 
