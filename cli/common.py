@@ -2,27 +2,23 @@
 from __future__ import annotations
 
 import functools
-import sys
 from typing import Callable
 
 import typer
 from rich.console import Console
 
-from tomgs_recon.errors import NotImplementedStage, TomgsError
+from tomgs_recon.errors import TomgsError
 
 console = Console(stderr=True)
 
 
 def cli_errors(fn: Callable) -> Callable:
-    """Turn expected failures into ``error: <one line>`` and exit 1 (2 for unlanded stages)."""
+    """Turn expected failures into ``error: <one line>`` and exit 1."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except NotImplementedStage as e:
-            console.print(f"[yellow]error:[/yellow] {e}", highlight=False)
-            raise typer.Exit(2)
         except (TomgsError, ValueError, FileNotFoundError, KeyError, OSError) as e:
             msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             console.print(f"[red]error:[/red] {msg}", highlight=False, soft_wrap=True)
@@ -46,9 +42,3 @@ def _fmt(v) -> str:
     return str(v)
 
 
-def not_implemented(stage: str, issue: str) -> None:
-    raise NotImplementedStage(f"`tomgs {stage}` is not implemented yet ({issue})")
-
-
-def _stdout_is_tty() -> bool:
-    return sys.stdout.isatty()

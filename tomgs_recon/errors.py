@@ -20,7 +20,3 @@ class MissingWeightsError(TomgsError, FileNotFoundError):
 
 class TrackingFailure(TomgsError):
     """The tracker could not produce a trustworthy trajectory (the message names the frame range)."""
-
-
-class NotImplementedStage(TomgsError):
-    """A stage owned by a later issue that has not landed yet (exit code 2)."""
