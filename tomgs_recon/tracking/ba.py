@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from tomgs_recon.geometry.lie import se3_exp
-from tomgs_recon.tracking.projective import projective_transform
+from tomgs_recon.geometry.lie import se3_adjoint, se3_exp
+from tomgs_recon.tracking.projective import projective_transform, relative_poses
 
 DISP_MIN = 1e-3  # DROID clamps disparities at 0.001
 
@@ -37,13 +37,6 @@ def robust_weights(r: torch.Tensor, delta: float | None) -> torch.Tensor:
         return torch.ones_like(r[..., 0])
     n = r.norm(dim=-1).clamp_min(1e-9)
     return torch.clamp(delta / n, max=1.0)
-
-
-def _weighted_rms(r: torch.Tensor, w: torch.Tensor) -> float:
-    s = w.sum()
-    if float(s) <= 0:
-        return float("inf")
-    return float(torch.sqrt((w * r * r).sum() / s))
 
 
 def _solve_pose_system(S: torch.Tensor, g: torch.Tensor, sparse_threshold: int) -> torch.Tensor | None:
@@ -139,56 +132,78 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
         C = torch.zeros(K, N, dtype=torch.float64)
         gz = torch.zeros(K, N, dtype=torch.float64)
         terms = []  # (src, pose var, B[N, 6]) per chunk
-        rs, ws = [], []
+        wrr = torch.zeros((), dtype=torch.float64)   # running sums for the weighted RMS
+        wsum = torch.zeros((), dtype=torch.float64)
+        npos = 0
         for a, b in zip(bounds[:-1], bounds[1:]):
             ei, ej = ii[a:b], jj[a:b]
-            coords, valid, Ji, Jj, Jz = projective_transform(poses, disps, intr, ei, ej, jacobian=True)
+            if it == iters:                                   # final pass: residuals only
+                coords, valid = projective_transform(poses, disps, intr, ei, ej)
+            else:
+                coords, valid, _, Jj, Jz = projective_transform(poses, disps, intr, ei, ej, jacobian=True)
             r = target[a:b] - coords
             wt = weight[a:b] * valid[..., None] * weight_scale
             r = torch.where(valid[..., None], r, torch.zeros_like(r))
-            wt = wt * robust_weights(r, robust_delta)[..., None]
-            rs.append(r)
-            ws.append(wt)
+            if robust_delta:
+                wt = wt * robust_weights(r, robust_delta)[..., None]
+            wrr += (wt * r * r).sum()
+            wsum += wt.sum()
+            if it == 0:
+                npos += int((wt > 0).sum())
             if it == iters:
                 continue
             n = b - a
             r = r.reshape(n, N, 2)
             wt = wt.reshape(n, N, 2)
-            Ji = Ji.reshape(n, N, 2, 6)
-            Jj = Jj.reshape(n, N, 2, 6)
+            Jj = Jj.reshape(n, N * 2, 6)
             Jz = Jz.reshape(n, N, 2)
-            C.index_add_(0, ei, (wt * Jz * Jz).sum(-1))
-            gz.index_add_(0, ei, (wt * Jz * r).sum(-1))
+            wJz = wt * Jz
+            wx, wy = wJz.unbind(-1)                           # sums over x/y unrolled (faster)
+            C.index_add_(0, ei, wx * Jz[..., 0] + wy * Jz[..., 1])
+            gz.index_add_(0, ei, wx * r[..., 0] + wy * r[..., 1])
             pi, pj = ei - t0, ej - t0
             mi = (pi >= 0) & (pi < P)
             mj = (pj >= 0) & (pj < P)
             if not bool((mi | mj).any()):
                 continue
-            J = torch.cat([Ji, Jj], -1)                      # n N 2 12
-            wJ = wt[..., None] * J
-            H12 = torch.bmm(wJ.reshape(n, -1, 12).transpose(1, 2), J.reshape(n, -1, 12))
-            g12 = torch.bmm(wJ.reshape(n, -1, 12).transpose(1, 2), r.reshape(n, -1, 1))[..., 0]
-            for p1, p2, m, sl1, sl2 in ((pi, pi, mi, slice(0, 6), slice(0, 6)),
-                                        (pi, pj, mi & mj, slice(0, 6), slice(6, 12)),
-                                        (pj, pi, mj & mi, slice(6, 12), slice(0, 6)),
-                                        (pj, pj, mj, slice(6, 12), slice(6, 12))):
+            # closed form via J_i = -J_j Ad(T_ji): only the 6-wide J_j moments per pixel
+            wJ = Jj * wt.reshape(n, N * 2, 1)
+            wJt = wJ.transpose(1, 2)                          # n 6 2N
+            Hjj = torch.bmm(wJt, Jj)                          # n 6 6
+            gj = torch.bmm(wJt, r.reshape(n, N * 2, 1))[..., 0]
+            Ad = se3_adjoint(relative_poses(poses, ei, ej))   # n 6 6
+            AdT = Ad.transpose(1, 2)
+            Hij = -torch.bmm(AdT, Hjj)                        # J_i^T W J_j
+            Hii = -torch.bmm(Hij, Ad)
+            gi = -torch.bmm(AdT, gj[..., None])[..., 0]
+            for p1, p2, m, Hb in ((pi, pi, mi, Hii), (pi, pj, mi & mj, Hij),
+                                  (pj, pi, mj & mi, Hij.transpose(1, 2)), (pj, pj, mj, Hjj)):
                 if bool(m.any()):
-                    H4.index_put_((p1[m], p2[m]), H12[m][:, sl1, sl2], accumulate=True)
+                    H4.index_put_((p1[m], p2[m]), Hb[m], accumulate=True)
             if bool(mi.any()):
-                g4.index_put_((pi[mi],), g12[mi][:, :6], accumulate=True)
+                g4.index_put_((pi[mi],), gi[mi], accumulate=True)
             if bool(mj.any()):
-                g4.index_put_((pj[mj],), g12[mj][:, 6:], accumulate=True)
-            B12 = (wJ * Jz[..., None]).sum(2)                # n N 12
-            src = torch.cat([ei[mi], ei[mj]])
-            pose = torch.cat([pi[mi], pj[mj]])
-            B = torch.cat([B12[mi][..., :6], B12[mj][..., 6:]])
-            terms.append((src, pose, B))
-        r_all = torch.cat(rs) if rs else torch.zeros(0, h, w, 2, dtype=torch.float64)
-        w_all = torch.cat(ws) if ws else torch.zeros(0, h, w, 2, dtype=torch.float64)
-        rms = _weighted_rms(r_all, w_all)
+                g4.index_put_((pj[mj],), gj[mj], accumulate=True)
+            Jx, Jy = Jj.reshape(n, N, 2, 6).unbind(2)
+            Bj = Jx * wx[..., None] + Jy * wy[..., None]     # n N 6: J_j^T W J_z
+            # pose-i terms of one source frame share (src, pose): sum them before the Schur product
+            src_l, pose_l, B_l = [], [], []
+            if bool(mi.any()):
+                Bi = -torch.bmm(Bj[mi], Ad[mi])               # t N 6
+                us, inv = torch.unique(ei[mi], return_inverse=True)
+                Bs = torch.zeros(us.numel(), N, 6, dtype=Bi.dtype).index_add_(0, inv, Bi)
+                src_l.append(us)
+                pose_l.append(us - t0)
+                B_l.append(Bs)
+            if bool(mj.any()):
+                src_l.append(ei[mj])
+                pose_l.append(pj[mj])
+                B_l.append(Bj[mj])
+            terms.append((torch.cat(src_l), torch.cat(pose_l), torch.cat(B_l)))
+        rms = float(torch.sqrt(wrr / wsum)) if float(wsum) > 0 else float("inf")
         if it == 0:
             rms0 = rms
-            vfrac = float((w_all > 0).double().mean()) if w_all.numel() else 0.0
+            vfrac = npos / (E * N * 2) if E * N else 0.0
         if it == iters:
             rms1 = rms
             break
