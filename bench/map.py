@@ -41,6 +41,45 @@ def _blobs(shape, frac, rng):
     return noise > np.quantile(noise, 1 - frac)
 
 
+def _set_field(cfg, kv: str) -> None:
+    """``--set a.b=value`` on a (nested) dataclass, value parsed as the field's current type."""
+    key, val = kv.split("=", 1)
+    *path, last = key.split(".")
+    obj = cfg
+    for part in path:
+        obj = getattr(obj, part)
+    cur = getattr(obj, last)
+    typ = type(cur)
+    setattr(obj, last, (val.lower() in ("1", "true", "yes")) if typ is bool else typ(val))
+
+
+def consistency_ceiling(enh, depth, T_wc, cam, frames, offsets=(1, 3, 6)) -> float:
+    """PSNR of enhanced frame i against frame i+d warped into it with ground-truth depth and
+    poses (non-occluded pixels). Tone-mapping changes and sensor noise between two frames cap what
+    any static map can reproduce: a perfect map removes one frame's noise, so its held-out PSNR
+    can exceed this pairwise figure by at most ~3 dB."""
+    h, w = enh.shape[1:]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    out = []
+    for i in frames:
+        for d in offsets:
+            j = i + d
+            if j >= len(enh):
+                continue
+            z = depth[i].astype(np.float64)
+            X = np.stack([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z], -1).reshape(-1, 3)
+            T = invert_pose(T_wc[j]) @ T_wc[i]
+            Y = X @ T[:3, :3].T + T[:3, 3]
+            mx = (Y[:, 0] / Y[:, 2] * cam.fx + cam.cx).reshape(h, w).astype(np.float32)
+            my = (Y[:, 1] / Y[:, 2] * cam.fy + cam.cy).reshape(h, w).astype(np.float32)
+            wi = cv2.remap(enh[j], mx, my, cv2.INTER_LINEAR)
+            wd = cv2.remap(depth[j].astype(np.float32), mx, my, cv2.INTER_NEAREST)
+            ok = (mx > 1) & (mx < w - 2) & (my > 1) & (my < h - 2) & (np.abs(wd - Y[:, 2].reshape(h, w)) < 0.03 * wd)
+            if ok.sum() > 100:
+                out.append(psnr(wi[ok], enh[i][ok]))
+    return float(np.mean(out)) if out else float("nan")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=240)
@@ -56,6 +95,9 @@ def main() -> None:
     ap.add_argument("--images", default="fieldscale", choices=["fieldscale", "clean"],
                     help="fieldscale: enhanced raw frames; clean: noise-free temperature, one global stretch "
                          "(separates mapper quality from sensor noise / fixed pattern that no static map can fit)")
+    ap.add_argument("--no-nuc", action="store_true", help="skip the scene-based NUC that `tomgs enhance` applies")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a MapConfig field (e.g. --set spawn_downsample=8, --set loss.lambda_ssim=0.1)")
     ap.add_argument("--out", type=Path, default=None, help="write results.json, loss curve and renders here")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -68,9 +110,26 @@ def main() -> None:
         tmp = seq.temperature.astype(np.float64)
         lo, hi = np.percentile(tmp, 0.5), np.percentile(tmp, 99.5)
         enh = np.clip((tmp - lo) / (hi - lo), 0, 1).astype(np.float32)
+        enh_quiet, noise_psnr = enh, float("inf")
     else:
         from tomgs_recon.enhance import enhance_sequence
-        enh = np.stack(enhance_sequence(list(seq.raw), "fieldscale")).astype(np.float32) / 255.0
+        from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
+        raw = list(seq.raw)
+        if not a.no_nuc:   # as `tomgs enhance` does by default
+            pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
+            raw = [apply_fixed_pattern(r, pattern) for r in raw]
+        enh = np.stack(enhance_sequence(raw, "fieldscale")).astype(np.float32) / 255.0
+        # the same sequence from a sensor without temporal noise (same scene, pattern, drift):
+        # how close the map is to the scene, separately from the noise no map can predict
+        from tomgs_recon.simulate.sensor import SensorConfig
+        quiet = simulate_sequence(SimConfig(scene=a.scene, frames=a.frames, width=w, height=h, seed=0,
+                                            sensor=SensorConfig(temporal_sigma=0.0, row_noise_sigma=0.0)))
+        raw_q = list(quiet.raw)
+        if not a.no_nuc:
+            pattern_q, _ = estimate_fixed_pattern(raw_q, NUCConfig(), usable=~quiet.frozen)
+            raw_q = [apply_fixed_pattern(r, pattern_q) for r in raw_q]
+        enh_quiet = np.stack(enhance_sequence(raw_q, "fieldscale")).astype(np.float32) / 255.0
+        noise_psnr = float(np.mean([psnr(enh_quiet[i], enh[i]) for i in range(0, a.frames, 5)]))
     t_sim = time.perf_counter() - t0
     T_cw = invert_pose(seq.T_wc)
     n = a.frames
@@ -94,6 +153,8 @@ def main() -> None:
         cfg.init_iterations = a.init_iterations
     if a.final_iterations is not None:
         cfg.final_iterations = a.final_iterations
+    for kv in a.set:
+        _set_field(cfg, kv)
     t1 = time.perf_counter()
     def _report(st: dict) -> None:   # plain progress lines (rich bars do not show in a log file)
         print(f"  [{time.perf_counter() - t1:7.1f} s] phase {st['phase']}, keyframe {st['next_cand']}/{len(kfs)}, "
@@ -106,7 +167,7 @@ def main() -> None:
 
     used = {kfs[i] for i in log["keyframes_used"]}
     held = [i for i in range(n) if i % 5 == 0 and i not in used]
-    ps, ss, tr = [], [], []
+    ps, ss, tr, pq = [], [], [], []
     m = model
     for i in held:
         with torch.no_grad():
@@ -114,6 +175,7 @@ def main() -> None:
                             backend=a.backend)
         g = out.gray.clamp(0, 1).numpy()
         ps.append(psnr(g, enh[i]))
+        pq.append(psnr(g, enh_quiet[i]))
         ss.append(ssim(g, enh[i]))
     for k in sorted(used)[:10]:
         with torch.no_grad():
@@ -130,11 +192,13 @@ def main() -> None:
         (out.gray.mean() + out.depth.mean()).backward()
         ts.append(time.perf_counter() - tt)
     fb = float(np.median(ts))
+    ceiling = consistency_ceiling(enh, seq.depth, seq.T_wc, seq.camera, held)
     results = {
         "frames": n, "size": f"{w}x{h}", "images": a.images, "backend": log["backend"], "tracker_keyframes": len(kfs),
         "keyframes_used": len(used), "heldout_views": len(held),
         "psnr_heldout": float(np.mean(ps)), "ssim_heldout": float(np.mean(ss)), "psnr_train": float(np.mean(tr)),
-        "psnr_heldout_min": float(np.min(ps)), "gaussians": len(model), "map_seconds": t_map,
+        "psnr_heldout_min": float(np.min(ps)), "pairwise_consistency_psnr": ceiling,
+        "psnr_heldout_vs_noise_free": float(np.mean(pq)), "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map,
         "sim_enhance_seconds": t_sim, "iterations": len(log["iter"]), "renders": log["renders"],
         "render_ms_mean_training": log["render_ms"], "fwd_bwd_ms_final_map": 1000 * fb,
         "proxy_prior_fit_residual_median": float(np.nanmedian(res)), "proxy_rel_depth_err_median": filled_err,
@@ -150,6 +214,10 @@ def main() -> None:
           f"{1000 * fb:.1f} ms fwd+bwd on the final map ({len(model) / fb / 1e6:.2f} M Gaussians/s)")
     print(f"  proxy depth: prior fit residual {results['proxy_prior_fit_residual_median']:.3f} (median, relative), "
           f"filled-pixel depth error {results['proxy_rel_depth_err_median']:.3f} (median, relative)")
+    print(f"  held-out PSNR against the noise-free sensor's enhanced frames {results['psnr_heldout_vs_noise_free']:.2f} dB; "
+          f"the temporal noise alone: {noise_psnr:.2f} dB (noisy vs noise-free enhanced frame)")
+    print(f"  frame-to-frame consistency of the images (GT warp): {ceiling:.2f} dB pairwise "
+          f"(a perfect static map can gain at most ~3 dB over this)")
     for msg in log["messages"]:
         print("  note:", msg)
     if a.out:

@@ -241,18 +241,34 @@ def test_bad_timestamps(tmp_path, times, kind):
     assert_not_ingested(tmp_path / "ws", res, "times.txt", f"{kind} timestamp", "frame 2")
 
 
-def test_bad_rerun_leaves_no_stale_frames(tmp_path):
+def test_bad_rerun_keeps_the_earlier_complete_ingest(tmp_path):
     make_sequence(tmp_path / "seq", n=3)
     ws = tmp_path / "ws"
     assert ingest(tmp_path / "seq", ws, "--resize", "native").exit_code == 0
+    before = {p.name: p.read_bytes() for p in (ws / "frames.json", ws / "camera.json", ws / "groundtruth.txt")}
+    raw_before = sorted((ws / "raw").iterdir())
     p = tmp_path / "seq" / "thermal" / "000001.png"
     p.write_bytes(p.read_bytes()[:300])
-    res = ingest(tmp_path / "seq", ws, "--resize", "native")
+    res = ingest(tmp_path / "seq", ws, "--resize", "native", "--force")
     assert res.exit_code != 0
-    # the earlier, complete raw/ may remain, but nothing marks the workspace as ingested
-    assert not (ws / "frames.json").exists() and not (ws / "camera.json").exists()
+    # the failed rerun touched nothing: the earlier set is complete and consistent
+    assert {n: (ws / n).read_bytes() for n in before} == before
+    assert sorted((ws / "raw").iterdir()) == raw_before
+    assert not [q for q in ws.iterdir() if ".tmp" in q.name]
     man = json.loads((ws / "manifest.json").read_text())["stages"]["ingest"]
     assert man["status"] == "failed" and "000001.png" in man["error"]
+
+
+def test_bad_kitti_rerun_keeps_the_earlier_ingest(tmp_path):
+    _, T = make_sequence(tmp_path / "seq", n=4)
+    ws = tmp_path / "ws"
+    assert ingest(tmp_path / "seq", ws, "--resize", "native").exit_code == 0
+    frames_before = (ws / "frames.json").read_bytes()
+    tj.write_kitti(tmp_path / "short.txt", T[:3])
+    res = ingest(tmp_path / "seq", ws, "--resize", "native", "--gt", tmp_path / "short.txt",
+                 "--gt-format", "kitti", "--force")
+    assert res.exit_code != 0 and "short.txt" in res.output and "3 KITTI poses for 4 frames" in res.output
+    assert (ws / "frames.json").read_bytes() == frames_before and (ws / "groundtruth.txt").exists()
 
 
 def test_bad_mask_size(tmp_path):

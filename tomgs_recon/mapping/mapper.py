@@ -65,7 +65,8 @@ class MapConfig:
     lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
     lr_opacity: float = 0.05         # graphdeco/MonoGS 0.05
     lr_quats: float = 1e-3           # graphdeco/MonoGS 1e-3
-    lr_gray: float = 0.01            # f_dc 0.0025 in SH units ≈ 7e-4 in gray; ×14 for short schedules
+    lr_gray: float = 5e-3            # f_dc 0.0025 in SH units ≈ 7e-4 in gray; ×7 for short schedules
+    #   (0.01 / 0.025 fitted each view's noise: held-out PSNR -0.4 / -0.7 dB on bench/map.py --frames 40)
     torch_threads: int = 1           # torch intra-op threads while mapping (0 = leave as is). The
     #   tensors are small and the rasterizer's numba kernels bring their own threads; on a shared
     #   2-core CPU two OpenMP threads made SSIM forward+backward 40x slower (observed 0.84 s vs 0.02 s)

@@ -124,7 +124,8 @@ def _resize(img: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np
 
 
 def _clear(ws: Workspace) -> None:
-    """Remove ingest artifacts of an earlier run, so a failure leaves no half-matching set."""
+    """Remove ingest artifacts of an earlier run (``frames.json``, the completion marker, first),
+    so an interruption while writing the new set leaves no half-matching one."""
     for p in (ws.frames_json, ws.camera_json, ws.mask_png, ws.gt_trajectory):
         p.unlink(missing_ok=True)
 
@@ -176,9 +177,9 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibra
             raise InputError(f"{cfg.mask}: mask is {m.shape[1]}x{m.shape[0]}, frames are {cal.width}x{cal.height}")
         mask = np.where(_resize(und.apply(m, nearest=True), work_size, nearest=True) > 0, 255, 0).astype(np.uint8)
 
-    _clear(ws)
     records: list[FrameRecord] = []
     first = (first_img.shape, first_img.dtype, first_src)
+    t_gt = T_wc = None
     with atomic_dir(ws.raw_dir) as tmp, Progress(console=_console, transient=True,
                                                    disable=not _console.is_terminal) as bar:
         task = bar.add_task("ingest", total=len(seq))
@@ -188,15 +189,20 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibra
             write_png(Path(tmp) / name, _resize(und.apply(img), work_size))
             records.append(FrameRecord(i, name, float(t), src, []))
             bar.advance(task)
+        if gt is not None:
+            t_gt, T_wc = gt
+            if t_gt is None:  # KITTI: index-aligned with the frames
+                if len(T_wc) != len(records):
+                    raise InputError(f"{gt_path}: {len(T_wc)} KITTI poses for {len(records)} frames")
+                t_gt = np.array([r.timestamp for r in records])
+        # Everything is validated: only now drop the earlier run's artifacts (frames.json first,
+        # whose absence marks an unfinished ingest), then commit raw/ and write the rest. A run
+        # that fails above leaves the earlier, complete ingest untouched.
+        _clear(ws)
     if mask is not None:
         write_png(ws.mask_png, mask)
     n_gt = 0
-    if gt is not None:
-        t_gt, T_wc = gt
-        if t_gt is None:  # KITTI: index-aligned with the frames
-            if len(T_wc) != len(records):
-                raise InputError(f"{gt_path}: {len(T_wc)} KITTI poses for {len(records)} frames")
-            t_gt = np.array([r.timestamp for r in records])
+    if T_wc is not None:
         traj_io.write_tum(ws.gt_trajectory, t_gt, T_wc)
         n_gt = len(T_wc)
     original = {**cal.to_dict(), "source": str(calib_path),
