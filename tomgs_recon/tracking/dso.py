@@ -125,7 +125,7 @@ def dso_step(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
     N = h * w
     disps = disps.to(torch.float64)
     coords, valid, _, _, Jz = projective_transform(poses.to(torch.float64), disps, intr.to(torch.float64),
-                                                   ii, jj, jacobian=True)
+                                                   ii, jj, jacobian=True, jacobian_i=False)
     r = target.to(torch.float64) - coords
     wt = weight.to(torch.float64) * valid[..., None] * weight_scale
     r = torch.where(valid[..., None], r, torch.zeros_like(r))

@@ -4,7 +4,10 @@ Keyframes keep their optimised pose. Every other frame t gets the se(3) interpol
 between the keyframes around it, ``exp(a log(P_t1 P_t0^-1)) P_t0`` with ``a = (tau - tau0) /
 (tau1 - tau0)`` (constant-velocity extrapolation after the last keyframe), then -- unless it is a
 frozen / no-information frame -- a motion-only refinement against both keyframes (edges
-keyframe -> frame, keyframe poses and disparities fixed), in chunks of ``chunk`` frames.
+keyframe -> frame, keyframe poses and disparities fixed), in chunks of ``chunk`` frames, with a
+weak pose prior towards the interpolation (``prior_weight``; the flow of the small keyframe-to-frame
+motions is biased short, and without the prior the refinement can end further from the truth than
+the interpolation it started from).
 A refinement whose residual is not healthy falls back to the interpolation (counted).
 """
 from __future__ import annotations
@@ -33,6 +36,11 @@ class FillerConfig:
     max_rms: float = 1.5       # grid px: refined residual above this -> keep the interpolation
     min_weight: float = 0.02   # mean grid confidence below this -> keep the interpolation
     robust_delta: float | None = 1.0
+    # pose prior towards the se(3) interpolation, prior_weight x the data term's own diagonal
+    # curvature per frame (0 = DROID's filler). Simulated 320x256 room, 120 frames, ATE % of path
+    # 0 -> 0.3 (seeds 0/1/2): smooth 0.55/1.47/1.22 -> 0.53/1.06/0.64, aggressive 1.25/2.42/1.99
+    # -> 1.18/2.49/1.35 (project bench; 0.6 and 1.0 gave similar sums but hurt smooth seed 0)
+    prior_weight: float = 0.3
 
 
 def interpolate_poses(kf_frames: np.ndarray, kf_poses: torch.Tensor, timestamps: np.ndarray,
@@ -102,7 +110,8 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
             out = op.step(sl_i, sl_j, coords.to(torch.float32))
             poses_f = motion_only_ba(graph.poses, graph.disps, poses_f, graph.intr, out.target, out.weight,
                                      ii, jj, iters=cfg.ba_iters, lm=cfg.lm, ep=cfg.ep,
-                                     robust_delta=cfg.robust_delta)
+                                     robust_delta=cfg.robust_delta, prior=interp[sel],
+                                     prior_weight=cfg.prior_weight)
         # health check per frame
         allp = torch.cat([graph.poses, poses_f])
         coords, valid = projective_transform(allp, dd, graph.intr, ii, jj + graph.K)

@@ -59,6 +59,20 @@ def _pool(x: np.ndarray, h: int, w: int) -> np.ndarray:
     return x.reshape((h, 8, w, 8) + x.shape[2:]).sum(axis=(1, 3))
 
 
+_GRIDS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cached float32 pixel coordinates (yy, xx) of an (H, W) image (read-only)."""
+    g = _GRIDS.get((H, W))
+    if g is None:
+        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        yy.setflags(write=False)
+        xx.setflags(write=False)
+        g = _GRIDS[(H, W)] = (yy, xx)
+    return g
+
+
 def remove_static_pattern(images: np.ndarray, sigma: float = 4.0, max_samples: int = 100,
                           min_frames: int = 20) -> tuple[np.ndarray, float]:
     """Subtract the camera-fixed pattern (microbolometer FPN: column stripes, pixel offsets) from
@@ -110,7 +124,7 @@ class DenseFlow:
         back by ``init``: f(x) = r(x) + init(x + r(x)). Anything fixed to the sensor (pattern
         noise) no longer sits at zero residual, so it stops pulling the flow towards zero."""
         H, W = a.shape
-        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        yy, xx = _pixel_grid(H, W)
         warped = cv2.remap(b, xx + init[..., 0], yy + init[..., 1], cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
         r = self.flow(a, warped)
@@ -120,25 +134,34 @@ class DenseFlow:
         return np.stack([r[..., 0] + ix, r[..., 1] + iy], -1).astype(np.float32)
 
     @staticmethod
-    def gradient_magnitude(img: np.ndarray, sigma: float) -> np.ndarray:
-        g = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma) if sigma > 0 else img.astype(np.float32)
+    def blurred(img: np.ndarray, sigma: float) -> np.ndarray:
+        """Float32 Gaussian pre-blur of a frame (the confidence terms' input)."""
+        return cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma) if sigma > 0 else img.astype(np.float32)
+
+    @staticmethod
+    def gradient_magnitude(img: np.ndarray, sigma: float, blurred: np.ndarray | None = None) -> np.ndarray:
+        g = DenseFlow.blurred(img, sigma) if blurred is None else blurred
         gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
         gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
         return np.sqrt(gx * gx + gy * gy)
 
     def confidence(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray, grad_a: np.ndarray,
                    mask_a: np.ndarray | None, mask_b: np.ndarray | None,
-                   back: np.ndarray | None = None) -> np.ndarray:
-        """Per-pixel confidence (H, W) in [0, 1] of ``flow`` from ``a`` to ``b``."""
+                   back: np.ndarray | None = None,
+                   blurred: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """Per-pixel confidence (H, W) in [0, 1] of ``flow`` from ``a`` to ``b``; ``blurred``:
+        the frames' :meth:`blurred` images when the caller caches them."""
         cfg = self.cfg
         H, W = a.shape
-        yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+        yy, xx = _pixel_grid(H, W)
         mx = xx + flow[..., 0]
         my = yy + flow[..., 1]
         inside = ((mx >= cfg.border) & (mx <= W - 1 - cfg.border) & (my >= cfg.border)
                   & (my <= H - 1 - cfg.border)).astype(np.float32)
-        fa = cv2.GaussianBlur(a.astype(np.float32), (0, 0), cfg.blur_sigma)
-        fb = cv2.GaussianBlur(b.astype(np.float32), (0, 0), cfg.blur_sigma)
+        if blurred is None:
+            fa, fb = self.blurred(a, cfg.blur_sigma), self.blurred(b, cfg.blur_sigma)
+        else:
+            fa, fb = blurred
         warped = cv2.remap(fb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         photo = np.exp(-((fa - warped) / cfg.photo_sigma) ** 2)
         g2 = grad_a * grad_a
@@ -164,8 +187,13 @@ def pool_to_grid(flow: np.ndarray, conf: np.ndarray, h: int, w: int) -> tuple[np
     Returns the grid target coordinates (h, w, 2) (cell centre + mean flow / 8) and the grid
     confidence (h, w) = mean pixel confidence of the block.
     """
-    wsum = _pool(conf, h, w)
-    fsum = _pool(flow * conf[..., None], h, w)
+    from tomgs_recon.tracking.kernels import pool_flow
+
+    if flow.dtype == np.float32 and conf.dtype == np.float32 and flow.ndim == 3 and flow.shape[2] == 2:
+        wsum, fsum = pool_flow(flow, conf, h, w)
+    else:
+        wsum = _pool(conf, h, w)
+        fsum = _pool(flow * conf[..., None], h, w)
     fmean = fsum / np.maximum(wsum, 1e-9)[..., None]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     target = np.stack([xx, yy], -1) + fmean / 8.0
@@ -194,6 +222,7 @@ class FlowOperator(UpdateOperator):
         self.images: dict[int, np.ndarray] = {}
         self.inputs: dict[int, np.ndarray] = {}
         self.grads: dict[int, np.ndarray] = {}
+        self.blurs: dict[int, np.ndarray] = {}
         self.mask: np.ndarray | None = None
         self.cache: dict[tuple[int, int], dict] = {}
         self.flow_calls = 0
@@ -205,7 +234,8 @@ class FlowOperator(UpdateOperator):
             img = np.ascontiguousarray(img, dtype=np.uint8)
             self.images[int(k)] = img
             self.inputs[int(k)] = self.engine.prepare(img)
-            self.grads[int(k)] = DenseFlow.gradient_magnitude(img, self.cfg.blur_sigma)
+            self.blurs[int(k)] = DenseFlow.blurred(img, self.cfg.blur_sigma)
+            self.grads[int(k)] = DenseFlow.gradient_magnitude(img, self.cfg.blur_sigma, self.blurs[int(k)])
 
     def remove_frames(self, ids) -> None:
         ids = {int(k) for k in ids}
@@ -213,6 +243,7 @@ class FlowOperator(UpdateOperator):
             self.images.pop(k, None)
             self.inputs.pop(k, None)
             self.grads.pop(k, None)
+            self.blurs.pop(k, None)
         for key in [e for e in self.cache if e[0] in ids or e[1] in ids]:
             del self.cache[key]
 
@@ -249,7 +280,7 @@ class FlowOperator(UpdateOperator):
                 rev = self.cache.get((j, i))
                 back = rev["flow"] if rev is not None else None
                 conf = self.engine.confidence(self.images[i], self.images[j], c["flow"], self.grads[i],
-                                              self.mask, self.mask, back)
+                                              self.mask, self.mask, back, (self.blurs[i], self.blurs[j]))
                 c["target"], c["weight"] = pool_to_grid(c["flow"], conf, h, w)
                 c["fresh"] = False
             tgt[e] = c["target"]

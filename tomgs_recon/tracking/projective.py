@@ -56,13 +56,37 @@ def relative_poses(poses: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor) -> t
     return poses[jj] @ se3_inv(poses[ii])
 
 
+def _reproject_fast(poses, disps, intr, ii, jj):
+    """coords, valid of :func:`projective_transform` (float64 CPU) by the fused numba kernel."""
+    from tomgs_recon.tracking.kernels import reproject
+
+    K, h, w = disps.shape
+    N, E = h * w, ii.numel()
+    g = coords_grid(h, w, torch.float64)
+    xn = ((g[..., 0] - intr[2]) / intr[0]).reshape(N).contiguous().numpy()
+    yn = ((g[..., 1] - intr[3]) / intr[1]).reshape(N).contiguous().numpy()
+    Tji = relative_poses(poses, ii, jj).contiguous()
+    coords = torch.empty(E, h, w, 2, dtype=torch.float64)
+    valid = torch.empty(E, h, w, dtype=torch.bool)
+    reproject(Tji.numpy(), disps.reshape(K, N).contiguous().numpy(), ii.numpy().astype("int64"), xn, yn,
+              intr.contiguous().numpy(), coords.numpy().reshape(E, N, 2), valid.numpy().reshape(E, N))
+    return coords, valid
+
+
 def projective_transform(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor,
-                         ii: torch.Tensor, jj: torch.Tensor, jacobian: bool = False):
+                         ii: torch.Tensor, jj: torch.Tensor, jacobian: bool = False,
+                         jacobian_i: bool = True):
     """Reproject keyframe ``ii[e]``'s grid into keyframe ``jj[e]``.
 
     Returns ``coords (E, h, w, 2)``, ``valid (E, h, w)`` (both depths > MIN_DEPTH) and, with
-    ``jacobian``, ``Ji, Jj (E, h, w, 2, 6)`` and ``Jz (E, h, w, 2)`` (d coords / d disparity of i).
+    ``jacobian``, ``Ji, Jj (E, h, w, 2, 6)`` and ``Jz (E, h, w, 2)`` (d coords / d disparity of i);
+    ``Ji`` is None when ``jacobian_i`` is False (callers that derive it from ``J_j``).
+    Without Jacobians, float64 CPU inputs go through the fused kernel :func:`.kernels.reproject`.
     """
+    if (not jacobian and poses.dtype == torch.float64 and disps.dtype == torch.float64
+            and intr.dtype == torch.float64 and poses.device.type == "cpu" and disps.device.type == "cpu"
+            and not poses.requires_grad and not disps.requires_grad):
+        return _reproject_fast(poses, disps, intr, ii, jj)
     X0 = iproj(disps[ii], intr)                       # E h w 4
     Tji = relative_poses(poses, ii, jj)               # E 4 4
     X1 = torch.einsum("eab,ehwb->ehwa", Tji, X0)
@@ -82,8 +106,10 @@ def projective_transform(poses: torch.Tensor, disps: torch.Tensor, intr: torch.T
     Jv = torch.stack([zero, fy * Wh * iz, -fy * y * Wh * iz, -fy * (1 + y * y), fy * x * y, fy * x], -1)
     Jj = torch.stack([Ju, Jv], -2)                    # E h w 2 6
     E_, h_, w_ = Jj.shape[:3]
-    Ad = se3_adjoint(Tji)                             # E 6 6
-    Ji = -torch.bmm(Jj.reshape(E_, -1, 6), Ad).reshape(Jj.shape)
+    Ji = None
+    if jacobian_i:
+        Ad = se3_adjoint(Tji)                             # E 6 6
+        Ji = -torch.bmm(Jj.reshape(E_, -1, 6), Ad).reshape(Jj.shape)
     t = Tji[:, :3, 3]                                 # d X1 / d d = translation of T_ji
     tx, ty, tz = (t[:, k, None, None] for k in range(3))
     Jz = torch.stack([fx * iz * (tx - x * tz), fy * iz * (ty - y * tz)], -1)
