@@ -34,14 +34,14 @@ def _psnr(a, b):
     return float(-10 * np.log10(np.mean((np.clip(a, 0, 1) - b) ** 2)))
 
 
-@pytest.fixture(scope="module")
-def short_run():
+@pytest.fixture(scope="module", params=[1, 2], ids=["full-size", "coarse-to-fine"])
+def short_run(request):
     torch.manual_seed(0)
     img, depth, T_cw, cam, _ = _sequence(n=16, w=64, h=48)
     kf = [i for i in range(len(img)) if i % 5 != 0][::2]            # 7 keyframes, none held out
     cfg = MapConfig(backend=_backend(), init_iterations=40, iters_per_keyframe=6, final_iterations=50,
                     views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
-                    spawn_downsample_first=4, spawn_downsample=8)
+                    spawn_downsample_first=4, spawn_downsample=8, coarse_factor=request.param)
     model, log = train_map(img[kf], T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg, progress=False)
     return img, T_cw, cam, kf, model, log
 
@@ -63,6 +63,23 @@ def test_short_run_lowers_loss_and_reaches_psnr(short_run):
     assert log["keyframes_used"][0] == 0
     assert log["render_ms"] > 0 and log["renders"] > 0
     assert any("densify" in e for e in log["events"])
+
+
+def test_coarse_training_data_and_camera():
+    """coarse_factor=2: half-size images (area average), proxy depth and camera with the pixel-centre
+    convention (a point projecting to full-size pixel (u, v) lands on ((u + 0.5) / 2 - 0.5, ...))."""
+    from tomgs_recon.mapping.mapper import Mapper
+    img, depth, T_cw, cam, _ = _sequence(n=3, w=64, h=48)
+    m = Mapper(img, T_cw, depth, np.ones_like(depth, bool), cam, MapConfig(backend=_backend(), coarse_factor=2))
+    co = m._coarse
+    assert co["img"].shape == (3, 24, 32) and co["proxy"].shape == (3, 24, 32)
+    np.testing.assert_allclose(co["img"][1, 3, 5].item(), img[1, 6:8, 10:12].mean(), atol=1e-6)
+    c2 = co["cam"]
+    X = np.array([0.3, -0.2, 2.0])
+    u, v = cam.fx * X[0] / X[2] + cam.cx, cam.fy * X[1] / X[2] + cam.cy
+    u2, v2 = c2.fx * X[0] / X[2] + c2.cx, c2.fy * X[1] / X[2] + c2.cy
+    np.testing.assert_allclose([u2, v2], [(u + 0.5) / 2 - 0.5, (v + 0.5) / 2 - 0.5], atol=1e-9)
+    assert Mapper(img, T_cw, depth, np.ones_like(depth, bool), cam, MapConfig(coarse_factor=1))._coarse is None
 
 
 def test_keyframe_test_and_window_rules():

@@ -26,6 +26,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
@@ -42,8 +43,9 @@ class MapConfig:
     so that a 240-frame 320x256 sequence maps in <= 10 min on 2 cores (the scaling is stated)."""
 
     backend: str = "auto"            # rasterizer backend: auto | cpu | torch | gsplat
-    init_iterations: int = 100       # first keyframe (MonoGS 1050 at initialisation; ~1/10)
-    iters_per_keyframe: int = 15     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/4)
+    init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
+    iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
+    #   at 1/coarse_factor resolution (each ~3x cheaper than full size at 320x256)
     final_iterations: int = 600      # refinement over all keyframes (MonoGS/Splat-SLAM 26000; ~1/40)
     window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
     views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
@@ -60,6 +62,11 @@ class MapConfig:
     spawn_depth_tol: float = 0.1     # ... and |rendered − proxy| depth below this fraction
     densify_every: int = 100         # AbsGS densify/prune interval 100 (MonoGS 150)
     densify_from: int = 50           # first densify after this many iterations
+    final_densify_fraction: float = 0.5  # densify/prune during this first part of the refinement
+    coarse_factor: int = 2           # >1: the per-keyframe iterations render at 1/f resolution
+    #   (images INTER_AREA, proxy depth nearest); the refinement always renders full size.
+    #   bench/map.py --frames 40: f=2 with 2x the iterations 27.9 dB held-out in 50 s of keyframe
+    #   mapping vs f=1 27.7 dB in 81 s
     visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
     lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
     lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
@@ -170,6 +177,7 @@ class Mapper:
         self.centres = -np.einsum("kji,kj->ki", self.T_cw[:, :3, :3], self.T_cw[:, :3, 3])
         self.extent = scene_extent(self.T_cw, self.proxy_np, self.valid_np)
         self.median_depth = np.array([np.median(p[v]) if v.any() else 1.0 for p, v in zip(self.proxy_np, self.valid_np)])
+        self._coarse = self._make_coarse(max(int(cfg.coarse_factor), 1))
         self.total_planned = cfg.init_iterations + max(n - 1, 0) * cfg.iters_per_keyframe + cfg.final_iterations
         self.model = GaussianModel.empty().to(self.device)
         self.strategy = AbsGSStrategy(cfg.strategy)
@@ -190,6 +198,24 @@ class Mapper:
         self.renders = 0
 
     # --- helpers ------------------------------------------------------------------------
+    def _make_coarse(self, f: int) -> dict | None:
+        """Images, proxy depth, valid and mask at 1/f resolution (and their camera), or None."""
+        if f <= 1:
+            return None
+        n, h, w = self.img_np.shape
+        wc, hc = w // f, h // f
+        cam = self.cam.resized(wc, hc)
+        img = np.stack([cv2.resize(im, (wc, hc), interpolation=cv2.INTER_AREA) for im in self.img_np])
+        prox = np.stack([cv2.resize(p, (wc, hc), interpolation=cv2.INTER_NEAREST) for p in self.proxy_np])
+        val = np.stack([cv2.resize(v.astype(np.uint8), (wc, hc), interpolation=cv2.INTER_NEAREST) > 0
+                        for v in self.valid_np]) & (prox > 0)
+        pm = None
+        if self.pixel_mask is not None:
+            pm = torch.as_tensor(cv2.resize(self.pixel_mask.cpu().numpy().astype(np.uint8), (wc, hc),
+                                            interpolation=cv2.INTER_NEAREST) > 0).to(self.device)
+        t = lambda a: torch.as_tensor(a).to(self.device)  # noqa: E731
+        return {"cam": cam, "img": t(img), "proxy": t(prox), "valid": t(val), "mask": pm}
+
     def _lrs(self, it: int) -> dict[str, float]:
         c = self.cfg
         frac = min(it / max(self.total_planned, 1), 1.0)
@@ -202,13 +228,14 @@ class Mapper:
         for g in self.opt.param_groups:
             g["lr"] = lrs[g["name"]]
 
-    def render(self, k: int, grad: bool = True):
+    def render(self, k: int, grad: bool = True, cam: PinholeCamera | None = None):
         m = self.model
+        cam = cam or self.cam
         t0 = time.perf_counter()
         ctx = torch.enable_grad() if grad else torch.no_grad()
         with ctx:
-            out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, self.T_cw[k], self.K,
-                            self.cam.width, self.cam.height, backend=self.backend, bg=self.cfg.bg)
+            out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, self.T_cw[k], cam.K,
+                            cam.width, cam.height, backend=self.backend, bg=self.cfg.bg)
         self.render_seconds += time.perf_counter() - t0
         self.renders += 1
         return out
@@ -238,10 +265,13 @@ class Mapper:
         self.opt.zero_grad(set_to_none=True)
         outs, parts = [], []
         total = 0.0
+        co = self._coarse if self.phase == "map" else None
+        cam = co["cam"] if co else self.cam
+        img, prox, val, pm = ((co["img"], co["proxy"], co["valid"], co["mask"]) if co else
+                              (self.img, self.proxy, self.valid, self.pixel_mask))
         for k in views:
-            out = self.render(k)
-            loss, p = mapping_loss(out.gray, out.depth, self.img[k], self.proxy[k], self.valid[k], self.cfg.loss,
-                                   pixel_mask=self.pixel_mask)
+            out = self.render(k, cam=cam)
+            loss, p = mapping_loss(out.gray, out.depth, img[k], prox[k], val[k], self.cfg.loss, pixel_mask=pm)
             total = total + loss
             outs.append(out)
             parts.append(p)
@@ -255,7 +285,7 @@ class Mapper:
         total.backward()
         self.render_seconds += time.perf_counter() - t0
         for o in outs:
-            self.strategy.accumulate_render(o, self.cam.width, self.cam.height)
+            self.strategy.accumulate_render(o, cam.width, cam.height)
         self.opt.step()
         with torch.no_grad():
             self.model.gray.clamp_(0.0, 1.0)
@@ -372,7 +402,7 @@ class Mapper:
                 checkpoint_cb(self.state_dict())
         while self.phase == "final" and self.final_iter < c.final_iterations:
             view = [int(self.rng.choice(self.kept))]
-            dens = self.final_iter < c.final_iterations // 2
+            dens = self.final_iter < int(c.final_iterations * c.final_densify_fraction)
             self._step(view, iso=False, densify_ok=dens)
             self.final_iter += 1
             adv()
