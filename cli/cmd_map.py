@@ -13,9 +13,10 @@ from tomgs_cli.common import cli_errors, print_result
 def command(
     ws: Path = typer.Argument(..., help="workspace folder"),
     backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
-    iterations: Optional[int] = typer.Option(None, "--iterations", help="optimisation iterations per new keyframe (default 15)"),
-    init_iterations: Optional[int] = typer.Option(None, "--init-iterations", help="iterations on the first keyframe (default 100)"),
-    final_iterations: Optional[int] = typer.Option(None, "--final-iterations", help="refinement iterations over all keyframes (default 600)"),
+    iterations: Optional[int] = typer.Option(None, "--iterations", help="optimisation iterations per new keyframe (default 30, at 1/--coarse resolution)"),
+    init_iterations: Optional[int] = typer.Option(None, "--init-iterations", help="iterations on the first keyframe (default 200)"),
+    final_iterations: Optional[int] = typer.Option(None, "--final-iterations", help="refinement iterations over all keyframes (default 1000)"),
+    coarse: Optional[int] = typer.Option(None, "--coarse", help="keyframe iterations render at 1/N resolution (default 2; 1 = full size)"),
     max_gaussians: Optional[int] = typer.Option(None, "--max-gaussians", help="cap on the number of Gaussians (default 300000)"),
     no_prior: bool = typer.Option(False, "--no-prior", help="ignore WS/priors (proxy depth = tracked depth, high-error pixels masked)"),
     no_covis: bool = typer.Option(False, "--no-covis-filter", help="keep every tracker keyframe"),
@@ -34,6 +35,10 @@ def command(
         mc.init_iterations = init_iterations
     if final_iterations is not None:
         mc.final_iterations = final_iterations
+    if coarse is not None:
+        if coarse < 1:
+            raise ValueError(f"--coarse {coarse}: must be >= 1")
+        mc.coarse_factor = coarse
     if max_gaussians is not None:
         mc.strategy.max_gaussians = max_gaussians
     cfg = MapStageConfig(use_prior=not no_prior, mapper=mc)

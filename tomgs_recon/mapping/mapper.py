@@ -46,7 +46,7 @@ class MapConfig:
     init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
     iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
     #   at 1/coarse_factor resolution (each ~3x cheaper than full size at 320x256)
-    final_iterations: int = 600      # refinement over all keyframes (MonoGS/Splat-SLAM 26000; ~1/40)
+    final_iterations: int = 1000     # refinement over all keyframes (MonoGS/Splat-SLAM 26000; ~1/26)
     window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
     views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
     random_past: int = 1             # random older keyframes per iteration (MonoGS 2)
@@ -62,7 +62,9 @@ class MapConfig:
     spawn_depth_tol: float = 0.1     # ... and |rendered − proxy| depth below this fraction
     densify_every: int = 100         # AbsGS densify/prune interval 100 (MonoGS 150)
     densify_from: int = 50           # first densify after this many iterations
-    final_densify_fraction: float = 0.5  # densify/prune during this first part of the refinement
+    final_densify_fraction: float = 0.0  # densify/prune during this first part of the refinement
+    #   (MonoGS's colour refinement does not densify). bench/map.py 240 frames: 0.5 + 600 its
+    #   24.3 dB, 105k Gaussians, 452 s; 0 + 1000 its 25.4 dB, 69k Gaussians, 592 s (load ~3)
     coarse_factor: int = 2           # >1: the per-keyframe iterations render at 1/f resolution
     #   (images INTER_AREA, proxy depth nearest); the refinement always renders full size.
     #   bench/map.py --frames 40: f=2 with 2x the iterations 27.9 dB held-out in 50 s of keyframe
