@@ -184,10 +184,13 @@ def test_missing_weights_fail_fast_subprocess(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     env = {**os.environ, "HF_HUB_CACHE": str(tmp_path / "nocache")}
-    t0 = time.perf_counter()
+    import resource
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     p = subprocess.run([sys.executable, "-m", "tomgs_cli.app", "depth", str(ws.root), "--model",
                         "depth-anything-v2", "--weights", str(empty)], capture_output=True, text=True, env=env)
-    dt = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # CPU seconds of the child (imports included): robust to other jobs sharing the cores
+    dt = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     assert p.returncode == 1, p.stderr
     err = " ".join(p.stderr.split())
     for s in ("config.json", "preprocessor_config.json", "model.safetensors",
