@@ -11,10 +11,13 @@ Loop (poses fixed, no pose refinement):
    (:func:`update_window`: overlap-coefficient cutoff, then DSO-style distance criterion).
 3. ``iters_per_keyframe`` optimisation iterations; each renders ``views_per_iter`` window keyframes
    (the newest always) plus ``random_past`` random older keyframes and minimises eq. (11) plus the
-   isotropic regulariser; AbsGS densify/prune every ``densify_every`` iterations.
+   isotropic regulariser; AbsGS densify/prune every ``densify_every`` iterations. With
+   ``coarse_factor`` f > 1 these iterations render at 1/f resolution against area-averaged images
+   (coarse-to-fine: each costs ~1/3 at f = 2, so twice as many fit the same time).
 4. After the keyframe's iterations: window visibility, MonoGS observation-count prune.
 5. ``final_iterations`` refinement iterations over all kept keyframes (one random view each, no
-   isotropic term, densification during the first half), as MonoGS/Splat-SLAM colour refinement.
+   isotropic term, full resolution; densification only during the first ``final_densify_fraction``,
+   default none), as MonoGS/Splat-SLAM colour refinement.
 
 The loop is a resumable state machine: :meth:`Mapper.state_dict` holds everything needed to
 continue bit-for-bit in spirit (model, Adam state, strategy statistics, window, progress, RNG
