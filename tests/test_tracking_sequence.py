@@ -31,6 +31,43 @@ def seq():
     return s, np.stack(enhance_sequence(list(s.raw)))
 
 
+def _textured_pair(seed=0, shift=(3.0, -2.0)):
+    import cv2
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur((rng.random((64, 80)) * 255).astype(np.float32), (0, 0), 2.0)
+    img = ((img - img.min()) / (img.max() - img.min()) * 255).astype(np.uint8)
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    return img, cv2.warpAffine(img, M, (80, 64), borderMode=cv2.BORDER_REFLECT)
+
+
+def test_dis_flow_does_not_depend_on_call_history():
+    """OpenCV's DIS reuses the last given initial flow when a call has none: DenseFlow.flow
+    always passes one, so a flow equals the one a fresh engine computes."""
+    img, moved = _textured_pair()
+    other, other2 = _textured_pair(1, (-6.0, 5.0))
+    fresh = DenseFlow(FlowOperatorConfig()).flow(img, moved)
+    eng = DenseFlow(FlowOperatorConfig())
+    eng.flow(other, other2, np.full(other.shape + (2,), 7.0, np.float32))
+    assert np.array_equal(eng.flow(img, moved), fresh)
+
+
+def test_threaded_flow_operator_equals_sequential():
+    import torch
+    from tomgs_recon.tracking.flow_operator import FlowOperator
+    imgs = [_textured_pair(0, (2.0 * k, -1.0 * k))[1] for k in range(4)]
+    yy, xx = np.mgrid[0:8, 0:10].astype(np.float32)
+    outs = []
+    for threads in (1, 2):
+        op = FlowOperator(FlowOperatorConfig(threads=threads))
+        op.add_frames(list(range(4)), np.stack(imgs))
+        ii = torch.tensor([0, 1, 1, 2, 2, 3, 3, 0])
+        jj = torch.tensor([1, 0, 2, 1, 3, 2, 0, 3])
+        c1 = torch.from_numpy(np.stack([np.stack([xx, yy], -1)] * 8))
+        outs.append(op.step(ii, jj, c1))
+        assert op.flow_calls == 8
+    assert torch.equal(outs[0].target, outs[1].target) and torch.equal(outs[0].weight, outs[1].weight)
+
+
 @pytest.fixture(scope="module")
 def tracked(seq):
     s, e = seq

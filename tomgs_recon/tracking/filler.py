@@ -39,7 +39,8 @@ class FillerConfig:
     # pose prior towards the se(3) interpolation, prior_weight x the data term's own diagonal
     # curvature per frame (0 = DROID's filler). Simulated 320x256 room, 120 frames, ATE % of path
     # 0 -> 0.3 (seeds 0/1/2): smooth 0.55/1.47/1.22 -> 0.53/1.06/0.64, aggressive 1.25/2.42/1.99
-    # -> 1.18/2.49/1.35 (project bench; 0.6 and 1.0 gave similar sums but hurt smooth seed 0)
+    # -> 1.18/2.49/1.35 (project bench; 0.6 and 1.0 gave similar sums but hurt smooth seed 0;
+    # measured before the DIS initial-flow fix in flow_operator.DenseFlow.flow)
     prior_weight: float = 0.3
 
 

@@ -16,6 +16,7 @@ edge and re-estimated only when the reprojection moved by more than ``refine_thr
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -51,6 +52,9 @@ class FlowOperatorConfig:
     fb_sigma: float = 0.7           # px: forward-backward error scale of the confidence
     blur_sigma: float = 2.0         # px: Gaussian pre-blur of the frames for the confidence terms
     border: int = 2                 # px: targets closer than this to the border get weight 0
+    threads: int = 2                # edges estimated concurrently (Python threads, one DIS
+                                    # instance each; OpenCV releases the GIL). Results do not
+                                    # depend on it: every edge's flow is computed on its own
 
 
 def _pool(x: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -115,8 +119,16 @@ class DenseFlow:
         return np.clip(128.0 + cfg.highpass_gain * f, 0, 255).round().astype(np.uint8)
 
     def flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
-        """Flow (H, W, 2) float32 taking pixels of ``a`` to ``b`` (optionally from ``init``)."""
-        f = None if init is None else np.ascontiguousarray(init, dtype=np.float32).copy()
+        """Flow (H, W, 2) float32 taking pixels of ``a`` to ``b`` (from ``init``, default zero).
+
+        The initial flow is always passed explicitly: OpenCV's DIS keeps the initial flow of its
+        last call that had one in internal buffers and reuses it when ``calc`` is given none, so a
+        call without one would start from an unrelated earlier flow (e.g. the motion filter's) and
+        its result would depend on the call history (measured: up to 12 px on the same pair)."""
+        if init is None:
+            f = np.zeros(a.shape + (2,), np.float32)
+        else:
+            f = np.ascontiguousarray(init, dtype=np.float32).copy()
         return self.dis.calc(a, b, f)
 
     def residual_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
@@ -226,6 +238,33 @@ class FlowOperator(UpdateOperator):
         self.mask: np.ndarray | None = None
         self.cache: dict[tuple[int, int], dict] = {}
         self.flow_calls = 0
+        self._pool: ThreadPoolExecutor | None = None
+        self._engines = [self.engine]
+
+    def _map(self, fn, items: list) -> list:
+        """``[fn(engine, item) for item in items]``, split over ``cfg.threads`` threads in fixed
+        contiguous chunks, each chunk with its own DIS engine (same results as sequential)."""
+        n = min(max(1, int(self.cfg.threads)), len(items))
+        if n <= 1:
+            return [fn(self.engine, it) for it in items]
+        while len(self._engines) < n:
+            self._engines.append(DenseFlow(self.cfg))
+        if self._pool is None or self._pool._max_workers < n:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+            self._pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="tio-flow")
+        bounds = np.linspace(0, len(items), n + 1).round().astype(int)
+
+        def run(k):
+            eng = self._engines[k]
+            return [fn(eng, it) for it in items[bounds[k]:bounds[k + 1]]]
+
+        return [r for part in self._pool.map(run, range(n)) for r in part]
+
+    def __del__(self):
+        pool = getattr(self, "_pool", None)
+        if pool is not None:
+            pool.shutdown(wait=False)
 
     def add_frames(self, ids, images_u8, mask=None) -> None:
         if mask is not None:
@@ -251,38 +290,48 @@ class FlowOperator(UpdateOperator):
         for i, j in zip(ii.tolist(), jj.tolist()):
             self.cache.pop((int(i), int(j)), None)
 
-    def _estimate(self, i: int, j: int, c1: np.ndarray) -> dict:
+    def _estimate(self, i: int, j: int, c1: np.ndarray, engine: DenseFlow | None = None) -> dict:
+        engine = engine or self.engine
         a, b = self.inputs[i], self.inputs[j]
         H, W = a.shape
         init = grid_flow_to_full(c1, H, W)
         if self.cfg.warp_init:
-            f = self.engine.residual_flow(a, b, init)
+            f = engine.residual_flow(a, b, init)
         else:
-            f = self.engine.flow(a, b, init)
-        self.flow_calls += 1
+            f = engine.flow(a, b, init)
         return {"init": c1.copy(), "flow": f, "fresh": True}
+
+    def _measure(self, engine: DenseFlow, i: int, j: int, c: dict, h: int, w: int) -> None:
+        """Confidence and grid pooling of edge (i, j)'s cached flow ``c`` (in place)."""
+        rev = self.cache.get((j, i))
+        back = rev["flow"] if rev is not None else None
+        conf = engine.confidence(self.images[i], self.images[j], c["flow"], self.grads[i],
+                                 self.mask, self.mask, back, (self.blurs[i], self.blurs[j]))
+        c["target"], c["weight"] = pool_to_grid(c["flow"], conf, h, w)
+        c["fresh"] = False
 
     def step(self, ii, jj, coords1) -> UpdateOut:
         E = ii.numel()
         h, w = coords1.shape[1:3]
         c1_all = coords1.detach().cpu().numpy().astype(np.float32)
         pairs = [(int(a), int(b)) for a, b in zip(ii.tolist(), jj.tolist())]
+        todo: dict[tuple[int, int], int] = {}        # edge -> row of its reprojection
         for e, (i, j) in enumerate(pairs):
             c = self.cache.get((i, j))
             move = np.inf if c is None else float(np.abs(c["init"] - c1_all[e]).mean())
-            if move > self.cfg.refine_thresh:
-                self.cache[(i, j)] = self._estimate(i, j, c1_all[e])
+            if move > self.cfg.refine_thresh and (i, j) not in todo:
+                todo[(i, j)] = e
+        keys = list(todo)
+        done = self._map(lambda eng, k: self._estimate(k[0], k[1], c1_all[todo[k]], eng), keys)
+        self.cache.update(zip(keys, done))
+        self.flow_calls += len(keys)
+        # confidences once every flow of this step is in (they read the reverse edge's flow)
+        stale = sorted({p for p in pairs if self.cache[p]["fresh"] or "target" not in self.cache[p]})
+        self._map(lambda eng, k: self._measure(eng, k[0], k[1], self.cache[k], h, w), stale)
         tgt = np.zeros((E, h, w, 2), np.float32)
         wgt = np.zeros((E, h, w), np.float32)
         for e, (i, j) in enumerate(pairs):
             c = self.cache[(i, j)]
-            if c["fresh"] or "target" not in c:
-                rev = self.cache.get((j, i))
-                back = rev["flow"] if rev is not None else None
-                conf = self.engine.confidence(self.images[i], self.images[j], c["flow"], self.grads[i],
-                                              self.mask, self.mask, back, (self.blurs[i], self.blurs[j]))
-                c["target"], c["weight"] = pool_to_grid(c["flow"], conf, h, w)
-                c["fresh"] = False
             tgt[e] = c["target"]
             wgt[e] = c["weight"]
         target = torch.from_numpy(tgt)

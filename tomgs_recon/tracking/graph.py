@@ -147,8 +147,9 @@ class FactorGraph:
         sl_i = torch.tensor([self.slots[k] for k in ii.tolist()], dtype=torch.long)
         sl_j = torch.tensor([self.slots[k] for k in jj.tolist()], dtype=torch.long)
         out = self.op.step(sl_i, sl_j, coords.to(torch.float32))
+        tgt64, wgt64 = out.target.to(torch.float64), out.weight.to(torch.float64)
         for e, edge in enumerate(self.edges):
-            self.last_meas[edge] = (out.target[e].to(torch.float64), out.weight[e].to(torch.float64))
+            self.last_meas[edge] = (tgt64[e], wgt64[e])
         eta = None
         if out.eta is not None:
             eta = torch.zeros(self.K, self.h, self.w, dtype=torch.float64)
@@ -157,7 +158,7 @@ class FactorGraph:
             cnt.index_add_(0, ii, torch.ones(ii.numel(), dtype=torch.float64))
             eta = eta / cnt.clamp_min(1)[:, None, None]
             eta = 0.2 * eta + 1e-7
-        return ii, jj, out.target.to(torch.float64), out.weight.to(torch.float64), eta
+        return ii, jj, tgt64, wgt64, eta
 
     def measurements(self, t0: int, ii, jj, target, weight):
         """Active measurements plus inactive ones with both endpoints >= t0 - 3."""

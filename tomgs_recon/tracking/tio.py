@@ -41,9 +41,11 @@ class TrackerConfig:
     flow: FlowOperatorConfig = field(default_factory=FlowOperatorConfig)
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
-    # filler: 12 motion-only updates per chunk (GlORIE-SLAM's value; DROID uses 6): on the simulated
-    # aggressive 320x256 sequence ATE 1.43 -> 1.25 % of the path, smooth unchanged (project bench)
-    filler: FillerConfig = field(default_factory=lambda: FillerConfig(updates=12))
+    # filler: DROID's 6 motion-only updates per chunk. 12 (GlORIE-SLAM's value) helped before the
+    # filler's pose prior (aggressive seed 0: 1.43 -> 1.25 % of the path); with the prior the
+    # refinement is at its fixed point after 6 and 12 gives the same ATE on seeds 0-2 of both
+    # simulated motions (320x256, 120 frames; project bench)
+    filler: FillerConfig = field(default_factory=FillerConfig)
     dso: DSOConfig = field(default_factory=DSOConfig)
     failure: FailureConfig = field(default_factory=FailureConfig)
 
