@@ -68,6 +68,45 @@ def test_threaded_flow_operator_equals_sequential():
     assert torch.equal(outs[0].target, outs[1].target) and torch.equal(outs[0].weight, outs[1].weight)
 
 
+def test_global_shift_start_recovers_motion_beyond_dis_reach():
+    """DIS from a zero start fails on a 30 px motion (its pyramid reaches ~20 px at this size);
+    the phase-correlation start (FlowOperatorConfig.global_init) brings it within reach."""
+    import cv2
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur((rng.random((128, 160)) * 255).astype(np.float32), (0, 0), 2.0)
+    img = ((img - img.min()) / (img.max() - img.min()) * 255).astype(np.uint8)
+    dx, dy = 30.0, -17.0
+    moved = cv2.warpAffine(img, np.float32([[1, 0, dx], [0, 1, dy]]), (160, 128),
+                           borderMode=cv2.BORDER_REFLECT)
+    eng = DenseFlow(FlowOperatorConfig())
+    a, b = eng.prepare(img), eng.prepare(moved)
+    sx, sy, resp = eng.global_shift(a, b)
+    assert abs(sx - dx) < 1.5 and abs(sy - dy) < 1.5 and resp > 0.3
+    inner = (slice(30, 98), slice(40, 120))      # pixels whose match stays inside both images
+    err = np.linalg.norm(eng.robust_flow(a, b)[inner] - (dx, dy), axis=-1)
+    assert np.median(err) < 0.5
+    init = np.zeros((128, 160, 2), np.float32)
+    err_res = np.linalg.norm(eng.residual_flow(a, b, init)[inner] - (dx, dy), axis=-1)
+    assert np.median(err_res) < 0.5
+    off = DenseFlow(FlowOperatorConfig(global_init=False))
+    assert off.shifted_init(a, b, init) is None
+
+
+def test_tracking_survives_dropped_frames():
+    """Ten dropped frames of fast motion (about a quarter of the image): the phase-correlation
+    start and the flow-fitted pose retry keep tracking (without both, frames 19-37 are lost)."""
+    from tomgs_recon.enhance import enhance_sequence
+    from tomgs_recon.simulate import SimConfig, simulate_sequence
+    s = simulate_sequence(SimConfig(frames=48, width=160, height=128, motion="aggressive", seed=1))
+    e = np.stack(enhance_sequence(list(s.raw)))
+    keep = np.r_[0:20, 30:48]
+    r = track_sequence(e[keep], s.camera, s.timestamps[keep], s.frozen[keep], None, None, TrackerConfig())
+    assert not r.failures and np.isfinite(r.T_cw).all()
+    ref = s.T_wc[keep, :3, 3]
+    path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
+    assert _umeyama_ate(camera_to_world(r.T_cw)[:, :3, 3], ref) < 0.08 * path
+
+
 @pytest.fixture(scope="module")
 def tracked(seq):
     s, e = seq

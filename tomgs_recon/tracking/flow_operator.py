@@ -52,6 +52,13 @@ class FlowOperatorConfig:
     fb_sigma: float = 0.7           # px: forward-backward error scale of the confidence
     blur_sigma: float = 2.0         # px: Gaussian pre-blur of the frames for the confidence terms
     border: int = 2                 # px: targets closer than this to the border get weight 0
+    global_init: bool = True        # phase-correlation translation as an alternative DIS start (see
+                                    # DenseFlow.shifted_init): DIS alone fails beyond ~20-25 px at
+                                    # 320x256 (median end-point error 28 px at 28 px motion), with it
+                                    # the error stays 0.8-2.9 px up to ~90 px (simulated aggressive
+                                    # motion, project measurement)
+    global_min_response: float = 0.1  # phase-correlation peak below this: no alternative start
+    global_min_shift: float = 3.0   # px: a residual global shift below this is left to DIS
     threads: int = 2                # edges estimated concurrently (Python threads, one DIS
                                     # instance each; OpenCV releases the GIL). Results do not
                                     # depend on it: every edge's flow is computed on its own
@@ -94,6 +101,25 @@ def remove_static_pattern(images: np.ndarray, sigma: float = 4.0, max_samples: i
     return out, float(pattern.std())
 
 
+_WINDOWS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _hanning(size: tuple[int, int]) -> np.ndarray:
+    """Cached float32 Hanning window of ``size`` = (width, height)."""
+    win = _WINDOWS.get(size)
+    if win is None:
+        win = _WINDOWS[size] = cv2.createHanningWindow(size, cv2.CV_32F)
+    return win
+
+
+def _warp(b: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """``b`` sampled at x + flow(x) (bilinear, borders replicated)."""
+    H, W = flow.shape[:2]
+    yy, xx = _pixel_grid(H, W)
+    return cv2.remap(b, xx + flow[..., 0], yy + flow[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
 class DenseFlow:
     """DIS flow + per-pixel confidence for pairs of 8-bit frames (pure arrays in, arrays out)."""
 
@@ -131,14 +157,74 @@ class DenseFlow:
             f = np.ascontiguousarray(init, dtype=np.float32).copy()
         return self.dis.calc(a, b, f)
 
+    def global_shift(self, a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
+        """Global translation (dx, dy) in px taking ``a`` to ``b`` and its phase-correlation peak
+        response in [0, 1] (half resolution, Hanning window; ~0.6 ms at 320x256)."""
+        H, W = a.shape
+        size = (max(W // 2, 8), max(H // 2, 8))
+        A = cv2.resize(a, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        B = cv2.resize(b, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        win = _hanning(size)
+        (dx, dy), resp = cv2.phaseCorrelate(A - A.mean(), B - B.mean(), win)
+        return float(dx) * W / size[0], float(dy) * H / size[1], float(resp)
+
+    def shifted_init(self, a: np.ndarray, b: np.ndarray, init: np.ndarray,
+                     warped: np.ndarray | None = None) -> np.ndarray | None:
+        """``init`` plus the global translation left between ``a`` and ``b`` warped back by it,
+        or None when that translation is small or unreliable (``global_min_shift``,
+        ``global_min_response``). Gives DIS a start within its reach after large motion or a
+        poor pose guess; callers keep whichever start ends at the lower photometric error."""
+        cfg = self.cfg
+        if not cfg.global_init:
+            return None
+        if warped is None:
+            warped = _warp(b, init)
+        dx, dy, resp = self.global_shift(a, warped)
+        if resp < cfg.global_min_response or np.hypot(dx, dy) < cfg.global_min_shift:
+            return None
+        out = init.copy()
+        out[..., 0] += dx
+        out[..., 1] += dy
+        return out
+
+    @staticmethod
+    def photometric_error(a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> float:
+        """Mean absolute difference between ``a`` and ``b`` sampled along ``flow`` over the pixels
+        whose target lies inside ``b`` (inf when fewer than 10 % do)."""
+        H, W = a.shape
+        yy, xx = _pixel_grid(H, W)
+        mx, my = xx + flow[..., 0], yy + flow[..., 1]
+        inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+        if inside.mean() < 0.1:
+            return float("inf")
+        wb = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return float(np.abs(a.astype(np.float32) - wb.astype(np.float32))[inside].mean())
+
+    def robust_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`flow` from ``init`` or, when :meth:`shifted_init` offers one, from the shifted
+        start too, keeping the flow with the lower :meth:`photometric_error`."""
+        if init is None:
+            init = np.zeros(a.shape + (2,), np.float32)
+        alt = self.shifted_init(a, b, init)
+        if alt is not None and self.photometric_error(a, b, alt) < self.photometric_error(a, b, init):
+            init = alt
+        return self.flow(a, b, init)
+
     def residual_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
         """Flow a -> b as ``init`` composed with the residual flow between ``a`` and ``b`` warped
         back by ``init``: f(x) = r(x) + init(x + r(x)). Anything fixed to the sensor (pattern
-        noise) no longer sits at zero residual, so it stops pulling the flow towards zero."""
+        noise) no longer sits at zero residual, so it stops pulling the flow towards zero. When
+        :meth:`shifted_init` offers a shifted start, both are run and the photometrically better
+        flow is kept."""
+        alt = self.shifted_init(a, b, init)
+        if alt is not None and self.photometric_error(a, b, alt) < self.photometric_error(a, b, init):
+            init = alt
+        return self._residual_flow(a, b, init)
+
+    def _residual_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
         H, W = a.shape
         yy, xx = _pixel_grid(H, W)
-        warped = cv2.remap(b, xx + init[..., 0], yy + init[..., 1], cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
+        warped = _warp(b, init)
         r = self.flow(a, warped)
         mx, my = xx + r[..., 0], yy + r[..., 1]
         ix = cv2.remap(init[..., 0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -298,7 +384,7 @@ class FlowOperator(UpdateOperator):
         if self.cfg.warp_init:
             f = engine.residual_flow(a, b, init)
         else:
-            f = engine.flow(a, b, init)
+            f = engine.robust_flow(a, b, init)
         return {"init": c1.copy(), "flow": f, "fresh": True}
 
     def _measure(self, engine: DenseFlow, i: int, j: int, c: dict, h: int, w: int) -> None:
@@ -345,8 +431,9 @@ class FlowOperator(UpdateOperator):
         a = self.inputs[a_id]
         ref = getattr(self, "_motion_ref", None)
         init = ref[1] if ref is not None and ref[0] == a_id else None
-        f = self.engine.flow(a, self.engine.prepare(img_b), init)
+        f = self.engine.robust_flow(a, self.engine.prepare(img_b), init)
         self._motion_ref = (a_id, f)   # chained: the next frame starts from this flow
+        self._motion_img = np.ascontiguousarray(img_b, dtype=np.uint8)
         self.flow_calls += 1
         g = self.grads[a_id]
         wt = (g * g) / (g * g + self.cfg.grad_ref ** 2)
@@ -356,3 +443,16 @@ class FlowOperator(UpdateOperator):
         if s < 1e-6:
             return 0.0
         return float((np.linalg.norm(f, axis=-1) * wt).sum() / s) / 8.0
+
+    def motion_target(self, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The last :meth:`frame_motion` flow with its confidence, pooled to the grid."""
+        ref = getattr(self, "_motion_ref", None)
+        img_b = getattr(self, "_motion_img", None)
+        if ref is None or img_b is None or ref[0] not in self.images:
+            return None
+        a_id, f = ref
+        eng = self.engine
+        conf = eng.confidence(self.images[a_id], img_b, f, self.grads[a_id], self.mask, self.mask,
+                              None, (self.blurs[a_id], DenseFlow.blurred(img_b, self.cfg.blur_sigma)))
+        target, weight = pool_to_grid(f, conf, h, w)
+        return torch.from_numpy(target), torch.from_numpy(weight)

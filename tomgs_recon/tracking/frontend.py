@@ -16,8 +16,9 @@ import numpy as np
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
+from tomgs_recon.tracking.ba import motion_only_ba
 from tomgs_recon.tracking.graph import BAOptions, FactorGraph
-from tomgs_recon.tracking.projective import frame_distance
+from tomgs_recon.tracking.projective import frame_distance, projective_transform
 
 
 @dataclass
@@ -34,6 +35,12 @@ class FrontendConfig:
     iters2: int = 2                # updates after the redundancy test (DROID: 2)
     init_iters: int = 8            # updates at initialisation (DROID: 8)
     motion_damping: float = 0.5    # damped constant-velocity initialisation (DROID eval scripts 0.5)
+    flow_init: bool = True         # when the motion-model guess of a new keyframe fails, retry
+                                   # from a pose fitted to the motion filter's flow (operators that
+                                   # keep it; project addition) before the previous pose. As the
+                                   # first guess it was worse (aggressive seed 0: 1.10 -> 1.57 % of
+                                   # the path with 5 occluded frames)
+    flow_init_iters: int = 8       # Gauss-Newton iterations of that fit
     reference_grid_width: int = 64  # thresholds are for DROID's 512-px-wide input (64 grid columns);
                                     # they scale by w / reference_grid_width (0 disables scaling)
     ba: BAOptions = field(default_factory=BAOptions)
@@ -123,18 +130,53 @@ class Frontend:
             self.result.frames_skipped_motion += 1
             return False
         saved = self._snapshot()
-        g.add_keyframe(t, image, self._motion_model(), self._init_disp(), prior)
-        reason = self._process_new()
-        if reason is not None:
-            # local re-initialisation: restore, restart from the previous pose without velocity
+        motion_pose = self._motion_model()
+        guesses = [lambda: motion_pose,
+                   lambda: self._flow_pose(motion_pose) if cfg.flow_init else None,
+                   lambda: g.poses[-1].clone()]
+        reason = None
+        tries = 0
+        for guess in guesses:
+            pose = guess()      # evaluated lazily, after the state of a failed try is restored
+            if pose is None:
+                continue
+            # first try as DROID; later ones are local re-initialisations with more iterations
+            g.add_keyframe(t, image, pose, self._init_disp(), prior)
+            reason = self._process_new(extra_iters=cfg.init_iters if tries else 0)
+            tries += 1
+            if reason is None:
+                return True
             self._restore(saved)
-            g.add_keyframe(t, image, g.poses[-1].clone(), self._init_disp(), prior)
-            reason2 = self._process_new(extra_iters=cfg.init_iters)
-            if reason2 is not None:
-                self._restore(saved)
-                self.result.failures.append((int(g.frames[-1]), int(t), reason2))
-                return False
-        return True
+        self.result.failures.append((int(g.frames[-1]), int(t), reason))
+        return False
+
+    def _flow_pose(self, guess: torch.Tensor) -> torch.Tensor | None:
+        """Pose of the candidate frame fitted (motion-only eq. 2 against the last keyframe, its
+        pose and disparity fixed) to the motion filter's own measurement, starting from ``guess``;
+        None when the operator keeps no such measurement or the fit is not healthy. Unlike the
+        constant-velocity model it follows sudden accelerations, dropped frames and gaps."""
+        g = self.g
+        m = g.op.motion_target(g.h, g.w)
+        if m is None:
+            return None
+        tgt = m[0].to(torch.float64)[None]
+        wgt = m[1].to(torch.float64)[None, ..., None].expand(1, g.h, g.w, 2).contiguous()
+        if float((wgt[..., 0] > 0.1).double().mean()) < self.fail.min_conf_fraction:
+            return None
+        zero = torch.zeros(1, dtype=torch.long)
+        ba = self.cfg.ba
+        pose = motion_only_ba(g.poses[-1:], g.disps[-1:], guess[None], g.intr, tgt, wgt, zero, zero,
+                              iters=self.cfg.flow_init_iters, lm=ba.lm, ep=ba.ep,
+                              weight_scale=ba.weight_scale, robust_delta=ba.robust_delta)
+        if not bool(torch.isfinite(pose).all()):
+            return None
+        both = torch.cat([g.poses[-1:], pose])
+        dd = torch.cat([g.disps[-1:], g.disps[-1:]])
+        coords, valid = projective_transform(both, dd, g.intr, zero, zero + 1)
+        r = torch.where(valid[..., None], tgt - coords, torch.zeros_like(tgt))
+        w = wgt[..., 0] * valid
+        rms = float(torch.sqrt((w * (r * r).sum(-1)).sum() / w.sum().clamp_min(1e-12) / 2))
+        return pose[0] if rms < self.fail.max_rms else None
 
     def _process_new(self, extra_iters: int = 0) -> str | None:
         g = self.g

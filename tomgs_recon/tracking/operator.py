@@ -49,6 +49,12 @@ class UpdateOperator(ABC):
     def step(self, ii: torch.Tensor, jj: torch.Tensor, coords1: torch.Tensor) -> UpdateOut:
         """One update for edges ``ii[e] -> jj[e]`` given current reprojections ``coords1 [E,h,w,2]``."""
 
+    def motion_target(self, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Grid target coordinates (h, w, 2) and confidences (h, w) of the last motion-filter
+        measurement (last keyframe -> the frame just tested), when the operator keeps one: the
+        frontend initialises a new keyframe's pose from it. Default: None (no such measurement)."""
+        return None
+
     def reset_edges(self, ii: torch.Tensor, jj: torch.Tensor) -> None:  # pragma: no cover - optional
         """Drop per-edge hidden state (edges removed from the active graph)."""
         return None
