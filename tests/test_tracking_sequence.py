@@ -107,6 +107,37 @@ def test_tracking_survives_dropped_frames():
     assert _umeyama_ate(camera_to_world(r.T_cw)[:, :3, 3], ref) < 0.08 * path
 
 
+def _occluder(rng, shape):
+    """A smooth warm blob filling the view (a hand or a person right in front of the lens)."""
+    import cv2
+    b = cv2.GaussianBlur(rng.normal(0, 1, shape).astype(np.float32), (0, 0), 12)
+    return np.clip(200 + 8 * b / b.std() + rng.normal(0, 2, shape), 0, 255).astype(np.uint8)
+
+
+def test_tracking_restarts_after_a_long_occlusion():
+    """16 occluded frames of fast motion: the old map cannot be re-acquired afterwards, so the
+    frontend starts a new segment (without restarts the remaining 57 of 80 frames are lost and
+    the run fails); the lost range is reported and the new segment is consistent on its own."""
+    from tomgs_recon.enhance import enhance_sequence
+    from tomgs_recon.simulate import SimConfig, simulate_sequence
+    from tomgs_recon.tracking.frontend import texture_score
+    s = simulate_sequence(SimConfig(frames=80, width=160, height=128, motion="aggressive", seed=1))
+    e = np.stack(enhance_sequence(list(s.raw)))
+    rng = np.random.default_rng(0)
+    for i in range(24, 40):
+        e[i] = _occluder(rng, e[i].shape)
+    assert texture_score(e[30]) < 0.5 * texture_score(e[10])
+    r = track_sequence(e, s.camera, s.timestamps, s.frozen, None, None, TrackerConfig())
+    assert r.figures["restarts"] and all(t >= 40 for t in r.figures["restarts"])
+    (a, b), = r.figures["failure_ranges"]
+    assert a <= 24 and 39 <= b <= 50
+    assert not set(r.keyframes.tolist()) & set(range(24, 40))
+    after = np.arange(b + 1, 80)
+    ref = s.T_wc[after, :3, 3]
+    path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
+    assert _umeyama_ate(camera_to_world(r.T_cw)[after, :3, 3], ref) < 0.1 * path
+
+
 @pytest.fixture(scope="module")
 def tracked(seq):
     s, e = seq

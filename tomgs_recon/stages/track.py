@@ -7,7 +7,7 @@ optional ``WS/priors/`` (DSO layer) and ``WS/mask.png``. Writes, atomically:
 * ``sparse/0/`` -- COLMAP model (PINHOLE working camera, one image per frame named like its
   enhanced file, points3D from subsampled multi-view-consistent keyframe depths, gray colours);
 * ``keyframes.json`` -- ``{"keyframes": [{"index", "name", "timestamp", "consistent_fraction"}],
-  "failures": [...]}``;
+  "failures": [...], "restarts": [frame, ...]}`` (frames where a new segment started);
 * ``depth/NNNNNN.npy`` keyframe z-depth at working resolution (+ preview) and
   ``NNNNNN_valid.png`` its multi-view-consistency mask (255 = consistent).
 """
@@ -134,6 +134,7 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
                             "consistent_fraction": round(float(res.kf_valid[k].mean()), 4)})
             doc = {"keyframes": kfs, "failures": [{"first": a, "last": b, "reason": r}
                                                   for a, b, r in res.failures],
+                   "restarts": list(res.figures.get("restarts", [])),
                    "working_camera": camera.to_dict()}
             write_text_atomic(tmp / ws.keyframes_json.name, json.dumps(doc, indent=1))
         figs = dict(res.figures)
@@ -144,6 +145,11 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
             for a, b, r in res.failures:
                 console.print(f"[yellow]track: tracking failure in frames {a}-{b}: {r} "
                               "(poses there are interpolated)[/yellow]", highlight=False)
+            for t in res.figures.get("restarts", []):
+                console.print(f"[yellow]track: tracking restarted at frame {t} in a new segment: "
+                              "poses after it are consistent among themselves, but their offset "
+                              "and scale relative to the earlier frames come from the motion "
+                              "model only[/yellow]", highlight=False)
         return figs
 
     return run_stage(ws, "track", asdict(cfg), inputs=inputs, outputs=outputs, work=work, force=force)

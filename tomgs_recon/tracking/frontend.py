@@ -6,7 +6,10 @@ model and the previous keyframe's median disparity, linked both ways to its ``ra
 previous keyframes. Edges leaving the window go to the inactive store. After ``iters1`` updates the
 redundancy test removes keyframe t1-2 when it is closer than ``keyframe_thresh`` to t1-3 (2021
 rule), otherwise ``iters2`` more updates run. Divergence is detected after every keyframe and
-handled by a local re-initialisation (see :class:`FailureConfig`).
+handled by local re-initialisation: the candidate is retried from a pose fitted to the motion
+filter's own flow, then from the previous pose. After ``restart_after`` consecutive failed
+candidates the map may restart in a new segment (:meth:`Frontend._restart`; see
+:class:`FailureConfig`). Every lost range is reported.
 """
 from __future__ import annotations
 
@@ -54,12 +57,27 @@ class FailureConfig:
     min_conf_fraction: float = 0.05  # fraction of grid cells of the new keyframe's edges with weight > 0.1
     max_scale_change: float = 5.0  # median-disparity ratio of new vs previous keyframe beyond -> collapse
     max_failed_fraction: float = 0.25  # more frames in failed ranges than this -> TrackingFailure
+    restart_after: int = 3         # consecutive failed keyframe candidates before a new segment
+                                   # may start (see Frontend._restart; 0 = never restart)
+    restart_min_texture: float = 0.5  # a restart frame needs this fraction of the keyframes' median
+                                   # texture_score (simulated scenes 0.43-0.62, a smooth warm
+                                   # occluder 0.04-0.05: project measurement)
 
 
 @dataclass
 class FrontendResult:
     failures: list = field(default_factory=list)   # [(first_frame, last_frame, reason)]
     frames_skipped_motion: int = 0
+    restarts: list = field(default_factory=list)   # frames where a new segment was started
+
+
+def texture_score(image: np.ndarray, grad_ref: float = 3.0, sigma: float = 2.0) -> float:
+    """Mean of g^2 / (g^2 + grad_ref^2) over the frame, g the gradient magnitude (gray levels per
+    px) after a Gaussian blur of ``sigma``: the fraction of pixels textured enough for flow."""
+    import cv2
+    f = cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), sigma)
+    g2 = (cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8.0) ** 2 + (cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8.0) ** 2
+    return float((g2 / (g2 + grad_ref ** 2)).mean())
 
 
 def _median_disp(d: torch.Tensor) -> float:
@@ -72,13 +90,17 @@ class Frontend:
         self.cfg = cfg
         self.fail = fail
         self.initialized = False
+        self.segment_start = 0          # position of the current segment's anchor keyframe
+        self.failed_in_row = 0          # consecutive failed keyframe candidates
+        self.pending = None             # (frame, image, prior, pose) of a restart anchor
+        self.kf_texture: list[float] = []  # texture_score of accepted keyframes (reference)
         self.result = FrontendResult()
         self.s = graph.w / cfg.reference_grid_width if cfg.reference_grid_width else 1.0
 
     # --- helpers -------------------------------------------------------------------------
     def _motion_model(self) -> torch.Tensor:
         P = self.g.poses
-        if P.shape[0] < 2 or self.cfg.motion_damping <= 0:
+        if P.shape[0] < 2 or self.cfg.motion_damping <= 0 or P.shape[0] - 2 < self.segment_start:
             return P[-1].clone()
         vel = se3_log(P[-1] @ se3_inv(P[-2]))
         return se3_exp(self.cfg.motion_damping * vel) @ P[-1]
@@ -91,7 +113,7 @@ class Frontend:
         k = self.g.K - 1
         pairs = []
         for o in range(1, self.cfg.radius + 2):
-            if k - o >= 0:
+            if k - o >= self.segment_start:
                 pairs += [(k, k - o), (k - o, k)]
         self.g.add_edges(pairs)
 
@@ -120,15 +142,41 @@ class Frontend:
     def add_frame(self, t: int, image: np.ndarray, prior: torch.Tensor | None) -> bool:
         """Feed frame ``t``; returns True when it became a keyframe."""
         g = self.g
-        cfg = self.cfg
         if g.K == 0:
             disp = torch.ones(g.h, g.w, dtype=torch.float64)
             g.add_keyframe(t, image, torch.eye(4, dtype=torch.float64), disp, prior)
+            self.kf_texture.append(texture_score(image))
             return True
-        motion = g.op.frame_motion(g.slots[-1], image)
-        if motion < cfg.filter_thresh * self.s:
-            self.result.frames_skipped_motion += 1
+        res = self._candidate(t, image, prior)
+        if res != "fail":
+            if res == "ok":
+                self.failed_in_row, self.pending = 0, None
+                self.kf_texture.append(texture_score(image))
+            return res == "ok"
+        self.failed_in_row += 1
+        if not self.fail.restart_after or self.failed_in_row < self.fail.restart_after:
             return False
+        # restart anchors and their first neighbours must look like the scene, not like an
+        # occluder (a hand, a wall in front of the lens): enough texture for their own flow
+        tex = texture_score(image)
+        if tex < self.fail.restart_min_texture * float(np.median(self.kf_texture[-10:])):
+            return False
+        if self.pending is not None and self._restart(t, image, prior):
+            self.kf_texture.append(tex)
+            return True
+        self.pending = (t, image, prior, self._motion_model())
+        return False
+
+    def _candidate(self, t: int, image: np.ndarray, prior, force: bool = False) -> str:
+        """Motion filter, then up to three tries to make ``t`` the newest keyframe of the current
+        segment: "skip" (too little motion, unless ``force``), "ok", or "fail" (state restored,
+        failure range recorded)."""
+        g = self.g
+        cfg = self.cfg
+        motion = g.op.frame_motion(g.slots[-1], image)
+        if motion < cfg.filter_thresh * self.s and not force:
+            self.result.frames_skipped_motion += 1
+            return "skip"
         saved = self._snapshot()
         motion_pose = self._motion_model()
         guesses = [lambda: motion_pose,
@@ -145,9 +193,32 @@ class Frontend:
             reason = self._process_new(extra_iters=cfg.init_iters if tries else 0)
             tries += 1
             if reason is None:
-                return True
+                return "ok"
             self._restore(saved)
         self.result.failures.append((int(g.frames[-1]), int(t), reason))
+        return "fail"
+
+    def _restart(self, t: int, image: np.ndarray, prior) -> bool:
+        """Try to start a new segment from the pending anchor frame and frame ``t``.
+
+        After ``restart_after`` consecutive failed candidates the next failed frame becomes the
+        pending anchor; every later frame that the lost map still rejects is tried against it.
+        The anchor becomes a keyframe without edges to the lost map, held fixed (like the first
+        keyframe) at the motion-model pose with the last keyframe's median disparity, and ``t``
+        its first neighbour; if that fails, ``t`` becomes the new pending anchor. Poses in a new
+        segment are consistent among themselves; the jump across the lost range is only as good
+        as the motion model (reported as a failure range and in ``result.restarts``)."""
+        g = self.g
+        saved = self._snapshot()
+        ta, img_a, prior_a, pose_a = self.pending
+        g.add_keyframe(ta, img_a, pose_a, self._init_disp(), prior_a)
+        self.segment_start, self.initialized = g.K - 1, False
+        if self._candidate(t, image, prior, force=True) == "ok":
+            self.result.restarts.append(int(ta))
+            self.failed_in_row, self.pending = 0, None
+            return True
+        self._restore(saved)
+        self.result.failures.pop()      # t's failure against the lost map is already recorded
         return False
 
     def _flow_pose(self, guess: torch.Tensor) -> torch.Tensor | None:
@@ -186,25 +257,28 @@ class Frontend:
         use_dso = g.prior is not None
         if not self.initialized:
             # warmup: optimise everything seen so far (t0 = 1 fixes the first pose)
-            n = cfg.init_iters if g.K >= cfg.warmup else cfg.iters1
-            info = g.update(n + extra_iters, 1, g.K, cfg.ba, use_dso=use_dso and g.K >= cfg.warmup)
-            if g.K >= cfg.warmup:
+            n_seg = g.K - self.segment_start
+            n = cfg.init_iters if n_seg >= cfg.warmup else cfg.iters1
+            info = g.update(n + extra_iters, self.segment_start + 1, g.K, cfg.ba,
+                            use_dso=use_dso and n_seg >= cfg.warmup)
+            if n_seg >= cfg.warmup:
                 self.initialized = True
             return self._check(info, k)
         g.retire_edges(g.K - cfg.window)
-        t0 = max(1, g.K - cfg.window)
+        t0 = max(self.segment_start + 1, g.K - cfg.window)
         info = g.update(cfg.iters1 + extra_iters, t0, g.K, cfg.ba, use_dso=use_dso)
         reason = self._check(info, k)
         if reason is not None:
             return reason
-        if g.K >= 4:
+        if g.K - 3 >= self.segment_start:
             a = torch.tensor([g.K - 3])
             b = torch.tensor([g.K - 2])
             d = float(frame_distance(g.poses, g.disps, g.intr, a, b, beta=cfg.beta)[0])
             if d < cfg.keyframe_thresh * self.s:
                 g.remove_keyframe(g.K - 2)
-                g.add_edges([(g.K - 1, g.K - 1 - o) for o in range(1, cfg.radius + 2) if g.K - 1 - o >= 0]
-                            + [(g.K - 1 - o, g.K - 1) for o in range(1, cfg.radius + 2) if g.K - 1 - o >= 0])
+                lo = self.segment_start
+                g.add_edges([(g.K - 1, g.K - 1 - o) for o in range(1, cfg.radius + 2) if g.K - 1 - o >= lo]
+                            + [(g.K - 1 - o, g.K - 1) for o in range(1, cfg.radius + 2) if g.K - 1 - o >= lo])
                 return None
         info = g.update(cfg.iters2, t0, g.K, cfg.ba, use_dso=use_dso)
         return self._check(info, g.K - 1)
@@ -216,7 +290,7 @@ class Frontend:
                     inactive=dict(g.inactive), theta=g.theta.clone(), gamma=g.gamma.clone(),
                     good=g.dso_good.clone(), slots=list(g.slots), frames=list(g.frames),
                     prior=None if g.prior is None else g.prior.clone(), age=dict(g.age),
-                    last_meas=dict(g.last_meas), init=self.initialized)
+                    last_meas=dict(g.last_meas), init=self.initialized, seg=self.segment_start)
 
     def _restore(self, s) -> None:
         g = self.g
@@ -230,3 +304,4 @@ class Frontend:
         g.prior = None if s["prior"] is None else s["prior"].clone()
         g.age, g.last_meas = dict(s["age"]), dict(s["last_meas"])
         self.initialized = s["init"]
+        self.segment_start = s["seg"]

@@ -212,6 +212,7 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         "failures": len(failures),
         "failed_frames": len(failed_frames),
         "failure_ranges": [[a, b] for a, b in _ranges(failed_frames)],
+        "restarts": list(fe.result.restarts),
         "no_info_frames": int(no_info.sum()),
         "filler_refined": fill["refined"],
         "filler_fallback": fill["fallback"],
