@@ -1,9 +1,10 @@
 """Benchmark: the TIO tracker (default ``flow`` operator) vs COLMAP on simulated sequences.
 
     python bench/track.py [--size 320x256] [--frames 120] [--motions smooth aggressive]
-                          [--no-colmap] [--no-prior] [--write-results]
+                          [--no-colmap] [--no-prior] [--no-nuc] [--seed S] [--write-results]
 
-For each motion: simulate (``tomgs_recon.simulate``), enhance (Fieldscale), track without and
+For each motion: simulate (``tomgs_recon.simulate``), apply the scene-based NUC and enhance
+(Fieldscale) as ``tomgs enhance`` does by default (``--no-nuc`` skips the NUC), track without and
 with the simulated depth prior (DSO layer), and run COLMAP (pycolmap: SIFT, sequential matching,
 incremental mapping, known PINHOLE intrinsics, the largest model). Reports ATE RMSE after Sim(3)
 Umeyama alignment (absolute and % of path length), fraction of frames posed, time per frame and
@@ -24,6 +25,7 @@ import cv2
 import numpy as np
 
 from tomgs_recon.enhance import enhance_sequence
+from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
 from tomgs_recon.evaluation.ate import ate
 from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.simulate import SimConfig, simulate_sequence
@@ -116,6 +118,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--no-prior", action="store_true")
+    ap.add_argument("--no-nuc", action="store_true", help="skip the scene-based NUC that `tomgs enhance` applies")
     ap.add_argument("--write-results", action="store_true", help="append the table to bench/RESULTS.md")
     args = ap.parse_args(argv)
     W, H = (int(v) for v in args.size.lower().split("x"))
@@ -123,7 +126,11 @@ def main(argv=None) -> int:
     for motion in args.motions:
         seq = simulate_sequence(SimConfig(scene=args.scene, motion=motion, frames=args.frames, width=W,
                                           height=H, seed=args.seed))
-        images = np.stack(enhance_sequence(list(seq.raw)))
+        raw = list(seq.raw)
+        if not args.no_nuc:   # as `tomgs enhance` does by default
+            pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
+            raw = [apply_fixed_pattern(r, pattern) for r in raw]
+        images = np.stack(enhance_sequence(raw))
         path = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
         runs = [("tio flow", run_tracker(seq, images, prior=False))]
         if not args.no_prior:
