@@ -2,6 +2,7 @@
 
     python bench/track.py [--size 320x256] [--frames 120] [--motions smooth aggressive]
                           [--no-colmap] [--no-prior] [--no-nuc] [--seed S] [--write-results]
+                          [--perturb drop|occlude|noise:FIRST:COUNT]
 
 For each motion: simulate (``tomgs_recon.simulate``), apply the scene-based NUC and enhance
 (Fieldscale) as ``tomgs enhance`` does by default (``--no-nuc`` skips the NUC), track without and
@@ -26,6 +27,7 @@ import numpy as np
 
 from tomgs_recon.enhance import enhance_sequence
 from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
+from tomgs_recon.errors import TrackingFailure
 from tomgs_recon.evaluation.ate import ate
 from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.simulate import SimConfig, simulate_sequence
@@ -44,12 +46,43 @@ def kf_depth_error(res, seq) -> float:
     return float(np.median(errs)) if errs else float("nan")
 
 
+def perturb(seq, images, spec: str):
+    """Apply ``KIND:FIRST:COUNT`` to (sequence, enhanced frames): ``drop`` removes the frames
+    (a gap), ``occlude`` replaces them by a smooth warm blob (a hand or a person in front of the
+    lens), ``noise`` by Gaussian noise around 180 gray levels."""
+    import dataclasses
+    kind, first, count = spec.split(":")
+    a, n = int(first), int(count)
+    if kind == "drop":
+        keep = np.r_[0:a, a + n:len(images)]
+        per_frame = {f: getattr(seq, f)[keep] for f in ("raw", "depth", "T_wc", "timestamps", "prior_disp", "frozen")}
+        return dataclasses.replace(seq, **per_frame), images[keep]
+    if kind not in ("occlude", "noise"):
+        raise SystemExit(f"--perturb: unknown kind {kind!r} (drop, occlude, noise)")
+    rng = np.random.default_rng(0)
+    images = images.copy()
+    for i in range(a, min(a + n, len(images))):
+        if kind == "noise":
+            images[i] = np.clip(rng.normal(180, 6, images[i].shape), 0, 255).astype(np.uint8)
+        else:
+            b = cv2.GaussianBlur(rng.normal(0, 1, images[i].shape).astype(np.float32), (0, 0), 12)
+            images[i] = np.clip(200 + 8 * b / b.std() + rng.normal(0, 2, images[i].shape), 0, 255).astype(np.uint8)
+    return seq, images
+
+
 def run_tracker(seq, images, prior: bool) -> dict:
     t = time.perf_counter()
-    res = track_sequence(images, seq.camera, seq.timestamps, seq.frozen,
-                         seq.prior_disp if prior else None, None, TrackerConfig())
+    try:
+        res = track_sequence(images, seq.camera, seq.timestamps, seq.frozen,
+                             seq.prior_disp if prior else None, None, TrackerConfig())
+    except TrackingFailure as e:
+        print(f"  tracking failed: {e}", flush=True)
+        return {"ate": float("nan"), "ate_pct": float("nan"), "posed": 0.0,
+                "s_per_frame": (time.perf_counter() - t) / len(images)}
     dt = time.perf_counter() - t
     a = ate(camera_to_world(res.T_cw)[:, :3, 3], seq.T_wc[:, :3, 3])
+    if res.failures:
+        print(f"  lost frames {res.figures['failure_ranges']}, restarts at {res.figures.get('restarts', [])}", flush=True)
     return {"ate": a.rmse, "ate_pct": a.rmse_percent_of_path, "posed": 1.0, "s_per_frame": dt / len(images),
             "keyframes": len(res.keyframes), "depth_err": kf_depth_error(res, seq),
             "failures": res.figures["failures"]}
@@ -118,6 +151,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--no-prior", action="store_true")
+    ap.add_argument("--perturb", default=None, metavar="KIND:FIRST:COUNT",
+                    help="robustness: drop / occlude / noise COUNT frames from FIRST (e.g. drop:50:8)")
     ap.add_argument("--no-nuc", action="store_true", help="skip the scene-based NUC that `tomgs enhance` applies")
     ap.add_argument("--write-results", action="store_true", help="append the table to bench/RESULTS.md")
     args = ap.parse_args(argv)
@@ -131,6 +166,8 @@ def main(argv=None) -> int:
             pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
             raw = [apply_fixed_pattern(r, pattern) for r in raw]
         images = np.stack(enhance_sequence(raw))
+        if args.perturb:
+            seq, images = perturb(seq, images, args.perturb)
         path = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
         runs = [("tio flow", run_tracker(seq, images, prior=False))]
         if not args.no_prior:
