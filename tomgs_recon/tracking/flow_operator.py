@@ -173,7 +173,7 @@ class DenseFlow:
         """``init`` plus the global translation left between ``a`` and ``b`` warped back by it,
         or None when that translation is small or unreliable (``global_min_shift``,
         ``global_min_response``). Gives DIS a start within its reach after large motion or a
-        poor pose guess; callers keep whichever start ends at the lower photometric error."""
+        poor pose guess; callers keep whichever start has the lower photometric error."""
         cfg = self.cfg
         if not cfg.global_init:
             return None
@@ -201,8 +201,8 @@ class DenseFlow:
         return float(np.abs(a.astype(np.float32) - wb.astype(np.float32))[inside].mean())
 
     def robust_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
-        """:meth:`flow` from ``init`` or, when :meth:`shifted_init` offers one, from the shifted
-        start too, keeping the flow with the lower :meth:`photometric_error`."""
+        """:meth:`flow` from ``init`` or, when :meth:`shifted_init` offers one and its
+        :meth:`photometric_error` is lower, from the shifted start (one DIS run either way)."""
         if init is None:
             init = np.zeros(a.shape + (2,), np.float32)
         alt = self.shifted_init(a, b, init)
@@ -214,8 +214,8 @@ class DenseFlow:
         """Flow a -> b as ``init`` composed with the residual flow between ``a`` and ``b`` warped
         back by ``init``: f(x) = r(x) + init(x + r(x)). Anything fixed to the sensor (pattern
         noise) no longer sits at zero residual, so it stops pulling the flow towards zero. When
-        :meth:`shifted_init` offers a shifted start, both are run and the photometrically better
-        flow is kept."""
+        :meth:`shifted_init` offers a shifted start with a lower photometric error, ``init`` is
+        replaced by it (one DIS run either way)."""
         alt = self.shifted_init(a, b, init)
         if alt is not None and self.photometric_error(a, b, alt) < self.photometric_error(a, b, init):
             init = alt
