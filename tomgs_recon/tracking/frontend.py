@@ -74,9 +74,8 @@ class FrontendResult:
 def texture_score(image: np.ndarray, grad_ref: float = 3.0, sigma: float = 2.0) -> float:
     """Mean of g^2 / (g^2 + grad_ref^2) over the frame, g the gradient magnitude (gray levels per
     px) after a Gaussian blur of ``sigma``: the fraction of pixels textured enough for flow."""
-    import cv2
-    f = cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), sigma)
-    g2 = (cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8.0) ** 2 + (cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8.0) ** 2
+    from tomgs_recon.tracking.flow_operator import DenseFlow
+    g2 = DenseFlow.gradient_magnitude(image, sigma) ** 2
     return float((g2 / (g2 + grad_ref ** 2)).mean())
 
 
