@@ -22,6 +22,7 @@ from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
 from tomgs_recon.tracking.ba import motion_only_ba
 from tomgs_recon.tracking.graph import BAOptions, FactorGraph
 from tomgs_recon.tracking.projective import frame_distance, projective_transform
+from tomgs_recon.tracking.two_view import TwoViewConfig, essential_pose
 
 
 @dataclass
@@ -47,6 +48,8 @@ class FrontendConfig:
     reference_grid_width: int = 64  # thresholds are for DROID's 512-px-wide input (64 grid columns);
                                     # they scale by w / reference_grid_width (0 disables scaling)
     ba: BAOptions = field(default_factory=BAOptions)
+    two_view: TwoViewConfig = field(default_factory=TwoViewConfig)  # essential-matrix start of
+                                   # each segment's second keyframe (project addition, two_view.py)
 
 
 @dataclass
@@ -69,6 +72,7 @@ class FrontendResult:
     failures: list = field(default_factory=list)   # [(first_frame, last_frame, reason)]
     frames_skipped_motion: int = 0
     restarts: list = field(default_factory=list)   # frames where a new segment was started
+    two_view: list = field(default_factory=list)   # second keyframes started from the essential matrix
 
 
 def texture_score(image: np.ndarray, grad_ref: float = 3.0, sigma: float = 2.0) -> float:
@@ -178,6 +182,8 @@ class Frontend:
             return "skip"
         saved = self._snapshot()
         motion_pose = self._motion_model()
+        if g.K - self.segment_start == 1 and self._two_view_start(t, image, prior, saved):
+            return "ok"
         guesses = [lambda: motion_pose,
                    lambda: self._flow_pose(motion_pose) if cfg.flow_init else None,
                    lambda: g.poses[-1].clone()]
@@ -219,6 +225,42 @@ class Frontend:
         self._restore(saved)
         self.result.failures.pop()      # t's failure against the lost map is already recorded
         return False
+
+    def _two_view_start(self, t, image, prior, saved) -> bool:
+        """Second keyframe of a segment started from the essential-matrix pose and triangulated
+        disparities (:mod:`.two_view`) of the motion filter's flow from the anchor. False (state
+        restored; the usual guesses follow) when no trustworthy estimate exists or the BA from it
+        fails the divergence checks. Choosing between this start and the motion model by their
+        final BA residual picked the motion model in the corridor case it is meant for (the flow
+        re-estimated from each start agrees with that start), so it is not compared."""
+        g = self.g
+        cfg = self.cfg.two_view
+        if not cfg.enabled:
+            return False
+        m = g.op.motion_target(g.h, g.w)
+        if m is None:
+            return False
+        anchor = g.poses[-1]
+        est = essential_pose(m[0].numpy(), m[1].numpy(), tuple(float(v) for v in g.intr),
+                             1.0 / max(_median_disp(g.disps[-1]), 1e-9), cfg)
+        if est is None:
+            return False
+        two = torch.from_numpy(est[0]) @ anchor
+        d1, d2 = torch.from_numpy(est[1]), torch.from_numpy(est[2])
+        self._add_start(t, image, prior, two, d1, d2)
+        if self._process_new() is None:
+            self.result.two_view.append(int(t))
+            return True
+        self._restore(saved)
+        return False
+
+    def _add_start(self, t, image, prior, pose, disp_anchor, disp_new) -> None:
+        """Add ``t`` as the segment's second keyframe; with the two-view start also replace the
+        anchor's (so far constant) disparity by the triangulated one."""
+        g = self.g
+        if disp_anchor is not None:
+            g.disps[-1] = disp_anchor.to(g.disps.dtype)
+        g.add_keyframe(t, image, pose, self._init_disp() if disp_new is None else disp_new, prior)
 
     def _flow_pose(self, guess: torch.Tensor) -> torch.Tensor | None:
         """Pose of the candidate frame fitted (motion-only eq. 2 against the last keyframe, its

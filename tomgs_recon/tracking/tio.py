@@ -213,6 +213,7 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         "failed_frames": len(failed_frames),
         "failure_ranges": [[a, b] for a, b in _ranges(failed_frames)],
         "restarts": list(fe.result.restarts),
+        "two_view_starts": list(fe.result.two_view),
         "no_info_frames": int(no_info.sum()),
         "filler_refined": fill["refined"],
         "filler_fallback": fill["fallback"],
