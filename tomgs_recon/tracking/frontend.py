@@ -245,22 +245,14 @@ class Frontend:
                              1.0 / max(_median_disp(g.disps[-1]), 1e-9), cfg)
         if est is None:
             return False
-        two = torch.from_numpy(est[0]) @ anchor
-        d1, d2 = torch.from_numpy(est[1]), torch.from_numpy(est[2])
-        self._add_start(t, image, prior, two, d1, d2)
+        T_21, disp_anchor, disp_new, _ = est
+        g.disps[-1] = torch.from_numpy(disp_anchor).to(g.disps.dtype)   # was constant so far
+        g.add_keyframe(t, image, torch.from_numpy(T_21) @ anchor, torch.from_numpy(disp_new), prior)
         if self._process_new() is None:
             self.result.two_view.append(int(t))
             return True
         self._restore(saved)
         return False
-
-    def _add_start(self, t, image, prior, pose, disp_anchor, disp_new) -> None:
-        """Add ``t`` as the segment's second keyframe; with the two-view start also replace the
-        anchor's (so far constant) disparity by the triangulated one."""
-        g = self.g
-        if disp_anchor is not None:
-            g.disps[-1] = disp_anchor.to(g.disps.dtype)
-        g.add_keyframe(t, image, pose, self._init_disp() if disp_new is None else disp_new, prior)
 
     def _flow_pose(self, guess: torch.Tensor) -> torch.Tensor | None:
         """Pose of the candidate frame fitted (motion-only eq. 2 against the last keyframe, its
