@@ -1,6 +1,7 @@
-"""Two-view start of a segment (tracking/two_view.py): the essential matrix recovers a known
-relative pose and the triangulated disparities from exact grid flow, refuses pure rotation, and
-keeps a corridor sequence from settling in the rotation/translation ambiguity."""
+"""Starting and spacing keyframes in forward motion: the two-view start of a segment
+(tracking/two_view.py) recovers a known relative pose and the triangulated disparities from exact
+grid flow, refuses pure rotation, and keeps a corridor sequence from settling in the
+rotation/translation ambiguity; ``FrontendConfig.max_interval`` bounds the keyframe spacing."""
 import numpy as np
 
 from tomgs_recon.geometry.lie import se3_exp
@@ -69,3 +70,20 @@ def test_corridor_start_uses_the_two_view_pose():
     ref = s.T_wc[:, :3, 3]
     path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
     assert _umeyama_ate(camera_to_world(r.T_cw)[:, :3, 3], ref) < 0.025 * path
+
+
+def test_keyframes_are_at_most_max_interval_apart_in_forward_motion():
+    """Corridor, smooth forward motion, 160x128: the mean flow alone leaves gaps of 16 frames
+    (ATE 1.6 % of the path); max_interval 12 bounds them (1.3 %, project measurement)."""
+    from tomgs_recon.enhance import enhance_sequence
+    from tomgs_recon.simulate import SimConfig, simulate_sequence
+    from tomgs_recon.tracking.tio import TrackerConfig, track_sequence
+    s = simulate_sequence(SimConfig(scene="corridor", frames=80, width=160, height=128, motion="smooth", seed=0))
+    e = np.stack(enhance_sequence(list(s.raw)))
+    gaps = {}
+    for mi in (12, 0):
+        cfg = TrackerConfig()
+        cfg.frontend.max_interval = mi
+        r = track_sequence(e, s.camera, s.timestamps, s.frozen, None, None, cfg)
+        gaps[mi] = int(np.diff(r.keyframes).max())
+    assert gaps[12] <= 12 < gaps[0]

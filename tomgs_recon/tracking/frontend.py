@@ -47,6 +47,17 @@ class FrontendConfig:
     flow_init_iters: int = 8       # Gauss-Newton iterations of that fit
     reference_grid_width: int = 64  # thresholds are for DROID's 512-px-wide input (64 grid columns);
                                     # they scale by w / reference_grid_width (0 disables scaling)
+    max_interval: int = 12         # frames: a frame this far after the last keyframe is a keyframe
+                                   # candidate whatever its mean flow (0 = DROID: flow decides
+                                   # alone; the redundancy test below may still remove it). Forward
+                                   # motion keeps the mean flow small near the focus of expansion:
+                                   # simulated corridor, 26 frames without a keyframe. 320x256, 120
+                                   # frames, 30 Hz, seeds 0-2, ATE % of path, 0 -> 12: corridor
+                                   # smooth 1.15/1.11/0.63 -> 0.48/0.54/0.56, aggressive
+                                   # 0.54/1.73/0.56 -> 0.53/0.91/0.56, office smooth
+                                   # 0.56/0.96/0.47 -> 0.59/0.44/0.47, room smooth 0.42/0.49/0.56
+                                   # -> 0.43/0.53/0.56; aggressive room/office unchanged (8: room
+                                   # aggressive seed 0 1.48). Project bench
     ba: BAOptions = field(default_factory=BAOptions)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)  # essential-matrix start of
                                    # each segment's second keyframe (project addition, two_view.py)
@@ -177,7 +188,8 @@ class Frontend:
         g = self.g
         cfg = self.cfg
         motion = g.op.frame_motion(g.slots[-1], image)
-        if motion < cfg.filter_thresh * self.s and not force:
+        long_gap = cfg.max_interval > 0 and t - g.frames[-1] >= cfg.max_interval
+        if motion < cfg.filter_thresh * self.s and not force and not long_gap:
             self.result.frames_skipped_motion += 1
             return "skip"
         saved = self._snapshot()
