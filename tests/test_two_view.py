@@ -1,7 +1,8 @@
 """Starting and spacing keyframes in forward motion: the two-view start of a segment
 (tracking/two_view.py) recovers a known relative pose and the triangulated disparities from exact
 grid flow, refuses pure rotation, and keeps a corridor sequence from settling in the
-rotation/translation ambiguity; ``FrontendConfig.max_interval`` bounds the keyframe spacing."""
+rotation/translation ambiguity; ``FrontendConfig.max_interval`` shortens the longest keyframe
+gap (the redundancy test may still remove a forced keyframe, so it is not a hard bound)."""
 import numpy as np
 
 from tomgs_recon.geometry.lie import se3_exp
@@ -74,7 +75,8 @@ def test_corridor_start_uses_the_two_view_pose():
 
 def test_keyframes_are_at_most_max_interval_apart_in_forward_motion():
     """Corridor, smooth forward motion, 160x128: the mean flow alone leaves gaps of 16 frames
-    (ATE 1.6 % of the path); max_interval 12 bounds them (1.3 %, project measurement)."""
+    (ATE 1.6 % of the path); with max_interval 12 none exceeds 12 here (1.3 %, project
+    measurement)."""
     from tomgs_recon.enhance import enhance_sequence
     from tomgs_recon.simulate import SimConfig, simulate_sequence
     from tomgs_recon.tracking.tio import TrackerConfig, track_sequence
