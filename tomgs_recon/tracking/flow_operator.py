@@ -188,27 +188,37 @@ class DenseFlow:
         return out
 
     @staticmethod
-    def photometric_error(a: np.ndarray, b: np.ndarray, flow: np.ndarray) -> float:
+    def photometric_error(a: np.ndarray, b: np.ndarray, flow: np.ndarray,
+                          warped: np.ndarray | None = None) -> float:
         """Mean absolute difference between ``a`` and ``b`` sampled along ``flow`` over the pixels
-        whose target lies inside ``b`` (inf when fewer than 10 % do)."""
+        whose target lies inside ``b`` (inf when fewer than 10 % do); ``warped`` is
+        ``_warp(b, flow)`` when the caller already has it."""
         H, W = a.shape
         yy, xx = _pixel_grid(H, W)
         mx, my = xx + flow[..., 0], yy + flow[..., 1]
         inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
         if inside.mean() < 0.1:
             return float("inf")
-        wb = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        wb = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) if warped is None else warped
         return float(np.abs(a.astype(np.float32) - wb.astype(np.float32))[inside].mean())
+
+    def _start(self, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(start flow, ``b`` warped by it): ``init`` or, when :meth:`shifted_init` offers one with
+        a lower :meth:`photometric_error`, the shifted start. Each warp is computed once."""
+        warped = _warp(b, init)
+        alt = self.shifted_init(a, b, init, warped)
+        if alt is not None:
+            warped_alt = _warp(b, alt)
+            if self.photometric_error(a, b, alt, warped_alt) < self.photometric_error(a, b, init, warped):
+                return alt, warped_alt
+        return init, warped
 
     def robust_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
         """:meth:`flow` from ``init`` or, when :meth:`shifted_init` offers one and its
         :meth:`photometric_error` is lower, from the shifted start (one DIS run either way)."""
         if init is None:
             init = np.zeros(a.shape + (2,), np.float32)
-        alt = self.shifted_init(a, b, init)
-        if alt is not None and self.photometric_error(a, b, alt) < self.photometric_error(a, b, init):
-            init = alt
-        return self.flow(a, b, init)
+        return self.flow(a, b, self._start(a, b, init)[0])
 
     def residual_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
         """Flow a -> b as ``init`` composed with the residual flow between ``a`` and ``b`` warped
@@ -216,15 +226,12 @@ class DenseFlow:
         noise) no longer sits at zero residual, so it stops pulling the flow towards zero. When
         :meth:`shifted_init` offers a shifted start with a lower photometric error, ``init`` is
         replaced by it (one DIS run either way)."""
-        alt = self.shifted_init(a, b, init)
-        if alt is not None and self.photometric_error(a, b, alt) < self.photometric_error(a, b, init):
-            init = alt
-        return self._residual_flow(a, b, init)
+        return self._residual_flow(a, *self._start(a, b, init))
 
-    def _residual_flow(self, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
+    def _residual_flow(self, a: np.ndarray, init: np.ndarray, warped: np.ndarray) -> np.ndarray:
+        """``init`` composed with the DIS flow from ``a`` to ``warped`` = ``_warp(b, init)``."""
         H, W = a.shape
         yy, xx = _pixel_grid(H, W)
-        warped = _warp(b, init)
         r = self.flow(a, warped)
         mx, my = xx + r[..., 0], yy + r[..., 1]
         ix = cv2.remap(init[..., 0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
