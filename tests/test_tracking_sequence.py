@@ -168,6 +168,7 @@ def test_tracking_simulated_sequence_reaches_ate_bound(seq, tracked):
     r = tracked
     assert r.T_cw.shape == (40, 4, 4) and np.isfinite(r.T_cw).all()
     assert len(r.keyframes) >= 3 and r.keyframes[0] == 0
+    assert r.keyframes[-1] == 39          # FrontendConfig.final_keyframe: no extrapolated tail
     est = camera_to_world(r.T_cw)[:, :3, 3]
     ref = s.T_wc[:, :3, 3]
     path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()

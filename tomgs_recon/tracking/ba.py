@@ -174,22 +174,17 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
     return poses, disps, BAInfo(rms0, rms1, vfrac, solved)
 
 
-def motion_only_ba(kf_poses: torch.Tensor, kf_disps: torch.Tensor, frame_poses: torch.Tensor,
-                   intr: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, ii: torch.Tensor,
-                   jj: torch.Tensor, iters: int = 6, lm: float = 1e-4, ep: float = 0.1,
-                   weight_scale: float = 1e-3, robust_delta: float | None = None,
-                   prior: torch.Tensor | None = None, prior_weight: float = 0.0) -> torch.Tensor:
-    """Motion-only eq. (2): refine the poses of (non-key)frames ``jj`` against fixed keyframes
-    ``ii`` (poses and disparities fixed); one batched 6x6 damped Gauss-Newton system per frame
-    (DROID's trajectory filler, odometry.md § 2.5). With ``prior`` (F, 4, 4) and ``prior_weight``
-    > 0 each frame's system gets a diagonal pose prior towards ``prior``, ``prior_weight`` times the
-    diagonal of its own data Hessian (the per-pixel terms come from :func:`.kernels.edge_terms`)."""
+def motion_terms(kf_poses: torch.Tensor, kf_disps: torch.Tensor, intr: torch.Tensor, target: torch.Tensor,
+                 weight: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, n_frames: int,
+                 weight_scale: float = 1e-3, robust_delta: float | None = None):
+    """Motion-only eq. (2) normal equations: a function ``terms(frame_poses) -> (H (F, 6, 6), g (F, 6))``
+    of the poses of (non-key)frames ``jj`` against fixed keyframes ``ii`` (poses and disparities
+    fixed), ``H dx = g`` being the Gauss-Newton system of a left perturbation ``exp(dx) T_cw`` of
+    each frame (the per-pixel terms come from :func:`.kernels.edge_terms`)."""
     from tomgs_recon.tracking.kernels import edge_terms
 
     kf_poses = kf_poses.to(torch.float64)
-    frame_poses = frame_poses.to(torch.float64).clone()
     K = kf_poses.shape[0]
-    F = frame_poses.shape[0]
     intr = intr.to(torch.float64)
     h, w = kf_disps.shape[1:]
     N, E = h * w, ii.numel()
@@ -202,14 +197,37 @@ def motion_only_ba(kf_poses: torch.Tensor, kf_disps: torch.Tensor, frame_poses: 
     ii_np = ii.numpy().astype(np.int64)
     order = np.arange(E, dtype=np.int64)
     delta = float(robust_delta) if robust_delta else 0.0
+    intr_np = intr.contiguous().numpy()
     Hjj_n, gj_n = np.zeros((E, 6, 6)), np.zeros((E, 6))
     Cz, gzz, Bj = np.zeros((E, N)), np.zeros((E, N)), np.zeros((E, N, 6))
-    for _ in range(iters):
-        Tji = frame_poses[jj] @ se3_inv(kf_poses[ii])
+    kf_inv = se3_inv(kf_poses[ii])
+
+    def terms(frame_poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        Tji = frame_poses.to(torch.float64)[jj] @ kf_inv
         edge_terms(np.ascontiguousarray(Tji.numpy()), disps, ii_np, order, xn, yn, tgt, wgt,
-                   intr.contiguous().numpy(), float(weight_scale), delta, True, Hjj_n, gj_n, Cz, gzz, Bj)
-        Hf = torch.zeros(F, 6, 6, dtype=torch.float64).index_add_(0, jj, torch.from_numpy(Hjj_n))
-        gf = torch.zeros(F, 6, dtype=torch.float64).index_add_(0, jj, torch.from_numpy(gj_n))
+                   intr_np, float(weight_scale), delta, True, Hjj_n, gj_n, Cz, gzz, Bj)
+        Hf = torch.zeros(n_frames, 6, 6, dtype=torch.float64).index_add_(0, jj, torch.from_numpy(Hjj_n))
+        gf = torch.zeros(n_frames, 6, dtype=torch.float64).index_add_(0, jj, torch.from_numpy(gj_n))
+        return Hf, gf
+
+    return terms
+
+
+def motion_only_ba(kf_poses: torch.Tensor, kf_disps: torch.Tensor, frame_poses: torch.Tensor,
+                   intr: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, ii: torch.Tensor,
+                   jj: torch.Tensor, iters: int = 6, lm: float = 1e-4, ep: float = 0.1,
+                   weight_scale: float = 1e-3, robust_delta: float | None = None,
+                   prior: torch.Tensor | None = None, prior_weight: float = 0.0) -> torch.Tensor:
+    """Motion-only eq. (2): refine the poses of (non-key)frames ``jj`` against fixed keyframes
+    ``ii`` (poses and disparities fixed); one batched 6x6 damped Gauss-Newton system per frame
+    (DROID's trajectory filler, odometry.md § 2.5; terms from :func:`motion_terms`). With ``prior``
+    (F, 4, 4) and ``prior_weight`` > 0 each frame's system gets a diagonal pose prior towards
+    ``prior``, ``prior_weight`` times the diagonal of its own data Hessian."""
+    frame_poses = frame_poses.to(torch.float64).clone()
+    F = frame_poses.shape[0]
+    terms = motion_terms(kf_poses, kf_disps, intr, target, weight, ii, jj, F, weight_scale, robust_delta)
+    for _ in range(iters):
+        Hf, gf = terms(frame_poses)
         d = torch.diagonal(Hf, dim1=-2, dim2=-1)
         if prior is not None and prior_weight > 0:
             # pose prior: prior_weight x the data's own diagonal curvature, towards ``prior``

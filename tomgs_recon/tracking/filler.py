@@ -4,10 +4,13 @@ Keyframes keep their optimised pose. Every other frame t gets the se(3) interpol
 between the keyframes around it, ``exp(a log(P_t1 P_t0^-1)) P_t0`` with ``a = (tau - tau0) /
 (tau1 - tau0)`` (constant-velocity extrapolation after the last keyframe), then -- unless it is a
 frozen / no-information frame -- a motion-only refinement against both keyframes (edges
-keyframe -> frame, keyframe poses and disparities fixed), in chunks of ``chunk`` frames, with a
-weak pose prior towards the interpolation (``prior_weight``; the flow of the small keyframe-to-frame
-motions is biased short, and without the prior the refinement can end further from the truth than
-the interpolation it started from).
+keyframe -> frame, keyframe poses and disparities fixed). Frames are refined in chunks of whole
+keyframe intervals (at least ``chunk`` frames), jointly: their motion-only systems are coupled by
+a constant-velocity prior over consecutive frames (:func:`acceleration_prior`, project addition),
+with the keyframes and already refined frames as fixed ends. Refining each frame on its own, as
+DROID does, leaves per-frame jitter from the flow errors of the short keyframe-to-frame motions;
+a prior towards the interpolation (``prior_weight``, the previous regulariser) removes jitter but
+pulls every frame back towards the interpolation's error.
 A refinement whose residual is not healthy falls back to the interpolation (counted).
 """
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
-from tomgs_recon.tracking.ba import motion_only_ba, robust_weights
+from tomgs_recon.tracking.ba import motion_only_ba, motion_terms, robust_weights
 from tomgs_recon.tracking.graph import FactorGraph
 from tomgs_recon.tracking.projective import projective_transform
 
@@ -36,12 +39,20 @@ class FillerConfig:
     max_rms: float = 1.5       # grid px: refined residual above this -> keep the interpolation
     min_weight: float = 0.02   # mean grid confidence below this -> keep the interpolation
     robust_delta: float | None = 1.0
-    # pose prior towards the se(3) interpolation, prior_weight x the data term's own diagonal
-    # curvature per frame (0 = DROID's filler). Simulated 320x256 room, 120 frames, ATE % of path
-    # 0 -> 0.3 (seeds 0/1/2): smooth 0.55/1.47/1.22 -> 0.53/1.06/0.64, aggressive 1.25/2.42/1.99
-    # -> 1.18/2.49/1.35 (project bench; 0.6 and 1.0 gave similar sums but hurt smooth seed 0;
-    # measured before the DIS initial-flow fix in flow_operator.DenseFlow.flow)
-    prior_weight: float = 0.3
+    # acceleration prior (:func:`acceleration_prior`) over the frames of a chunk and the keyframes
+    # around them, smooth_weight x the median diagonal data curvature of the chunk's frames
+    # (0 = off: each frame refined on its own, as DROID). Simulated 320x256, 120 frames, seeds
+    # 0/1/2, ATE % of path, with the final keyframe (FrontendConfig.final_keyframe): the old
+    # prior towards the interpolation (prior_weight 0.3, no smoothing) -> smooth_weight 300: room
+    # smooth 0.36/0.53/0.54 -> 0.29/0.52/0.54, aggressive 1.04/1.05/1.05 -> 0.84/0.81/0.91;
+    # corridor 0.47/0.38/0.58, 0.54/0.79/0.57 -> 0.47/0.50/0.61, 0.41/0.63/0.47; office
+    # 0.58/0.40/0.47, 1.06/1.09/1.11 -> 0.46/0.38/0.40, 0.99/0.78/0.99 (18-run mean 0.70 -> 0.61;
+    # 100 gave 0.61, 1e5 -- a spline through the keyframes -- 0.75 on the room). Project bench
+    smooth_weight: float = 300.0
+    # pose prior towards the se(3) interpolation, prior_weight x each frame's own diagonal data
+    # curvature (the filler's previous regulariser; 0.3 before the acceleration prior). With the
+    # acceleration prior it only adds bias (room, prior 0.3 + smooth 10: mean 0.73 vs 0.71 at 0)
+    prior_weight: float = 0.0
 
 
 def interpolate_poses(kf_frames: np.ndarray, kf_poses: torch.Tensor, timestamps: np.ndarray,
@@ -72,6 +83,90 @@ def interpolate_poses(kf_frames: np.ndarray, kf_poses: torch.Tensor, timestamps:
     return out, k0, k1c
 
 
+def _chunks(todo: list[int], k0: np.ndarray, size: int) -> list[list[int]]:
+    """Consecutive groups of whole keyframe intervals (frames with the same keyframe before them),
+    each at least ``size`` frames unless it is the last: a chunk's frames all lie between keyframes
+    or already refined frames, never next to frames a later chunk refines."""
+    out: list[list[int]] = []
+    cur: list[int] = []
+    for n, m in enumerate(todo):
+        if cur and len(cur) >= size and k0[m] != k0[todo[n - 1]]:
+            out.append(cur)
+            cur = []
+        cur.append(m)
+    if cur:
+        out.append(cur)
+    return out
+
+
+def _triples(free: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """(M, 3) consecutive frame triples (a, a+1, a+2) whose frames are all free or known and at
+    least one free; frames neither free nor known (no-information frames, later chunks) break the chain."""
+    N = len(known)
+    ok = free | known
+    lo = max(int(np.flatnonzero(free).min()) - 2, 0)
+    hi = min(int(np.flatnonzero(free).max()) + 2, N - 1)
+    a = np.arange(lo, hi - 1)
+    m = ok[a] & ok[a + 1] & ok[a + 2] & (free[a] | free[a + 1] | free[a + 2])
+    a = a[m]
+    return np.stack([a, a + 1, a + 2], 1)
+
+
+def acceleration_prior(T_cw: torch.Tensor, timestamps: np.ndarray, triples: np.ndarray,
+                       dt_ref: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Constant-velocity (zero-acceleration) residuals of frame triples (a, b, c) and their
+    linearisation: with the relative motions ``V_ba = log(T_b T_a^-1)`` (camera-to-camera, i.e.
+    body-frame velocity times time),
+
+        r_abc = dt_ref * ( V_cb / (t_c - t_b) - V_ba / (t_b - t_a) )          (6,)
+
+    the change of body-frame velocity over one reference frame interval ``dt_ref``. Under left
+    perturbations ``T <- exp(x) T`` and small inter-frame motion, ``r ~ r0 + c_a x_a + c_b x_b +
+    c_c x_c`` with ``c = dt_ref * (1/dt_ba, -(1/dt_ba + 1/dt_cb), 1/dt_cb)`` (the adjoint of the
+    inter-frame motion taken as identity). Returns r0 (M, 6) and c (M, 3)."""
+    a, b, c = (torch.as_tensor(triples[:, k]) for k in range(3))
+    ts = torch.as_tensor(timestamps, dtype=torch.float64)
+    dt1 = (ts[b] - ts[a]).clamp_min(1e-9)
+    dt2 = (ts[c] - ts[b]).clamp_min(1e-9)
+    v1 = se3_log(T_cw[b] @ se3_inv(T_cw[a]))
+    v2 = se3_log(T_cw[c] @ se3_inv(T_cw[b]))
+    r0 = dt_ref * (v2 / dt2[:, None] - v1 / dt1[:, None])
+    coef = dt_ref * torch.stack([1 / dt1, -(1 / dt1 + 1 / dt2), 1 / dt2], 1)
+    return r0, coef
+
+
+def smoothed_step(Hf: torch.Tensor, gf: torch.Tensor, T_all: torch.Tensor, frames: np.ndarray,
+                  free: np.ndarray, known: np.ndarray, timestamps: np.ndarray, dt_ref: float,
+                  weight: float, lm: float, ep: float) -> torch.Tensor | None:
+    """One damped Gauss-Newton step of all ``frames`` jointly: their motion-only data systems
+    (Hf, gf) plus :func:`acceleration_prior` over every usable triple, information ``weight`` x the
+    median diagonal data curvature of the frames (per component). Returns dx (F, 6) or None."""
+    F = len(frames)
+    pos = -np.ones(len(free), dtype=np.int64)
+    pos[frames] = np.arange(F)
+    lam = weight * torch.diagonal(Hf, dim1=-2, dim2=-1).median(0).values     # (6,)
+    D = torch.zeros(F, F, 6, dtype=torch.float64)        # diagonal 6x6 blocks of the prior's Hessian
+    G = torch.zeros(F, 6, dtype=torch.float64)
+    tri = _triples(free, known)
+    if len(tri):
+        r0, coef = acceleration_prior(T_all, timestamps, tri, dt_ref)
+        p = torch.as_tensor(pos[tri])                    # (M, 3) position in ``frames`` or -1
+        for k1 in range(3):
+            m1 = p[:, k1] >= 0
+            G.index_put_((p[m1, k1],), -coef[m1, k1, None] * lam * r0[m1], accumulate=True)
+            for k2 in range(3):
+                m = m1 & (p[:, k2] >= 0)
+                D.index_put_((p[m, k1], p[m, k2]), (coef[m, k1] * coef[m, k2])[:, None] * lam, accumulate=True)
+    H = (torch.block_diag(*Hf).reshape(F, 6, F, 6) + torch.diag_embed(D).permute(0, 2, 1, 3)).reshape(6 * F, 6 * F)
+    g = (gf + G).reshape(-1)
+    d = torch.diagonal(H)
+    H = H + torch.diag(ep + lm * d)
+    L, info = torch.linalg.cholesky_ex(H)
+    if int(info) != 0:
+        return None
+    return torch.cholesky_solve(g[:, None], L)[:, 0].reshape(F, 6)
+
+
 def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarray,
                     no_info: np.ndarray, cfg: FillerConfig, progress=None) -> tuple[torch.Tensor, dict]:
     """T_cw (N, 4, 4) for every frame; ``no_info`` marks frozen/constant frames (interpolated only)."""
@@ -88,9 +183,11 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
     if not cfg.refine:
         return T, stats
     op = graph.op
+    known = np.zeros(N, bool)
+    known[kf_frames] = True
+    dt_ref = float(np.median(np.diff(timestamps))) if N > 1 else 1.0
     todo = [n for n in range(len(others)) if not no_info[others[n]]]
-    for s in range(0, len(todo), cfg.chunk):
-        sel = todo[s:s + cfg.chunk]
+    for sel in _chunks(todo, k0, cfg.chunk):
         fr = others[sel]
         ids = [-(int(f) + 1) for f in fr]            # negative slot ids: never keyframe slots
         op.add_frames(ids, images[fr], graph.mask)
@@ -104,15 +201,33 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
         poses_f = interp[sel].clone()
         sl_i = torch.tensor([graph.slots[k] for k in ii_l])
         sl_j = torch.tensor([ids[q] for q in jj_l])
+        free = np.zeros(N, bool)
+        free[fr] = True
         for _ in range(cfg.updates):
             allp = torch.cat([graph.poses, poses_f])
             dd = torch.cat([graph.disps, torch.ones((len(sel),) + graph.disps.shape[1:], dtype=torch.float64)])
             coords, _ = projective_transform(allp, dd, graph.intr, ii, jj + graph.K)
             out = op.step(sl_i, sl_j, coords.to(torch.float32))
-            poses_f = motion_only_ba(graph.poses, graph.disps, poses_f, graph.intr, out.target, out.weight,
-                                     ii, jj, iters=cfg.ba_iters, lm=cfg.lm, ep=cfg.ep,
-                                     robust_delta=cfg.robust_delta, prior=interp[sel],
-                                     prior_weight=cfg.prior_weight)
+            if cfg.smooth_weight > 0:
+                terms = motion_terms(graph.poses, graph.disps, graph.intr, out.target, out.weight, ii, jj,
+                                     len(sel), robust_delta=cfg.robust_delta)
+                for _ in range(cfg.ba_iters):
+                    Hf, gf = terms(poses_f)
+                    if cfg.prior_weight > 0:
+                        lamp = cfg.prior_weight * torch.diagonal(Hf, dim1=-2, dim2=-1)
+                        gf = gf + lamp * se3_log(interp[sel] @ se3_inv(poses_f))
+                        Hf = Hf + torch.diag_embed(lamp)
+                    T[fr] = poses_f
+                    dx = smoothed_step(Hf, gf, T, fr, free, known, timestamps, dt_ref, cfg.smooth_weight,
+                                       cfg.lm, cfg.ep)
+                    if dx is None:
+                        break
+                    poses_f = se3_exp(dx) @ poses_f
+            else:
+                poses_f = motion_only_ba(graph.poses, graph.disps, poses_f, graph.intr, out.target, out.weight,
+                                         ii, jj, iters=cfg.ba_iters, lm=cfg.lm, ep=cfg.ep,
+                                         robust_delta=cfg.robust_delta, prior=interp[sel],
+                                         prior_weight=cfg.prior_weight)
         # health check per frame
         allp = torch.cat([graph.poses, poses_f])
         coords, valid = projective_transform(allp, dd, graph.intr, ii, jj + graph.K)
@@ -132,7 +247,9 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
                 T[f] = poses_f[q]
                 stats["refined"] += 1
             else:
+                T[f] = interp[sel[q]]
                 stats["fallback"] += 1
+        known[fr] = True
         op.remove_frames(ids)
         if progress is not None:
             progress(len(sel))

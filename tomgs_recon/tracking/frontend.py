@@ -58,6 +58,11 @@ class FrontendConfig:
                                    # 0.56/0.96/0.47 -> 0.59/0.44/0.47, room smooth 0.42/0.49/0.56
                                    # -> 0.43/0.53/0.56; aggressive room/office unchanged (8: room
                                    # aggressive seed 0 1.48). Project bench
+    final_keyframe: bool = True    # the last informative frame becomes a keyframe candidate
+                                   # whatever its motion (project addition): frames after the last
+                                   # keyframe otherwise have a keyframe on one side only, and the
+                                   # filler extrapolates them (simulated corridor aggressive seed 1:
+                                   # the last 10 frames drifted to 0.2 m)
     ba: BAOptions = field(default_factory=BAOptions)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)  # essential-matrix start of
                                    # each segment's second keyframe (project addition, two_view.py)
@@ -180,6 +185,19 @@ class Frontend:
             return True
         self.pending = (t, image, prior, self._motion_model())
         return False
+
+    def finish(self, t: int, image: np.ndarray, prior: torch.Tensor | None) -> bool:
+        """End of the sequence: offer its last informative frame ``t`` as a keyframe (motion filter
+        bypassed, divergence checks as usual) when ``final_keyframe`` is set and ``t`` is not one.
+        Returns True when it became a keyframe. A rejected candidate is not a lost range: the state
+        is restored and the frames after the last keyframe are left to the filler, as without it."""
+        g = self.g
+        if not self.cfg.final_keyframe or g.K < 2 or t <= g.frames[-1] or self.pending is not None:
+            return False
+        n_fail = len(self.result.failures)
+        ok = self._candidate(t, image, prior, force=True) == "ok"
+        del self.result.failures[n_fail:]
+        return ok
 
     def _candidate(self, t: int, image: np.ndarray, prior, force: bool = False) -> str:
         """Motion filter, then up to three tries to make ``t`` the newest keyframe of the current

@@ -173,6 +173,9 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         fe.add_frame(t, images[t], None if prior_grid is None else prior_grid[t])
         if progress is not None:
             progress("frontend", t + 1, N)
+    informative = np.flatnonzero(~no_info)
+    fe.finish(int(informative[-1]), images[informative[-1]],
+              None if prior_grid is None else prior_grid[informative[-1]])
     t_front = time.perf_counter()
     if graph.K < 2:
         raise TrackingFailure(f"track: no camera motion could be measured in frames 0-{N - 1} "
