@@ -79,3 +79,24 @@ def test_flow_pooling_matches_numpy_reshape_sum():
         assert np.allclose(wgt, (wsum / 64.0).astype(np.float32), rtol=1e-6, atol=1e-7)
         ref = (np.stack([xx, yy], -1) + fmean / 8.0).astype(np.float32)
         assert np.allclose(target, ref, rtol=1e-6, atol=1e-5)
+
+
+def test_disparity_terms_equal_torch_jacobians_with_huber_weights():
+    """The DSO layer's disparity normal equations (kernel path) equal the torch Jacobians."""
+    from tomgs_recon.tracking.ba import disparity_terms, robust_weights
+    poses, disps, ii, jj = _scene()
+    target, _ = projective_transform(poses, disps, INTR, ii, jj)
+    g = torch.Generator().manual_seed(5)
+    target = target + 0.8 * torch.randn(target.shape, generator=g, dtype=torch.float64)
+    weight = torch.rand(target.shape, generator=g, dtype=torch.float64)
+    d0 = disps * (1 + 0.05 * torch.randn(disps.shape, generator=g, dtype=torch.float64))
+    C, gz = disparity_terms(poses, d0, INTR, target, weight, ii, jj, weight_scale=1e-2, robust_delta=1.0)
+    coords, valid, _, _, Jz = projective_transform(poses, d0, INTR, ii, jj, jacobian=True, jacobian_i=False)
+    r = torch.where(valid[..., None], target - coords, torch.zeros_like(coords))
+    wt = weight * valid[..., None] * 1e-2 * robust_weights(r, 1.0)[..., None]
+    K, h, w = d0.shape
+    C_ref = torch.zeros(K, h, w, dtype=torch.float64).index_add_(0, ii, (wt * Jz * Jz).sum(-1))
+    g_ref = torch.zeros(K, h, w, dtype=torch.float64).index_add_(0, ii, (wt * Jz * r).sum(-1))
+    assert float(C_ref.abs().max()) > 0 and (robust_weights(r, 1.0) < 1).any()
+    assert torch.allclose(C, C_ref, rtol=1e-9, atol=1e-14)
+    assert torch.allclose(gz, g_ref, rtol=1e-9, atol=1e-14)

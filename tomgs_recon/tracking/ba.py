@@ -243,3 +243,32 @@ def motion_only_ba(kf_poses: torch.Tensor, kf_disps: torch.Tensor, frame_poses: 
             dx[ok] = torch.cholesky_solve(gf[ok][..., None], L[ok])[..., 0]
         frame_poses = se3_exp(dx) @ frame_poses
     return frame_poses
+
+
+def disparity_terms(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, target: torch.Tensor,
+                    weight: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, weight_scale: float = 1e-3,
+                    robust_delta: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Disparity-only eq. (2) normal equations (poses fixed): per source keyframe and grid pixel
+    ``C = sum_e J_z^T W J_z`` and ``g = sum_e J_z^T W r`` (K, h, w), with the (Huber-)weighted
+    confidences of :func:`dense_ba`, from the fused kernel :func:`.kernels.edge_terms`."""
+    from tomgs_recon.tracking.kernels import edge_terms
+
+    poses = poses.to(torch.float64)
+    intr = intr.to(torch.float64)
+    K, h, w = disps.shape
+    N, E = h * w, ii.numel()
+    tgt = np.ascontiguousarray(target.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
+    wgt = np.ascontiguousarray(weight.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
+    g = coords_grid(h, w, torch.float64).reshape(N, 2)
+    xn = ((g[:, 0] - intr[2]) / intr[0]).contiguous().numpy()
+    yn = ((g[:, 1] - intr[3]) / intr[1]).contiguous().numpy()
+    Tji = relative_poses(poses, ii, jj)
+    Hjj, gj = np.zeros((E, 6, 6)), np.zeros((E, 6))
+    Cz, gzz, Bj = np.zeros((E, N)), np.zeros((E, N)), np.zeros((E, N, 6))
+    edge_terms(np.ascontiguousarray(Tji.numpy()), np.ascontiguousarray(disps.to(torch.float64).reshape(K, N).numpy()),
+               ii.numpy().astype(np.int64), np.arange(E, dtype=np.int64), xn, yn, tgt, wgt,
+               intr.contiguous().numpy(), float(weight_scale), float(robust_delta) if robust_delta else 0.0,
+               True, Hjj, gj, Cz, gzz, Bj)
+    C = torch.zeros(K, N, dtype=torch.float64).index_add_(0, ii, torch.from_numpy(Cz))
+    gz = torch.zeros(K, N, dtype=torch.float64).index_add_(0, ii, torch.from_numpy(gzz))
+    return C.reshape(K, h, w), gz.reshape(K, h, w)

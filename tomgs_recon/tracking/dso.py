@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from tomgs_recon.tracking.ba import DISP_MIN, robust_weights
+from tomgs_recon.tracking.ba import DISP_MIN, disparity_terms
 from tomgs_recon.tracking.projective import iproj, projective_transform
 
 
@@ -76,7 +76,10 @@ def multiview_consistency(poses: torch.Tensor, disps: torch.Tensor, intr: torch.
     hit &= valid
     hits = torch.zeros(K, h, w, dtype=torch.long).index_add_(0, ii, hit.long())
     ok = hits >= visible_num
-    med = torch.stack([depth[k][ok[k]].median() if bool(ok[k].any()) else depth[k].median() for k in range(K)])
+    # median depth of the consistent pixels per keyframe (all pixels where none is consistent)
+    any_ok = ok.reshape(K, -1).any(-1, keepdim=True)
+    sel = torch.where(any_ok, ok.reshape(K, -1), torch.ones_like(any_ok))
+    med = torch.where(sel, depth.reshape(K, -1), torch.full_like(depth.reshape(K, -1), float("nan"))).nanmedian(-1).values
     return ok & (depth < max_depth_ratio * med[:, None, None])
 
 
@@ -124,14 +127,8 @@ def dso_step(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
     K, h, w = disps.shape
     N = h * w
     disps = disps.to(torch.float64)
-    coords, valid, _, _, Jz = projective_transform(poses.to(torch.float64), disps, intr.to(torch.float64),
-                                                   ii, jj, jacobian=True, jacobian_i=False)
-    r = target.to(torch.float64) - coords
-    wt = weight.to(torch.float64) * valid[..., None] * weight_scale
-    r = torch.where(valid[..., None], r, torch.zeros_like(r))
-    wt = wt * robust_weights(r, robust_delta)[..., None]
-    C = torch.zeros(K, N, dtype=torch.float64).index_add_(0, ii, (wt * Jz * Jz).sum(-1).reshape(-1, N))
-    gz = torch.zeros(K, N, dtype=torch.float64).index_add_(0, ii, (wt * Jz * r).sum(-1).reshape(-1, N))
+    C, gz = disparity_terms(poses, disps, intr, target, weight, ii, jj, weight_scale, robust_delta)
+    C, gz = C.reshape(K, N), gz.reshape(K, N)
     D = prior.reshape(K, N).to(torch.float64)
     cons = consistent.reshape(K, N)
     use = active[:, None] & (D > cfg.min_prior)
