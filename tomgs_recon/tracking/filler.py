@@ -53,6 +53,13 @@ class FillerConfig:
     # curvature (the filler's previous regulariser; 0.3 before the acceleration prior). With the
     # acceleration prior it only adds bias (room, prior 0.3 + smooth 10: mean 0.73 vs 0.71 at 0)
     prior_weight: float = 0.0
+    # frames after the last keyframe (only when FrontendConfig.final_keyframe could not add one):
+    # one keyframe and one side of the acceleration prior constrain them, so they also get the
+    # prior towards the constant-velocity extrapolation, tail_prior_weight x their data curvature.
+    # Simulated corridor aggressive seed 1 without the final keyframe (10-frame tail), ATE % of
+    # path: 0 -> 1.22, 0.3 -> 0.77, 1 -> 0.64, 3 -> 0.54, 10 -> 0.48 (extrapolation alone 0.45;
+    # the forward-motion flow of the tail to one keyframe is biased). Project bench
+    tail_prior_weight: float = 10.0
 
 
 def interpolate_poses(kf_frames: np.ndarray, kf_poses: torch.Tensor, timestamps: np.ndarray,
@@ -186,6 +193,7 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
     known = np.zeros(N, bool)
     known[kf_frames] = True
     dt_ref = float(np.median(np.diff(timestamps))) if N > 1 else 1.0
+    tail = others > kf_frames.max()
     todo = [n for n in range(len(others)) if not no_info[others[n]]]
     for sel in _chunks(todo, k0, cfg.chunk):
         fr = others[sel]
@@ -213,8 +221,9 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
                                      len(sel), robust_delta=cfg.robust_delta)
                 for _ in range(cfg.ba_iters):
                     Hf, gf = terms(poses_f)
-                    if cfg.prior_weight > 0:
-                        lamp = cfg.prior_weight * torch.diagonal(Hf, dim1=-2, dim2=-1)
+                    pw = torch.where(torch.as_tensor(tail[sel]), cfg.tail_prior_weight, cfg.prior_weight)
+                    if bool((pw > 0).any()):
+                        lamp = pw[:, None].to(torch.float64) * torch.diagonal(Hf, dim1=-2, dim2=-1)
                         gf = gf + lamp * se3_log(interp[sel] @ se3_inv(poses_f))
                         Hf = Hf + torch.diag_embed(lamp)
                     T[fr] = poses_f
