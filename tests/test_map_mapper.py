@@ -202,3 +202,24 @@ def test_map_stage_artifacts_ply_and_resume(tmp_path, monkeypatch):
 
     # 4) unchanged rerun is skipped
     assert stage.run(ws, _stage_cfg()).skipped
+
+
+def test_refinement_starts_coarse_then_renders_full_size(monkeypatch):
+    """final_coarse_fraction: that first part of the refinement renders at 1/coarse_factor, the
+    rest (and every held-out render) at full size."""
+    from tomgs_recon.mapping import mapper as mapper_mod
+    img, depth, T_cw, cam, _ = _sequence(n=6, w=64, h=48)
+    seen = []
+    orig = mapper_mod.Mapper.render
+
+    def spy(self, k, grad=True, cam=None):
+        seen.append((self.phase, self.final_iter, (cam or self.cam).width))
+        return orig(self, k, grad=grad, cam=cam)
+
+    monkeypatch.setattr(mapper_mod.Mapper, "render", spy)
+    cfg = MapConfig(backend=_backend(), init_iterations=4, iters_per_keyframe=2, final_iterations=8,
+                    final_coarse_fraction=0.5, coarse_factor=2, spawn_downsample_first=4, spawn_downsample=8)
+    train_map(img[:3], T_cw[:3], depth[:3], np.ones_like(depth[:3], bool), cam, cfg, progress=False)
+    final = [(it, w) for ph, it, w in seen if ph == "final"]
+    assert [w for it, w in final if it < 4] == [32] * 4
+    assert [w for it, w in final if it >= 4] == [64] * 4

@@ -16,7 +16,7 @@ Loop (poses fixed, no pose refinement):
    (coarse-to-fine: each costs ~1/3 at f = 2, so twice as many fit the same time).
 4. After the keyframe's iterations: window visibility, MonoGS observation-count prune.
 5. ``final_iterations`` refinement iterations over all kept keyframes (one random view each, no
-   isotropic term, full resolution; densification only during the first ``final_densify_fraction``,
+   isotropic term; the first ``final_coarse_fraction`` at 1/f resolution, the rest full size; densification only during the first ``final_densify_fraction``,
    default none), as MonoGS/Splat-SLAM colour refinement.
 
 The loop is a resumable state machine: :meth:`Mapper.state_dict` holds everything needed to
@@ -49,7 +49,8 @@ class MapConfig:
     init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
     iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
     #   at 1/coarse_factor resolution (each ~3x cheaper than full size at 320x256)
-    final_iterations: int = 1000     # refinement over all keyframes (MonoGS/Splat-SLAM 26000; ~1/26)
+    final_iterations: int = 2000     # refinement over all keyframes (MonoGS/Splat-SLAM 26000; ~1/13),
+    #   the first final_coarse_fraction of them at 1/coarse_factor resolution
     window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
     views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
     random_past: int = 1             # random older keyframes per iteration (MonoGS 2)
@@ -72,6 +73,11 @@ class MapConfig:
     #   (images INTER_AREA, proxy depth nearest); the refinement always renders full size.
     #   bench/map.py --frames 40: f=2 with 2x the iterations 27.9 dB held-out in 50 s of keyframe
     #   mapping vs f=1 27.7 dB in 81 s
+    final_coarse_fraction: float = 0.5  # this first part of the refinement also renders at 1/f
+    #   (each ~1/2 the cost of a full-size iteration at 70k Gaussians). bench/map.py 240 frames:
+    #   1000 full-size iterations 25.30 dB held-out (25.90 vs noise-free), 443 s quiet; 1000 at
+    #   1/2 + 1000 full 26.02 dB (26.82), 790 s with a second bench sharing the cores. lr_gray 0.01
+    #   instead: 25.31 dB
     visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
     lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
     lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
@@ -270,7 +276,8 @@ class Mapper:
         self.opt.zero_grad(set_to_none=True)
         outs, parts = [], []
         total = 0.0
-        co = self._coarse if self.phase == "map" else None
+        coarse_final = self.final_iter < int(self.cfg.final_iterations * self.cfg.final_coarse_fraction)
+        co = self._coarse if self.phase == "map" or (self.phase == "final" and coarse_final) else None
         cam = co["cam"] if co else self.cam
         img, prox, val, pm = ((co["img"], co["proxy"], co["valid"], co["mask"]) if co else
                               (self.img, self.proxy, self.valid, self.pixel_mask))
