@@ -156,9 +156,11 @@ def main() -> None:
     for kv in a.set:
         _set_field(cfg, kv)
     t1 = time.perf_counter()
+    n_final = cfg.final_iterations + (cfg.final_coarse_per_keyframe * len(kfs) if cfg.coarse_factor > 1 else 0)
+
     def _report(st: dict) -> None:   # plain progress lines (rich bars do not show in a log file)
         print(f"  [{time.perf_counter() - t1:7.1f} s] phase {st['phase']}, keyframe {st['next_cand']}/{len(kfs)}, "
-              f"refinement {st['final_iter']}/{cfg.final_iterations}, {st['model']['means'].shape[0]} Gaussians",
+              f"refinement {st['final_iter']}/{n_final}, {st['model']['means'].shape[0]} Gaussians",
               flush=True)
 
     model, log = train_map(enh[kfs], T_cw[kfs], np.stack(prox), np.stack(val), seq.camera, cfg,

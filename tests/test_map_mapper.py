@@ -205,8 +205,8 @@ def test_map_stage_artifacts_ply_and_resume(tmp_path, monkeypatch):
 
 
 def test_refinement_starts_coarse_then_renders_full_size(monkeypatch):
-    """final_coarse_fraction: that first part of the refinement renders at 1/coarse_factor, the
-    rest (and every held-out render) at full size."""
+    """final_coarse_per_keyframe x K refinement iterations render at 1/coarse_factor, then
+    final_iterations at full size."""
     from tomgs_recon.mapping import mapper as mapper_mod
     img, depth, T_cw, cam, _ = _sequence(n=6, w=64, h=48)
     seen = []
@@ -217,9 +217,10 @@ def test_refinement_starts_coarse_then_renders_full_size(monkeypatch):
         return orig(self, k, grad=grad, cam=cam)
 
     monkeypatch.setattr(mapper_mod.Mapper, "render", spy)
-    cfg = MapConfig(backend=_backend(), init_iterations=4, iters_per_keyframe=2, final_iterations=8,
-                    final_coarse_fraction=0.5, coarse_factor=2, spawn_downsample_first=4, spawn_downsample=8)
-    train_map(img[:3], T_cw[:3], depth[:3], np.ones_like(depth[:3], bool), cam, cfg, progress=False)
+    cfg = MapConfig(backend=_backend(), init_iterations=4, iters_per_keyframe=2, final_iterations=4,
+                    final_coarse_per_keyframe=2, coarse_factor=2, spawn_downsample_first=4, spawn_downsample=8)
+    _, log = train_map(img[:3], T_cw[:3], depth[:3], np.ones_like(depth[:3], bool), cam, cfg, progress=False)
     final = [(it, w) for ph, it, w in seen if ph == "final"]
-    assert [w for it, w in final if it < 4] == [32] * 4
-    assert [w for it, w in final if it >= 4] == [64] * 4
+    assert [w for it, w in final if it < 6] == [32] * 6          # 2 per keyframe x 3 keyframes
+    assert [w for it, w in final if it >= 6] == [64] * 4
+    assert list(log["phase"]).count("final") == 10

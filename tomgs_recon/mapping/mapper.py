@@ -15,8 +15,9 @@ Loop (poses fixed, no pose refinement):
    ``coarse_factor`` f > 1 these iterations render at 1/f resolution against area-averaged images
    (coarse-to-fine: each costs ~1/3 at f = 2, so twice as many fit the same time).
 4. After the keyframe's iterations: window visibility, MonoGS observation-count prune.
-5. ``final_iterations`` refinement iterations over all kept keyframes (one random view each, no
-   isotropic term; the first ``final_coarse_fraction`` at 1/f resolution, the rest full size; densification only during the first ``final_densify_fraction``,
+5. Refinement over all kept keyframes (one random view each, no isotropic term):
+   ``final_coarse_per_keyframe`` x K iterations at 1/f resolution (K tracker keyframes), then
+   ``final_iterations`` at full size; densification only during the first ``final_densify_fraction``,
    default none), as MonoGS/Splat-SLAM colour refinement.
 
 The loop is a resumable state machine: :meth:`Mapper.state_dict` holds everything needed to
@@ -49,8 +50,8 @@ class MapConfig:
     init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
     iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
     #   at 1/coarse_factor resolution (each ~3x cheaper than full size at 320x256)
-    final_iterations: int = 2000     # refinement over all keyframes (MonoGS/Splat-SLAM 26000; ~1/13),
-    #   the first final_coarse_fraction of them at 1/coarse_factor resolution
+    final_iterations: int = 1000     # full-size refinement over all keyframes (MonoGS/Splat-SLAM
+    #   26000; ~1/26), after the final_coarse_per_keyframe x K coarse ones
     window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
     views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
     random_past: int = 1             # random older keyframes per iteration (MonoGS 2)
@@ -73,11 +74,12 @@ class MapConfig:
     #   (images INTER_AREA, proxy depth nearest); the refinement always renders full size.
     #   bench/map.py --frames 40: f=2 with 2x the iterations 27.9 dB held-out in 50 s of keyframe
     #   mapping vs f=1 27.7 dB in 81 s
-    final_coarse_fraction: float = 0.5  # this first part of the refinement also renders at 1/f
-    #   (each ~1/2 the cost of a full-size iteration at 70k Gaussians). bench/map.py 240 frames:
-    #   1000 full-size iterations 25.30 dB held-out (25.90 vs noise-free), 443 s quiet; 1000 at
-    #   1/2 + 1000 full 26.02 dB (26.82), 790 s with a second bench sharing the cores. lr_gray 0.01
-    #   instead: 25.31 dB
+    final_coarse_per_keyframe: int = 20  # refinement iterations at 1/coarse_factor per tracker
+    #   keyframe, before the full-size ones (each ~1/2 the cost of a full-size iteration at 70k
+    #   Gaussians; 0 = none). Scales with the map: 240-frame bench (49 keyframes) 980, 9-keyframe
+    #   demo 180. bench/map.py 240 frames: no coarse refinement 25.30 dB held-out (25.90 vs
+    #   noise-free), 443 s quiet; 1000 coarse + 1000 full 26.02 dB (26.82); lr_gray 0.01 instead
+    #   of either: 25.31 dB
     visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
     lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
     lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
@@ -189,7 +191,9 @@ class Mapper:
         self.extent = scene_extent(self.T_cw, self.proxy_np, self.valid_np)
         self.median_depth = np.array([np.median(p[v]) if v.any() else 1.0 for p, v in zip(self.proxy_np, self.valid_np)])
         self._coarse = self._make_coarse(max(int(cfg.coarse_factor), 1))
-        self.total_planned = cfg.init_iterations + max(n - 1, 0) * cfg.iters_per_keyframe + cfg.final_iterations
+        self.n_coarse_final = max(int(cfg.final_coarse_per_keyframe), 0) * n if self._coarse else 0
+        self.n_final = self.n_coarse_final + cfg.final_iterations
+        self.total_planned = cfg.init_iterations + max(n - 1, 0) * cfg.iters_per_keyframe + self.n_final
         self.model = GaussianModel.empty().to(self.device)
         self.strategy = AbsGSStrategy(cfg.strategy)
         self.opt = make_optimizer(self.model, self._lrs(0))
@@ -276,7 +280,7 @@ class Mapper:
         self.opt.zero_grad(set_to_none=True)
         outs, parts = [], []
         total = 0.0
-        coarse_final = self.final_iter < int(self.cfg.final_iterations * self.cfg.final_coarse_fraction)
+        coarse_final = self.final_iter < self.n_coarse_final
         co = self._coarse if self.phase == "map" or (self.phase == "final" and coarse_final) else None
         cam = co["cam"] if co else self.cam
         img, prox, val, pm = ((co["img"], co["proxy"], co["valid"], co["mask"]) if co else
@@ -412,9 +416,9 @@ class Mapper:
             self.phase = "final"
             if checkpoint_cb:
                 checkpoint_cb(self.state_dict())
-        while self.phase == "final" and self.final_iter < c.final_iterations:
+        while self.phase == "final" and self.final_iter < self.n_final:
             view = [int(self.rng.choice(self.kept))]
-            dens = self.final_iter < int(c.final_iterations * c.final_densify_fraction)
+            dens = self.final_iter < int(self.n_final * c.final_densify_fraction)
             self._step(view, iso=False, densify_ok=dens)
             self.final_iter += 1
             adv()
