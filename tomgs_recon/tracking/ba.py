@@ -61,6 +61,19 @@ def _solve_pose_system(S: torch.Tensor, g: torch.Tensor, sparse_threshold: int) 
     return torch.cholesky_solve(g[:, None], L)[:, 0]
 
 
+def _kernel_inputs(target: torch.Tensor, weight: torch.Tensor, intr: torch.Tensor, h: int, w: int):
+    """float64 (E, N, 2) target / weight arrays and the normalised grid coordinates xn, yn (N,) that
+    :func:`.kernels.edge_terms` reads."""
+    N = h * w
+    E = target.shape[0]
+    tgt = np.ascontiguousarray(target.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
+    wgt = np.ascontiguousarray(weight.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
+    g = coords_grid(h, w, torch.float64).reshape(N, 2)
+    xn = ((g[:, 0] - intr[2]) / intr[0]).contiguous().numpy()
+    yn = ((g[:, 1] - intr[3]) / intr[1]).contiguous().numpy()
+    return tgt, wgt, xn, yn
+
+
 def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, target: torch.Tensor,
              weight: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, t0: int, t1: int,
              iters: int = 2, lm: float = 1e-4, ep: float = 0.1, eta: float | torch.Tensor = 1e-3,
@@ -87,14 +100,10 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
     order = torch.argsort(ii, stable=True)
     ii, jj = ii[order].contiguous(), jj[order].contiguous()
     E = ii.numel()
-    tgt = np.ascontiguousarray(target.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
-    wgt = np.ascontiguousarray(weight.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
+    tgt, wgt, xn, yn = _kernel_inputs(target, weight, intr, h, w)
     order_np = order.numpy().astype(np.int64)
     eta_t = torch.as_tensor(eta, dtype=torch.float64)
     eta_t = eta_t.reshape(K, N) if eta_t.numel() == K * N else eta_t.expand(K, N)
-    g = coords_grid(h, w, torch.float64).reshape(N, 2)
-    xn = ((g[:, 0] - intr[2]) / intr[0]).contiguous().numpy()
-    yn = ((g[:, 1] - intr[3]) / intr[1]).contiguous().numpy()
     intr_np = intr.contiguous().numpy()
     ii_np = ii.numpy().astype(np.int64)
     jj_np = jj.numpy().astype(np.int64)
@@ -188,12 +197,8 @@ def motion_terms(kf_poses: torch.Tensor, kf_disps: torch.Tensor, intr: torch.Ten
     intr = intr.to(torch.float64)
     h, w = kf_disps.shape[1:]
     N, E = h * w, ii.numel()
-    tgt = np.ascontiguousarray(target.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
-    wgt = np.ascontiguousarray(weight.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
+    tgt, wgt, xn, yn = _kernel_inputs(target, weight, intr, h, w)
     disps = np.ascontiguousarray(kf_disps.to(torch.float64).reshape(K, N).numpy())
-    g = coords_grid(h, w, torch.float64).reshape(N, 2)
-    xn = ((g[:, 0] - intr[2]) / intr[0]).contiguous().numpy()
-    yn = ((g[:, 1] - intr[3]) / intr[1]).contiguous().numpy()
     ii_np = ii.numpy().astype(np.int64)
     order = np.arange(E, dtype=np.int64)
     delta = float(robust_delta) if robust_delta else 0.0
@@ -257,11 +262,7 @@ def disparity_terms(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor
     intr = intr.to(torch.float64)
     K, h, w = disps.shape
     N, E = h * w, ii.numel()
-    tgt = np.ascontiguousarray(target.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
-    wgt = np.ascontiguousarray(weight.detach().to("cpu", torch.float64).reshape(E, N, 2).numpy())
-    g = coords_grid(h, w, torch.float64).reshape(N, 2)
-    xn = ((g[:, 0] - intr[2]) / intr[0]).contiguous().numpy()
-    yn = ((g[:, 1] - intr[3]) / intr[1]).contiguous().numpy()
+    tgt, wgt, xn, yn = _kernel_inputs(target, weight, intr, h, w)
     Tji = relative_poses(poses, ii, jj)
     Hjj, gj = np.zeros((E, 6, 6)), np.zeros((E, 6))
     Cz, gzz, Bj = np.zeros((E, N)), np.zeros((E, N)), np.zeros((E, N, 6))

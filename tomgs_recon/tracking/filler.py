@@ -53,7 +53,8 @@ class FillerConfig:
     # curvature (the filler's previous regulariser; 0.3 before the acceleration prior). With the
     # acceleration prior it only adds bias (room, prior 0.3 + smooth 10: mean 0.73 vs 0.71 at 0)
     prior_weight: float = 0.0
-    # frames after the last keyframe (only when FrontendConfig.final_keyframe could not add one):
+    # frames after the last keyframe (only when FrontendConfig.final_keyframe could not add one;
+    # applied with the acceleration prior, smooth_weight > 0):
     # one keyframe and one side of the acceleration prior constrain them, so they also get the
     # prior towards the constant-velocity extrapolation, tail_prior_weight x their data curvature.
     # Simulated corridor aggressive seed 1 without the final keyframe (10-frame tail), ATE % of
