@@ -109,3 +109,21 @@ def test_numba_projection_vjp_matches_torch_autograd():
         torch.testing.assert_close(b[v], a[v], rtol=1e-10, atol=1e-12)
     for a, b in zip(gt, gc):
         torch.testing.assert_close(b, a, rtol=1e-8, atol=1e-10)
+
+
+def test_exp_neg_matches_exp_on_the_compositing_range():
+    """The kernels' polynomial exp(-s) is within 1e-12 (relative) of exp on [0, 5.6] (alpha >=
+    1/255 needs s <= ln(0.99 * 255) = 5.53), so it cannot move a skip decision or a gradient."""
+    from numba import njit
+
+    from tomgs_recon.mapping import raster_cpu_kernels as kern
+
+    @njit
+    def ev(s):
+        out = np.empty_like(s)
+        for i in range(s.size):
+            out[i] = kern.exp_neg(s[i])
+        return out
+
+    s = np.linspace(0.0, 5.6, 200_001)
+    assert np.max(np.abs(ev(s) / np.exp(-s) - 1.0)) < 1e-12

@@ -6,6 +6,9 @@ depth-sorted list, ``sigma = 0.5 (a dx^2 + c dy^2) + b dx dy``, ``alpha = min(al
 o exp(-sigma))``, skip ``sigma < 0`` or ``alpha < alpha_min``, stop before ``T (1 - alpha) <= t_min``.
 The backward pass walks each pixel's list back to front from the last processed entry and
 reconstructs the transmittance by division, ``T_i = T_{i+1} / (1 - alpha_i)``, as 3DGS does.
+Both use :func:`exp_neg` (polynomial, relative error < 1e-12) instead of libm's ``exp``: a call
+cannot vectorise, the polynomial can, and it made the kernels 20 % (forward) and 30-38 %
+(backward) faster at 50k Gaussians (bench/RESULTS.md).
 
 **Numba cache.** Kernels are compiled with ``cache=True``. numba writes its cache next to this file
 (``__pycache__``); when that folder is not writable (read-only install) and ``NUMBA_CACHE_DIR`` is
@@ -139,6 +142,34 @@ def gather_entries(entries, mx, my, ca, cb, cc, op, col, dep, alpha_min):
 # approximate libm functions, signed-zero freedom.
 FAST = {"contract", "arcp", "afn", "nsz"}
 
+
+_EXP_C = 0.4965853037914095   # exp(-0.7)
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath=FAST)
+def exp_neg(s):
+    """exp(-s) for 0 <= s <= 5.6 (the compositing range: alpha >= alpha_min needs
+    s <= ln(alpha_max / alpha_min) = 5.53): (e^-0.7 e^-t)^4 with t = s/4 - 0.7, |t| <= 0.7, e^-t by
+    its degree-13 Taylor polynomial (Estrin). Relative error < 1e-12 on the range. Pure arithmetic
+    (no libm call, no table), so the compositing loops can vectorise."""
+    t = 0.25 * s - 0.7
+    t2 = t * t
+    t4 = t2 * t2
+    t8 = t4 * t4
+    p01 = 1.0 + t * -1.0
+    p23 = 0.5 + t * -0.16666666666666666
+    p45 = 0.041666666666666664 + t * -0.008333333333333333
+    p67 = 0.001388888888888889 + t * -0.0001984126984126984
+    p89 = 2.48015873015873e-05 + t * -2.7557319223985893e-06
+    pab = 2.755731922398589e-07 + t * -2.505210838544172e-08
+    pcd = 2.08767569878681e-09 + t * -1.6059043836821613e-10
+    q0 = p01 + t2 * p23
+    q1 = p45 + t2 * p67
+    q2 = p89 + t2 * pab
+    e = _EXP_C * ((q0 + t4 * q1) + t8 * (q2 + t4 * pcd))
+    e2 = e * e
+    return e2 * e2
+
 MARGIN = 1e-6   # px; widens the analytic footprint so the exact per-pixel test decides
 
 
@@ -172,8 +203,8 @@ def forward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max,
 
     Entries are visited in depth order and each is splatted onto the pixels of its analytic
     footprint inside the tile (per-row x interval), which keeps every pixel's depth order while
-    skipping the entries that cannot touch it. The per-row pixel loop is branch-free (selects) so
-    it vectorises. ``out_end`` = index of the entry that terminated the pixel (not composited), or
+    skipping the entries that cannot touch it. Each row first computes the alphas of its span in a
+    branch-free loop (vectorised, :func:`exp_neg`), then updates the pixels. ``out_end`` = index of the entry that terminated the pixel (not composited), or
     the tile's list end.
     """
     for i in prange(tile_order.shape[0]):
@@ -188,6 +219,7 @@ def forward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max,
         C = np.zeros(tile * tile)
         D = np.zeros(tile * tile)
         end = np.full(tile * tile, e, np.int64)
+        abuf = np.empty(tile)
         left = (x1 - x0 + 1) * (y1 - y0 + 1)
         for k in range(s, e):
             if left == 0:
@@ -203,16 +235,17 @@ def forward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max,
                 bdy = b * dy
                 q = hc * dy * dy
                 base = (py - y0) * tile - x0
-                for px in range(max(x0, xa), min(x1, xb) + 1):
-                    j = base + px
-                    if end[j] != e:
-                        continue
+                pa = max(x0, xa)
+                pb = min(x1, xb) + 1
+                for px in range(pa, pb):          # branch-free: vectorises
                     dx = px - mx
                     sig = dx * (ha * dx + bdy) + q
-                    if sig < 0.0:
-                        continue
-                    a = min(alpha_max, op * np.exp(-sig))
-                    if a < alpha_min:
+                    av = min(alpha_max, op * exp_neg(max(sig, 0.0)))
+                    abuf[px - pa] = av if sig >= 0.0 else 0.0
+                for px in range(pa, pb):
+                    j = base + px
+                    a = abuf[px - pa]
+                    if a < alpha_min or end[j] != e:
                         continue
                     tj = T[j]
                     nt = tj * (1.0 - a)
@@ -260,6 +293,7 @@ def backward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max
         EN = np.zeros(nn, np.int64)
         bc = np.zeros(nn)
         bd = np.zeros(nn)
+        gbuf = np.empty(tile)
         for py in range(y0, y1 + 1):
             for px in range(x0, x1 + 1):
                 j = (py - y0) * tile + px - x0
@@ -282,19 +316,21 @@ def backward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max
                 q = 0.5 * cc * dy * dy
                 ha = 0.5 * ca
                 base = (py - y0) * tile - x0
-                for px in range(max(x0, xa), min(x1, xb) + 1):
-                    j = base + px
-                    if k >= EN[j]:
-                        continue
+                pa = max(x0, xa)
+                pb = min(x1, xb) + 1
+                for px in range(pa, pb):          # branch-free: vectorises
                     dx = px - mx
                     sig = dx * (ha * dx + bdy) + q
-                    if sig < 0.0:
-                        continue
-                    gk = np.exp(-sig)
+                    gv = exp_neg(max(sig, 0.0))
+                    gbuf[px - pa] = gv if sig >= 0.0 else 0.0
+                for px in range(pa, pb):
+                    j = base + px
+                    gk = gbuf[px - pa]
                     raw = op * gk
                     a = min(alpha_max, raw)
-                    if a < alpha_min:
+                    if a < alpha_min or k >= EN[j]:
                         continue
+                    dx = px - mx
                     inv = 1.0 / (1.0 - a)
                     Tk = T[j] * inv                  # transmittance in front of entry k
                     T[j] = Tk
