@@ -25,8 +25,13 @@ import cv2
 import numpy as np
 import torch
 
+from tomgs_formats.appearance import AppearanceGrids, write_appearance
+from tomgs_formats.images import write_png
+from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_recon.evaluation.image_metrics import psnr, ssim
+from tomgs_recon.evaluation.plots import contact_sheet, loss_curve
 from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mapping.appearance import apply_appearance, interpolate_grids
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.proxy_depth import proxy_depth
 from tomgs_recon.mapping.raster import rasterize
@@ -98,7 +103,7 @@ def main() -> None:
     ap.add_argument("--no-nuc", action="store_true", help="skip the scene-based NUC that `tomgs enhance` applies")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a MapConfig field (e.g. --set spawn_downsample=8, --set loss.lambda_ssim=0.1)")
-    ap.add_argument("--out", type=Path, default=None, help="write results.json, loss curve and renders here")
+    ap.add_argument("--out", type=Path, default=None, help="write results.json, train_log.json, splats.ply, appearance.npz, loss_curve.png and heldout_sheet.png here")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     w, h = (int(v) for v in a.size.lower().split("x"))
@@ -169,21 +174,30 @@ def main() -> None:
 
     used = {kfs[i] for i in log["keyframes_used"]}
     held = [i for i in range(n) if i % 5 == 0 and i not in used]
-    ps, ss, tr, pq = [], [], [], []
+    app = log.pop("appearance")
+    app_frames = [kfs[i] for i in log["keyframes_used"]]
+    ps, ss, tr, pq, pc = [], [], [], [], []
     m = model
-    for i in held:
+
+    def render_view(i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(with the appearance interpolated from the keyframes around frame i, canonical)."""
         with torch.no_grad():
             out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, T_cw[i], seq.camera.K, w, h,
                             backend=a.backend)
-        g = out.gray.clamp(0, 1).numpy()
+            canon = out.gray.clamp(0, 1).numpy()
+            if app is None:
+                return canon, canon
+            grid = interpolate_grids(app[log["keyframes_used"]], app_frames, i)
+            return apply_appearance(out.gray, torch.as_tensor(grid)).clamp(0, 1).numpy(), canon
+
+    for i in held:
+        g, canon = render_view(i)
         ps.append(psnr(g, enh[i]))
         pq.append(psnr(g, enh_quiet[i]))
         ss.append(ssim(g, enh[i]))
+        pc.append(psnr(canon, enh[i]))
     for k in sorted(used)[:10]:
-        with torch.no_grad():
-            out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, T_cw[k], seq.camera.K, w, h,
-                            backend=a.backend)
-        tr.append(psnr(out.gray.clamp(0, 1).numpy(), enh[k]))
+        tr.append(psnr(render_view(k)[0], enh[k]))
     # rasterizer throughput on the final map (forward + backward, one view)
     p = {k: getattr(m, k).detach().clone().requires_grad_(True) for k in ("means", "quats", "log_scales", "opacity_logits", "gray")}
     ts = []
@@ -200,7 +214,8 @@ def main() -> None:
         "keyframes_used": len(used), "heldout_views": len(held),
         "psnr_heldout": float(np.mean(ps)), "ssim_heldout": float(np.mean(ss)), "psnr_train": float(np.mean(tr)),
         "psnr_heldout_min": float(np.min(ps)), "pairwise_consistency_psnr": ceiling,
-        "psnr_heldout_vs_noise_free": float(np.mean(pq)),
+        "psnr_heldout_vs_noise_free": float(np.mean(pq)), "psnr_heldout_canonical": float(np.mean(pc)),
+        "appearance": app is not None,
         "psnr_heldout_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, ps)}, "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map,
         "sim_enhance_seconds": t_sim, "iterations": len(log["iter"]), "renders": log["renders"],
         "render_ms_mean_training": log["render_ms"], "fwd_bwd_ms_final_map": 1000 * fb,
@@ -211,6 +226,9 @@ def main() -> None:
     print(f"  keyframes: {len(kfs)} from the 'tracker', {len(used)} kept by covisibility; held-out views {len(held)}")
     print(f"  held-out PSNR {results['psnr_heldout']:.2f} dB (min {results['psnr_heldout_min']:.2f}), "
           f"SSIM {results['ssim_heldout']:.4f}; train-view PSNR {results['psnr_train']:.2f} dB   [target >= 30 dB]")
+    if app is not None:
+        print(f"  (with keyframe appearance interpolated in time; canonical map without it: "
+              f"{results['psnr_heldout_canonical']:.2f} dB)")
     print(f"  Gaussians {len(model)}; mapping {t_map:.1f} s [target <= 600 s], {len(log['iter'])} iterations, "
           f"{log['renders']} renders")
     print(f"  rasterizer: {log['render_ms']:.1f} ms per training render (fwd+bwd share), "
@@ -227,6 +245,24 @@ def main() -> None:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
         (a.out / "train_log.json").write_text(json.dumps(log, default=float))
+        write_splat_ply(a.out / "splats.ply", **model.to_ply_arrays())
+        if app is not None:
+            write_appearance(a.out / "appearance.npz", AppearanceGrids(app[log["keyframes_used"]], np.asarray(app_frames),
+                                                                   cfg.appearance.cell_px, w, h))
+        # the two worst held-out views and the best: render | enhanced frame | |error| x4
+        order = np.argsort(ps)
+        rows = []
+        for j in list(order[:2]) + list(order[-1:]):
+            i = held[j]
+            g = render_view(i)[0]
+            u8 = lambda x: (np.clip(x, 0, 1) * 255).astype(np.uint8)  # noqa: E731
+            rows.append([u8(g), u8(enh[i]), u8(4 * np.abs(g - enh[i]))])
+        picked = list(order[:2]) + list(order[-1:])
+        write_png(a.out / "heldout_sheet.png", contact_sheet(rows, ["render", "enhanced", "|error| x4"]))
+        print("  heldout_sheet.png rows: " + ", ".join(f"frame {held[j]} {ps[j]:.2f} dB" for j in picked))
+        it = np.asarray(log["iter"])
+        write_png(a.out / "loss_curve.png", loss_curve(it, {k: log[k] for k in ("loss", "l1", "depth_l1")},
+                                                       "bench/map.py mapping loss"))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,8 @@ def command(
     max_gaussians: Optional[int] = typer.Option(None, "--max-gaussians", help="cap on the number of Gaussians (default 300000)"),
     no_prior: bool = typer.Option(False, "--no-prior", help="ignore WS/priors (proxy depth = tracked depth, high-error pixels masked)"),
     no_covis: bool = typer.Option(False, "--no-covis-filter", help="keep every tracker keyframe"),
+    no_appearance: bool = typer.Option(False, "--no-appearance",
+                                       help="no per-keyframe appearance fields (the map alone fits every frame's tone)"),
     seed: int = typer.Option(0, "--seed", help="random seed"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date (discards a checkpoint)"),
 ) -> None:
@@ -39,6 +41,7 @@ def command(
         if coarse < 1:
             raise ValueError(f"--coarse {coarse}: must be >= 1")
         mc.coarse_factor = coarse
+    mc.appearance.enabled = not no_appearance
     if max_gaussians is not None:
         mc.strategy.max_gaussians = max_gaussians
     cfg = MapStageConfig(use_prior=not no_prior, mapper=mc)

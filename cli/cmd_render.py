@@ -17,6 +17,9 @@ def command(
     every: int = typer.Option(5, "--every", help="held-out protocol: every N-th frame not used for mapping"),
     video: bool = typer.Option(False, "--video", help="also write an MP4 flythrough along the trajectory"),
     backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
+    appearance: bool = typer.Option(True, "--appearance/--no-appearance",
+                                    help="held-out renders with the keyframe appearance interpolated in time "
+                                         "(canonical renders go to WS/renders/canonical/)"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
 ) -> None:
     """Render gray + depth from the map -> WS/renders/ (held-out frames) or --out."""
@@ -24,5 +27,5 @@ def command(
     from tomgs_recon.stages.render import RenderConfig, run
 
     cfg = RenderConfig(every=every, poses=str(poses) if poses else None, out=str(out) if out else None,
-                       video=video, backend=backend)
+                       video=video, backend=backend, appearance=appearance)
     print_result(run(Workspace(ws), cfg, force=force))

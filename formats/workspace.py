@@ -129,6 +129,10 @@ class Workspace:
     def map_checkpoint(self) -> Path:
         return self.map_dir / "checkpoint.pt"
 
+    @property
+    def appearance_npz(self) -> Path:
+        return self.map_dir / "appearance.npz"
+
     # --- render / eval / mesh -------------------------------------------------------------
     @property
     def renders_dir(self) -> Path:

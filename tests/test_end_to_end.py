@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 
 from _independent_readers import check_supersplat_header, parse_cameras_bin, parse_images_bin, parse_points_bin
 from tomgs_cli.app import app
+from tomgs_formats.appearance import read_appearance
 from tomgs_formats.manifest import Manifest
 from tomgs_formats.workspace import Workspace
 from tomgs_recon.stages.pipeline import PipelineConfig, run_pipeline
@@ -73,7 +74,16 @@ def test_every_artifact_present_and_well_formed(done_ws):
     renders = sorted(ws.renders_dir.glob("*.png"))
     assert renders and all((ws.enhanced_dir / r.name).exists() for r in renders)
     assert len(list(ws.renders_depth_dir.glob("*.npy"))) == len(renders)
+    # appearance grids of the mapping keyframes; held-out renders with them, canonical ones beside
+    app = read_appearance(ws.appearance_npz)
+    used = json.loads((ws.map_dir / "frames.json").read_text())["frames"]
+    assert app.frames.tolist() == used and app.grids.shape[:2] == (len(used), 2)
+    assert (app.width, app.height) == (160, 128) and np.abs(app.grids).max() > 0
+    canon = sorted((ws.renders_dir / "canonical").glob("*.png"))
+    assert [c.name for c in canon] == [r.name for r in renders]
     m = json.loads(ws.metrics_json.read_text())
+    assert 10.0 < m["psnr_canonical"] < 60.0 and 0.0 < m["ssim_canonical"] <= 1.0
+    assert "canonical" in (ws.eval_dir / "metrics.md").read_text()
     assert m["ate_n"] == n and m["ate_rmse_percent_path"] < 10.0      # tiny, fast settings: loose bound
     assert 10.0 < m["psnr"] < 60.0 and 0.0 < m["ssim"] <= 1.0
     assert str(m["lpips"]).startswith("unavailable")

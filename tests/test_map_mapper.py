@@ -9,6 +9,7 @@ import torch
 from plyfile import PlyData
 
 from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mapping.appearance import AppearanceConfig
 from tomgs_recon.mapping.mapper import MapConfig, is_new_keyframe, train_map, update_window
 from tomgs_recon.mapping.raster import rasterize
 
@@ -41,7 +42,10 @@ def short_run(request):
     kf = [i for i in range(len(img)) if i % 5 != 0][::2]            # 7 keyframes, none held out
     cfg = MapConfig(backend=_backend(), init_iterations=40, iters_per_keyframe=6, final_iterations=50,
                     views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
-                    spawn_downsample_first=4, spawn_downsample=8, coarse_factor=request.param)
+                    spawn_downsample_first=4, spawn_downsample=8, coarse_factor=request.param,
+                    # one global stretch, no per-frame tone: the appearance fields would only add
+                    # parameters here (they are tested in test_map_appearance.py)
+                    appearance=AppearanceConfig(enabled=False))
     model, log = train_map(img[kf], T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg, progress=False)
     return img, T_cw, cam, kf, model, log, request.param
 

@@ -56,11 +56,18 @@ def error_over_time(t: np.ndarray, err: np.ndarray, title: str = "ATE over time"
     return _fig_to_bgr(fig)
 
 
-def loss_curve(steps: np.ndarray, losses: dict[str, np.ndarray], title: str = "training loss") -> np.ndarray:
+def loss_curve(steps: np.ndarray, losses: dict[str, np.ndarray], title: str = "training loss",
+               marker: float | None = None, marker_label: str = "") -> np.ndarray:
+    """Log-scale loss curves over iterations, with an optional vertical marker (e.g. where the
+    mapper's refinement starts)."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    fig, ax = plt.subplots(figsize=(7, 3.8), dpi=100)
     for name, v in losses.items():
-        ax.plot(steps, v, lw=1.0, label=name)
+        v = np.asarray(v, float)
+        if v.size:
+            ax.plot(steps, np.maximum(v, 1e-8), lw=0.8, label=name)
+    if marker is not None:
+        ax.axvline(marker, color="k", ls="--", lw=0.8, label=marker_label or None)
     ax.set_xlabel("iteration"); ax.set_yscale("log"); ax.grid(alpha=0.3); ax.legend()
     ax.set_title(title)
     fig.tight_layout()

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from tomgs_recon.geometry.camera import PinholeCamera
+from tomgs_recon.mapping.appearance import AppearanceConfig, appearance_penalty, apply_appearance, grid_shape
 from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
 from tomgs_recon.mapping.losses import LossWeights, isotropic_loss, mapping_loss
 from tomgs_recon.mapping.raster import rasterize
@@ -80,6 +81,8 @@ class MapConfig:
     #   demo 180. bench/map.py 240 frames: no coarse refinement 25.30 dB held-out (25.90 vs
     #   noise-free), 443 s quiet; 1000 coarse + 1000 full 26.02 dB (26.82); lr_gray 0.01 instead
     #   of either: 25.31 dB
+    final_lr_decay: float = 1.0      # learning rates of gray, opacity, scales and rotations decay
+    #   exponentially to this factor over the refinement (1 = constant)
     visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
     lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
     lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
@@ -94,6 +97,8 @@ class MapConfig:
     seed: int = 0
     loss: LossWeights = field(default_factory=LossWeights)
     strategy: StrategyConfig = field(default_factory=StrategyConfig)
+    appearance: AppearanceConfig = field(default_factory=AppearanceConfig)  # per-keyframe gain/bias
+    #   fields for the frames' own tone mapping (mapping/appearance.py; not in TOM-GS)
     checkpoint_every_keyframes: int = 5   # checkpoint cadence while mapping
     checkpoint_every_iters: int = 300     # ... and during refinement
 
@@ -197,6 +202,9 @@ class Mapper:
         self.model = GaussianModel.empty().to(self.device)
         self.strategy = AbsGSStrategy(cfg.strategy)
         self.opt = make_optimizer(self.model, self._lrs(0))
+        gh, gw = grid_shape(h, w, cfg.appearance.cell_px)
+        self.app = torch.zeros(n, 2, gh, gw, device=self.device, requires_grad=True)
+        self.opt_app = torch.optim.Adam([self.app], lr=cfg.appearance.lr)
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.next_cand = 0            # next tracker keyframe to consider
@@ -235,8 +243,11 @@ class Mapper:
         c = self.cfg
         frac = min(it / max(self.total_planned, 1), 1.0)
         lr_m = c.lr_means * self.extent * math.exp(math.log(0.01) * frac)  # 1.6e-4 -> 1.6e-6
-        return {"means": lr_m, "quats": c.lr_quats, "log_scales": c.lr_log_scales,
-                "opacity_logits": c.lr_opacity, "gray": c.lr_gray}
+        f = 1.0
+        if getattr(self, "phase", "map") == "final" and c.final_lr_decay != 1.0 and self.n_final > 0:
+            f = c.final_lr_decay ** min(self.final_iter / self.n_final, 1.0)
+        return {"means": lr_m, "quats": c.lr_quats * f, "log_scales": c.lr_log_scales * f,
+                "opacity_logits": c.lr_opacity * f, "gray": c.lr_gray * f}
 
     def _set_lr(self) -> None:
         lrs = self._lrs(self.global_iter + self.final_iter)
@@ -285,9 +296,12 @@ class Mapper:
         cam = co["cam"] if co else self.cam
         img, prox, val, pm = ((co["img"], co["proxy"], co["valid"], co["mask"]) if co else
                               (self.img, self.proxy, self.valid, self.pixel_mask))
-        for k in views:
+        use_app = self.cfg.appearance.enabled
+        grids = self.appearance_grids(views) if use_app else None
+        for j, k in enumerate(views):
             out = self.render(k, cam=cam)
-            loss, p = mapping_loss(out.gray, out.depth, img[k], prox[k], val[k], self.cfg.loss, pixel_mask=pm)
+            gray = apply_appearance(out.gray, grids[j]) if use_app else out.gray
+            loss, p = mapping_loss(gray, out.depth, img[k], prox[k], val[k], self.cfg.loss, pixel_mask=pm)
             total = total + loss
             outs.append(out)
             parts.append(p)
@@ -297,12 +311,17 @@ class Mapper:
                 vis |= o.radii.cpu() > 0
             if vis.any():
                 total = total + self.cfg.loss.lambda_iso * isotropic_loss(self.model.log_scales[vis.to(self.device)])
+        if use_app and self.cfg.appearance.weight > 0:
+            total = total + self.cfg.appearance.weight * appearance_penalty(grids)
+            self.opt_app.zero_grad(set_to_none=True)
         t0 = time.perf_counter()
         total.backward()
         self.render_seconds += time.perf_counter() - t0
         for o in outs:
             self.strategy.accumulate_render(o, cam.width, cam.height)
         self.opt.step()
+        if use_app:
+            self.opt_app.step()
         with torch.no_grad():
             self.model.gray.clamp_(0.0, 1.0)
         it = self.global_iter + self.final_iter
@@ -316,6 +335,15 @@ class Mapper:
         if densify_ok and self.cfg.densify_every > 0 and it >= self.cfg.densify_from and (it + 1) % self.cfg.densify_every == 0:
             info = self.strategy.densify_and_prune(self.model, self.opt, self.extent, self.gen)
             lg["events"].append({"iter": it, "densify": info})
+
+    def appearance_grids(self, views: list[int] | None = None) -> torch.Tensor:
+        """Appearance grids of ``views`` (default: the kept keyframes), centred: each channel's mean
+        over the kept keyframes and cells is removed, so the map, not the appearance, carries the
+        overall gray level and contrast (the one exact map/appearance ambiguity)."""
+        kept = self.kept or [0]
+        mean = self.app[kept].mean(dim=(0, 2, 3), keepdim=True)[0]
+        sel = self.app[views if views is not None else kept]
+        return sel - mean
 
     def _views(self) -> list[int]:
         c = self.cfg
@@ -357,6 +385,9 @@ class Mapper:
         ds = c.spawn_downsample if has_map else c.spawn_downsample_first
         new = spawn_from_depth(self.img_np[k], self.proxy_np[k], self.valid_np[k], _inv(self.T_cw[k]),
                                self.K, ds, self.rng, kf_id=k, candidate_mask=cand_mask)
+        if self.kept and self.cfg.appearance.enabled:
+            with torch.no_grad():   # tone mapping changes smoothly: start from the previous keyframe's
+                self.app[k] = self.app[self.kept[-1]]
         n_before = len(self.model)
         added = self.strategy.add(self.model, self.opt, new, self.gen)
         pad = lambda m: torch.cat([m, torch.zeros(len(self.model) - m.numel(), dtype=torch.bool)])  # noqa: E731
@@ -444,6 +475,7 @@ class Mapper:
             "vis": {int(k): v.clone() for k, v in self.vis.items()}, "global_iter": self.global_iter,
             "final_iter": self.final_iter, "phase": self.phase, "log": self.log,
             "render_seconds": self.render_seconds, "renders": self.renders, "cfg": asdict(self.cfg),
+            "app": self.app.detach().clone(), "opt_app": self.opt_app.state_dict(),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -457,12 +489,25 @@ class Mapper:
             setattr(self, key, d[key])
         self.kept, self.dropped, self.window = list(d["kept"]), list(d["dropped"]), list(d["window"])
         self.vis = {int(k): v for k, v in d["vis"].items()}
+        if "app" in d and d["app"].shape == self.app.shape:
+            self.app = d["app"].clone().to(self.device).requires_grad_(True)
+            self.opt_app = torch.optim.Adam([self.app], lr=self.cfg.appearance.lr)
+            self.opt_app.load_state_dict(d["opt_app"])
 
     def iterations_done(self) -> int:
         """Progress units completed (for a resumed progress bar)."""
         c = self.cfg
         done = c.init_iterations + (self.next_cand - 1) * c.iters_per_keyframe if self.next_cand else 0
         return done + self.final_iter
+
+
+def _all_grids(mapper: Mapper) -> np.ndarray:
+    """Centred appearance grids of all K inputs [K, 2, gh, gw] (rows of unkept keyframes zero)."""
+    out = np.zeros(tuple(mapper.app.shape), np.float32)
+    with torch.no_grad():
+        if mapper.kept:
+            out[mapper.kept] = mapper.appearance_grids().cpu().numpy()
+    return out
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -503,7 +548,9 @@ def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapC
     ``proxy_depth`` [K,H,W] (eq. 12–13; 0 = invalid), ``valid`` [K,H,W] bool, ``camera`` at the
     image resolution. ``resume_state`` is a :meth:`Mapper.state_dict` from ``checkpoint_cb``.
     Returns ``(GaussianModel, log)``; ``log`` holds per-iteration losses, events, the kept and
-    dropped keyframe indices (into the K inputs), timing and rasterizer throughput.
+    dropped keyframe indices (into the K inputs), timing and rasterizer throughput, and
+    ``log["appearance"]``: the per-keyframe appearance grids [K, 2, gh, gw] (numpy; None when
+    ``cfg.appearance.enabled`` is off), with ``log["appearance_cell_px"]``.
     """
     cfg = cfg or MapConfig()
     threads_before = torch.get_num_threads()
@@ -541,5 +588,9 @@ def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_s
         "renders": mapper.renders, "render_seconds": mapper.render_seconds,
         "render_ms": 1000.0 * mapper.render_seconds / max(mapper.renders, 1), "extent": mapper.extent,
         "messages": list(mapper.strategy.messages), "resumed": resume_state is not None,
+        # per-keyframe appearance grids [K, 2, gh, gw] (rows of unkept keyframes are zero; a numpy
+        # array, not JSON: callers write it with tomgs_formats.appearance)
+        "appearance": _all_grids(mapper) if cfg.appearance.enabled else None,
+        "appearance_cell_px": int(cfg.appearance.cell_px),
     })
     return mapper.model.detached(), log

@@ -1,7 +1,9 @@
 """``tomgs eval``: trajectory error against ground truth and image metrics of held-out renders.
 
 Writes ``WS/eval/``: ``metrics.json`` (all figures), ``metrics.md`` (a table in the paper's
-style), ``per_frame.csv`` (PSNR/SSIM/LPIPS per held-out render), ``ate_per_frame.csv``, and the
+style), ``per_frame.csv`` (PSNR/SSIM/LPIPS per held-out render; ``psnr_canonical`` /
+``ssim_canonical`` for the renders without the keyframe appearance when ``WS/renders/canonical/``
+exists), ``ate_per_frame.csv``, and the
 plots ``trajectory_top.png``, ``ate_over_time.png``, ``contact_sheet.png``.
 """
 from __future__ import annotations
@@ -87,6 +89,10 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
         if a.shape != b.shape:
             raise InputError(f"{p}: render size {a.shape} differs from enhanced frame {b.shape}")
         row = {"frame": p.stem, "psnr": psnr(a, b), "ssim": ssim(a, b)}
+        canon_p = ws.renders_dir / "canonical" / p.name
+        if canon_p.exists():   # the map alone, without the keyframe appearance (see `tomgs render`)
+            c = read_image(canon_p).astype(np.float64) / 255.0
+            row["psnr_canonical"], row["ssim_canonical"] = psnr(c, b), ssim(c, b)
         if model is not None:
             row["lpips"] = lpips_distance(model, a, b)
         rows.append(row)
@@ -95,6 +101,8 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
             err = np.clip(np.abs(a - b) * 4.0, 0, 1)
             sheet.append([(a * 255).astype(np.uint8), (b * 255).astype(np.uint8), (err * 255).astype(np.uint8)])
     keys = ["psnr", "ssim"] + (["lpips"] if model is not None else [])
+    if all("psnr_canonical" in r for r in rows):
+        keys += ["psnr_canonical", "ssim_canonical"]
     lines = [",".join(["frame"] + keys)] + [",".join([r["frame"]] + [f"{r[k]:.6f}" for k in keys]) for r in rows]
     (out / "per_frame.csv").write_text("\n".join(lines) + "\n")
     write_png(out / "contact_sheet.png", plots.contact_sheet(sheet, ["render", "enhanced", "|error| x4"]))
@@ -116,6 +124,9 @@ def markdown_table(figs: dict) -> str:
     row = (f"| {f('ate_rmse', '.4f')} | {f('ate_rmse_percent_path', '.2f')} | {f('psnr', '.2f')} | "
            f"{f('ssim', '.3f')} | {f('lpips', '.3f')} | {figs.get('n_renders', 0)} |")
     notes = [f"- {k}: {v}" for k, v in figs.items() if isinstance(v, str) and v.startswith("unavailable")]
+    if isinstance(figs.get("psnr_canonical"), float):
+        notes.insert(0, f"- PSNR/SSIM with each held-out view's appearance interpolated from the keyframes around it; "
+                        f"the map alone (canonical): {figs['psnr_canonical']:.2f} dB / {figs['ssim_canonical']:.3f}")
     return "\n".join([head, sep, row, ""] + notes) + "\n"
 
 

@@ -7,9 +7,11 @@ NNNNNN_valid.png) and, when present, ``WS/priors/`` (meta.json ``kind`` depth | 
 Writes ``WS/proxy_depth/`` (NNNNNN.npy + .png preview + NNNNNN_valid.png + meta.json, in one
 ``atomic_dir``), and in ``WS/map/``: ``splats.ply`` (standard 3DGS layout), ``checkpoint.pt``
 (periodic; a killed run resumes from it when parameters and inputs are unchanged),
-``train_log.json``, ``loss_curve.png`` and ``frames.json`` (``{"frames": [...]}``: the frame
-indices the mapper trained on — tracker keyframes minus the redundant ones it dropped — which the
-render/eval stages use to pick held-out frames: every 5th frame not in this list).
+``train_log.json``, ``loss_curve.png``, ``appearance.npz`` (per-keyframe appearance grids, when
+``mapper.appearance.enabled``; ``tomgs render`` interpolates them in time for held-out frames) and
+``frames.json`` (``{"frames": [...]}``: the frame indices the mapper trained on — tracker keyframes
+minus the redundant ones it dropped — which the render/eval stages use to pick held-out frames:
+every 5th frame not in this list).
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import cv2
 import numpy as np
 import torch
 
+from tomgs_formats.appearance import AppearanceGrids, write_appearance
 from tomgs_formats.depthmaps import read_depth, write_depth
 from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.images import read_image, write_png
@@ -29,6 +32,7 @@ from tomgs_formats.manifest import StageResult, fingerprint_path, run_stage, sta
 from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, clean_stale_tmp, frame_stem, write_text_atomic
 from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.evaluation import plots
 from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
@@ -106,25 +110,12 @@ def _prior_kind(ws: Workspace) -> str | None:
 
 
 def _loss_curve_png(path: Path, log: dict) -> None:
-    import matplotlib
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
     it = np.asarray(log["iter"])
-    fig, ax = plt.subplots(figsize=(7, 3.8), dpi=100)
-    for key, lab in (("loss", "total (eq. 11)"), ("l1", "gray L1"), ("depth_l1", "depth L1")):
-        v = np.asarray(log[key], float)
-        if v.size:
-            ax.plot(it, np.maximum(v, 1e-8), lw=0.8, label=lab)
     ph = np.asarray(log["phase"])
-    if (ph == "final").any():
-        ax.axvline(it[np.argmax(ph == "final")], color="k", ls="--", lw=0.8, label="refinement")
-    ax.set_yscale("log"); ax.set_xlabel("iteration"); ax.grid(alpha=0.3); ax.legend()
-    ax.set_title(f"mapping loss ({log.get('gaussians', 0)} Gaussians)")
-    fig.tight_layout()
-    with atomic_file(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
+    start = float(it[np.argmax(ph == "final")]) if (ph == "final").any() else None
+    curves = {lab: log[key] for key, lab in (("loss", "total (eq. 11)"), ("l1", "gray L1"), ("depth_l1", "depth L1"))}
+    write_png(path, plots.loss_curve(it, curves, f"mapping loss ({log.get('gaussians', 0)} Gaussians)",
+                                     marker=start, marker_label="refinement"))
 
 
 def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -> StageResult:
@@ -210,6 +201,12 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         used = [kfs[i] for i in log["keyframes_used"]]
         dropped = [kfs[i] for i in log["keyframes_dropped"]]
         write_splat_ply(ws.splats_ply, **model.to_ply_arrays())
+        app = log.pop("appearance")
+        if app is not None:
+            write_appearance(ws.appearance_npz, AppearanceGrids(app[log["keyframes_used"]], np.asarray(used),
+                                                                log["appearance_cell_px"], cam.width, cam.height))
+        elif ws.appearance_npz.exists():
+            ws.appearance_npz.unlink()
         log_out = dict(log)
         log_out.update({"frames_used": used, "frames_dropped": dropped, "tracker_keyframes": kfs,
                         "proxy_depth": fits, "config": asdict(cfg.mapper)})

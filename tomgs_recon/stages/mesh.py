@@ -56,7 +56,7 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
         idx = mapping_frame_indices(ws)
         T_cw = T_all[idx]
         depths, grays = [], []
-        for g, d, a in render_views(splats, T_cw, cam, cfg.backend, 0.0):
+        for g, d, a, _ in render_views(splats, T_cw, cam, cfg.backend, 0.0):
             depths.append(np.where(a >= cfg.min_alpha, d, 0.0).astype(np.float32))
             grays.append(g)
         mesh = fuse_tsdf(depths, grays, T_cw, cam.K, cfg.tsdf)

@@ -2,7 +2,10 @@
 
 Default: the held-out frames (every ``every``-th frame not used for mapping, the paper's
 protocol) into ``WS/renders/NNNNNN.png`` (same stem as the enhanced frame) and
-``WS/renders/depth/NNNNNN.npy`` (+ preview). With ``poses`` (a TUM file or a COLMAP model folder)
+``WS/renders/depth/NNNNNN.npy`` (+ preview). When the map has appearance grids
+(``WS/map/appearance.npz``) and ``appearance`` is on, each held-out render takes the appearance
+interpolated in time from the mapping keyframes around it (no pixel of the held-out frame is used),
+and the canonical render (the map alone, as the PLY shows it) goes to ``WS/renders/canonical/``. With ``poses`` (a TUM file or a COLMAP model folder)
 the renders go to ``out`` instead (default ``WS/renders_custom/``). ``video`` adds an MP4
 flythrough along the whole trajectory.
 """
@@ -17,6 +20,7 @@ import numpy as np
 import torch
 
 from tomgs_formats import trajectory as traj_io
+from tomgs_formats.appearance import read_appearance
 from tomgs_formats.colmap import read_colmap_model
 from tomgs_formats.depthmaps import write_depth
 from tomgs_formats.frames import read_camera, read_frames
@@ -25,6 +29,7 @@ from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, frame_stem
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
+from tomgs_recon.mapping.appearance import apply_appearance, interpolate_grids
 from tomgs_recon.mapping.raster import rasterize
 from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
 
@@ -38,18 +43,27 @@ class RenderConfig:
     video_fps: float = 15.0
     backend: str = "auto"          # rasterizer backend: auto | cpu | torch | gsplat
     bg: float = 0.0                # background gray
+    appearance: bool = True        # held-out renders with the keyframe appearance interpolated in time
 
 
-def render_views(splats: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: str, bg: float):
-    """Yield (gray uint8 [H,W], depth float32 [H,W], alpha float32 [H,W]) for each pose."""
+def _u8(gray: torch.Tensor) -> np.ndarray:
+    return (gray.clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+
+
+def render_views(splats: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: str, bg: float,
+                 grids: list[np.ndarray] | None = None):
+    """Yield (gray uint8 [H,W], depth float32 [H,W], alpha float32 [H,W], canonical gray uint8 or
+    None) for each pose; with ``grids`` (one appearance grid per pose) ``gray`` has it applied."""
     K = torch.as_tensor(cam.K, dtype=torch.float32)
     with torch.no_grad():
-        for T in T_cw:
+        for i, T in enumerate(T_cw):
             out = rasterize(splats["means"], splats["quats"], splats["scales"], splats["opacities"],
                             splats["gray"], torch.as_tensor(T, dtype=torch.float32), K,
                             cam.width, cam.height, backend=backend, bg=bg)
-            gray = (out.gray.clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
-            yield gray, out.depth.cpu().numpy().astype(np.float32), out.alpha.cpu().numpy().astype(np.float32)
+            canon = _u8(out.gray)
+            gray = _u8(apply_appearance(out.gray, torch.as_tensor(grids[i]))) if grids is not None else canon
+            yield (gray, out.depth.cpu().numpy().astype(np.float32), out.alpha.cpu().numpy().astype(np.float32),
+                   canon if grids is not None else None)
 
 
 def _custom_poses(ws: Workspace, path: Path) -> tuple[list[str], np.ndarray]:
@@ -89,6 +103,8 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
     custom = Path(cfg.poses) if cfg.poses else None
     out_dir = Path(cfg.out) if cfg.out else (ws.root / "renders_custom" if custom else ws.renders_dir)
     inputs = [ws.splats_ply, ws.trajectory_txt, ws.camera_json] + ([custom] if custom else [ws.keyframes_json])
+    if cfg.appearance and not custom and ws.appearance_npz.exists():
+        inputs.append(ws.appearance_npz)
 
     def work() -> dict:
         cam = read_camera(ws)
@@ -99,20 +115,31 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
             _, T_all = load_trajectory(ws)
             idx = heldout_indices(ws, cfg.every)
             stems, T_cw = [frame_stem(i) for i in idx], T_all[idx]
+        grids = None
+        if cfg.appearance and not custom and ws.appearance_npz.exists():
+            app = read_appearance(ws.appearance_npz)
+            if (app.width, app.height) != (cam.width, cam.height):
+                raise InputError(f"{ws.appearance_npz}: made for {app.width}x{app.height}, camera is "
+                                 f"{cam.width}x{cam.height} (rerun `tomgs map`)")
+            grids = [interpolate_grids(app.grids, app.frames, i) for i in idx]
         t0 = time.perf_counter()
         with atomic_dir(out_dir) as tmp, Progress(transient=True) as prog:
             task = prog.add_task("render", total=len(stems))
             (tmp / "depth").mkdir()
-            for stem, (g, d, a) in zip(stems, render_views(splats, T_cw, cam, cfg.backend, cfg.bg)):
+            if grids is not None:
+                (tmp / "canonical").mkdir()
+            for stem, (g, d, a, c) in zip(stems, render_views(splats, T_cw, cam, cfg.backend, cfg.bg, grids)):
                 write_png(tmp / f"{stem}.png", g)
+                if c is not None:
+                    write_png(tmp / "canonical" / f"{stem}.png", c)
                 write_depth(tmp / "depth" / f"{stem}.npy", np.where(a > 0.5, d, 0.0))
                 prog.advance(task)
             if cfg.video:
                 _, T_all = load_trajectory(ws)
-                vid = [g for g, _, _ in render_views(splats, T_all, cam, cfg.backend, cfg.bg)]
+                vid = [g for g, _, _, _ in render_views(splats, T_all, cam, cfg.backend, cfg.bg)]
                 _write_video(tmp / "flythrough.mp4", vid, cfg.video_fps)
         dt = time.perf_counter() - t0
-        return {"views": len(stems), "gaussians": int(splats["means"].shape[0]),
+        return {"views": len(stems), "gaussians": int(splats["means"].shape[0]), "appearance": grids is not None,
                 "ms_per_view": 1000.0 * dt / max(1, len(stems) + (len(T_cw) if cfg.video else 0)),
                 "out": str(out_dir)}
 

@@ -1,0 +1,52 @@
+"""``WS/map/appearance.npz``: the mapper's per-keyframe appearance grids.
+
+Arrays: ``grids`` float32 [K, 2, gh, gw] (channel 0 = gain - 1, channel 1 = bias, on a grid of
+``cell_px``-pixel cells, bilinear with half-pixel centres; see ``tomgs_recon.mapping.appearance``),
+``frames`` int64 [K] (frame index of each mapping keyframe), ``cell_px`` and ``image_size``
+(width, height) as int64 scalars / pairs. Written atomically.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tomgs_formats.workspace import atomic_file
+from tomgs_recon.errors import InputError
+
+
+@dataclass
+class AppearanceGrids:
+    grids: np.ndarray      # float32 [K, 2, gh, gw]
+    frames: np.ndarray     # int64 [K] frame indices
+    cell_px: int
+    width: int
+    height: int
+
+
+def write_appearance(path: str | Path, app: AppearanceGrids) -> None:
+    g = np.asarray(app.grids, np.float32)
+    f = np.asarray(app.frames, np.int64)
+    if g.ndim != 4 or g.shape[1] != 2 or g.shape[0] != f.shape[0]:
+        raise ValueError(f"{path}: grids must be [K, 2, gh, gw] with one frame index each, got {g.shape} / {f.shape}")
+    with atomic_file(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, grids=g, frames=f, cell_px=np.int64(app.cell_px),
+                     image_size=np.array([app.width, app.height], np.int64))
+
+
+def read_appearance(path: str | Path) -> AppearanceGrids:
+    """Read and validate an appearance file; a malformed one raises InputError naming it."""
+    path = Path(path)
+    try:
+        with np.load(path) as z:
+            g, f = z["grids"].astype(np.float32), z["frames"].astype(np.int64)
+            cell, size = int(z["cell_px"]), z["image_size"].astype(np.int64)
+    except (OSError, KeyError, ValueError) as e:
+        raise InputError(f"{path}: not a tomgs appearance file ({e})") from e
+    if g.ndim != 4 or g.shape[1] != 2 or g.shape[0] != f.shape[0] or g.shape[0] == 0 or size.shape != (2,):
+        raise InputError(f"{path}: grids {g.shape} and frames {f.shape} do not describe K >= 1 keyframes")
+    if not np.isfinite(g).all():
+        raise InputError(f"{path}: grids contain non-finite values")
+    return AppearanceGrids(g, f, cell, int(size[0]), int(size[1]))
