@@ -165,3 +165,29 @@ def test_killed_mapping_resumes_and_completes(done_ws, tmp_path):
     res = stage_module("map").run(ws, make_config("map", **slow))
     assert not res.skipped and res.figures["resumed"] is True
     assert ws.splats_ply.exists() and Manifest(ws).stage("map")["status"] == "done"
+
+
+def test_render_video_and_canonical_option(done_ws, tmp_path):
+    """`tomgs render --video` writes a flythrough of every frame (with the interpolated appearance);
+    `--no-appearance` writes the map alone and no canonical folder."""
+    import cv2
+
+    from tomgs_formats.images import read_image
+    from tomgs_recon.stages.render import RenderConfig, run as render_run
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(done_ws.root, ws.root)
+    render_run(ws, RenderConfig(backend="cpu", video=True), force=True)
+    cap = cv2.VideoCapture(str(ws.renders_dir / "flythrough.mp4"))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, first = cap.read()
+    cap.release()
+    assert ok and first.shape[:2] == (128, 160) and n == len(json.loads(ws.frames_json.read_text())["frames"])
+    with_app = {p.name: read_image(p) for p in ws.renders_dir.glob("*.png")}
+    canon = {p.name: read_image(p) for p in (ws.renders_dir / "canonical").glob("*.png")}
+    render_run(ws, RenderConfig(backend="cpu", appearance=False), force=True)
+    assert not (ws.renders_dir / "canonical").exists()
+    plain = {p.name: read_image(p) for p in ws.renders_dir.glob("*.png")}
+    assert plain.keys() == canon.keys() == with_app.keys()
+    for k in plain:   # the plain render is the canonical one; the appearance changes it
+        np.testing.assert_array_equal(plain[k], canon[k])
+    assert any(np.abs(plain[k].astype(int) - with_app[k]).max() > 0 for k in plain)

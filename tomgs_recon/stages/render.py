@@ -5,7 +5,9 @@ protocol) into ``WS/renders/NNNNNN.png`` (same stem as the enhanced frame) and
 ``WS/renders/depth/NNNNNN.npy`` (+ preview). When the map has appearance grids
 (``WS/map/appearance.npz``) and ``appearance`` is on, each held-out render takes the appearance
 interpolated in time from the mapping keyframes around it (no pixel of the held-out frame is used),
-and the canonical render (the map alone, as the PLY shows it) goes to ``WS/renders/canonical/``. With ``poses`` (a TUM file or a COLMAP model folder)
+and the canonical render (the map alone, as the PLY shows it) goes to ``WS/renders/canonical/``;
+the flythrough takes each frame's interpolated appearance too. Custom poses have no time: they
+render the map alone. With ``poses`` (a TUM file or a COLMAP model folder)
 the renders go to ``out`` instead (default ``WS/renders_custom/``). ``video`` adds an MP4
 flythrough along the whole trajectory.
 """
@@ -115,7 +117,7 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
             _, T_all = load_trajectory(ws)
             idx = heldout_indices(ws, cfg.every)
             stems, T_cw = [frame_stem(i) for i in idx], T_all[idx]
-        grids = None
+        grids, app = None, None
         if cfg.appearance and not custom and ws.appearance_npz.exists():
             app = read_appearance(ws.appearance_npz)
             if (app.width, app.height) != (cam.width, cam.height):
@@ -136,7 +138,8 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
                 prog.advance(task)
             if cfg.video:
                 _, T_all = load_trajectory(ws)
-                vid = [g for g, _, _, _ in render_views(splats, T_all, cam, cfg.backend, cfg.bg)]
+                vg = [interpolate_grids(app.grids, app.frames, i) for i in range(len(T_all))] if app else None
+                vid = [g for g, _, _, _ in render_views(splats, T_all, cam, cfg.backend, cfg.bg, vg)]
                 _write_video(tmp / "flythrough.mp4", vid, cfg.video_fps)
         dt = time.perf_counter() - t0
         return {"views": len(stems), "gaussians": int(splats["means"].shape[0]), "appearance": grids is not None,
