@@ -81,15 +81,15 @@ class MapConfig:
     #   demo 180. bench/map.py 240 frames: no coarse refinement 25.30 dB held-out (25.90 vs
     #   noise-free), 443 s quiet; 1000 coarse + 1000 full 26.02 dB (26.82); lr_gray 0.01 instead
     #   of either: 25.31 dB
-    final_lr_decay: float = 1.0      # learning rates of gray, opacity, scales and rotations decay
-    #   exponentially to this factor over the refinement (1 = constant)
     visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
     lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
     lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
     lr_opacity: float = 0.05         # graphdeco/MonoGS 0.05
     lr_quats: float = 1e-3           # graphdeco/MonoGS 1e-3
     lr_gray: float = 5e-3            # f_dc 0.0025 in SH units ≈ 7e-4 in gray; ×7 for short schedules
-    #   (0.01 / 0.025 fitted each view's noise: held-out PSNR -0.4 / -0.7 dB on bench/map.py --frames 40)
+    #   (0.01 / 0.025 fitted each view's noise: held-out PSNR -0.4 / -0.7 dB on bench/map.py --frames 40;
+    #   decaying it and the opacity/scale/rotation rates to x0.1 over the refinement: 28.39 dB on the
+    #   240-frame bench, no change)
     torch_threads: int = 1           # torch intra-op threads while mapping (0 = leave as is). The
     #   tensors are small and the rasterizer's numba kernels bring their own threads; on a shared
     #   2-core CPU two OpenMP threads made SSIM forward+backward 40x slower (observed 0.84 s vs 0.02 s)
@@ -243,11 +243,8 @@ class Mapper:
         c = self.cfg
         frac = min(it / max(self.total_planned, 1), 1.0)
         lr_m = c.lr_means * self.extent * math.exp(math.log(0.01) * frac)  # 1.6e-4 -> 1.6e-6
-        f = 1.0
-        if getattr(self, "phase", "map") == "final" and c.final_lr_decay != 1.0 and self.n_final > 0:
-            f = c.final_lr_decay ** min(self.final_iter / self.n_final, 1.0)
-        return {"means": lr_m, "quats": c.lr_quats * f, "log_scales": c.lr_log_scales * f,
-                "opacity_logits": c.lr_opacity * f, "gray": c.lr_gray * f}
+        return {"means": lr_m, "quats": c.lr_quats, "log_scales": c.lr_log_scales,
+                "opacity_logits": c.lr_opacity, "gray": c.lr_gray}
 
     def _set_lr(self) -> None:
         lrs = self._lrs(self.global_iter + self.final_iter)
