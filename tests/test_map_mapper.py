@@ -10,7 +10,8 @@ from plyfile import PlyData
 
 from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.mapping.appearance import AppearanceConfig
-from tomgs_recon.mapping.mapper import MapConfig, is_new_keyframe, train_map, update_window
+from tomgs_recon.mapping.keyframes import is_new_keyframe, update_window
+from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.raster import rasterize
 
 
