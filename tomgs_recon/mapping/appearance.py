@@ -13,12 +13,12 @@ affine exposure ``exp(a) I + b``): keyframe ``k`` sees the map through
     gray'_k(u) = (1 + a_k(u)) * gray(u) + b_k(u),
 
 with ``a_k``, ``b_k`` bilinear interpolations (OpenCV/torch half-pixel centres) of a coarse grid of
-``cell_px``-pixel cells. The grids are optimised with the map and pulled towards identity by
+``cell_px``-pixel cells (16 px: a 16x20 grid at 320x256). The grids are optimised with the map and pulled towards identity by
 :func:`appearance_penalty`. The mapper centres them (each channel's mean over the keyframes and
 cells is zero): a uniform change of all keyframes' gain or bias is exactly a change of the map's
 gray. The map itself keeps the canonical appearance (the PLY has no appearance term): a
 tone-neutral scene that matches no single frame's tone exactly. Rendered alone it scores lower
-against the frames than a map trained without appearance (240-frame bench: 22.7 vs 26 dB), which
+against the frames than a map trained without appearance (240-frame bench: 22.4 vs 26 dB), which
 fits each frame's local tone as far as a static map can; centring per cell instead of globally
 did not change that (22.1 dB), a stronger identity prior does (weight 20: 25.8 dB) at the cost of
 the held-out views (27.0 instead of 28.3 dB).
@@ -42,12 +42,14 @@ class AppearanceConfig:
     """Per-keyframe appearance fields (see module docstring)."""
 
     enabled: bool = True
-    cell_px: int = 32        # grid cell at full resolution (Fieldscale's patches are H/8 x W/8 =
-    #   32x40 px at 320x256)
+    cell_px: int = 16        # grid cell at full resolution. Fieldscale's fields and CLAHE tiles are
+    #   bilinear over H/8 x W/8 patches (32x40 px at 320x256): cells of half that size can follow
+    #   them; finer cells would fit image content rather than tone. bench/map.py 240 frames:
+    #   32 px 28.29-28.39 dB held-out, 16 px 28.73 dB
     lr: float = 2e-3         # Adam learning rate of the grid values
     weight: float = 1.0      # weight of the identity prior (mean of a^2 + b^2) in the loss.
-    #   bench/map.py 240 frames: 1 -> held-out 28.3 dB, the map alone 22.7 dB; 20 -> 27.0 / 25.8 dB
-    #   (no appearance: 25.9-26.2 dB)
+    #   bench/map.py 240 frames, 32-px cells: 1 -> held-out 28.3 dB, the map alone 22.7 dB;
+    #   20 -> 27.0 / 25.8 dB (no appearance: 25.9-26.2 dB)
 
 
 def grid_shape(height: int, width: int, cell_px: int) -> tuple[int, int]:
