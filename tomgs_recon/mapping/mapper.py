@@ -252,6 +252,7 @@ class Mapper:
                 total = total + self.cfg.loss.lambda_iso * isotropic_loss(self.model.log_scales[vis.to(self.device)])
         if use_app and self.cfg.appearance.weight > 0:
             total = total + self.cfg.appearance.weight * appearance_penalty(grids)
+        if use_app:
             self.opt_app.zero_grad(set_to_none=True)
         t0 = time.perf_counter()
         total.backward()
