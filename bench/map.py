@@ -251,13 +251,13 @@ def main() -> None:
                                                                    cfg.appearance.cell_px, w, h))
         # the two worst held-out views and the best: render | enhanced frame | |error| x4
         order = np.argsort(ps)
+        picked = list(order[:2]) + list(order[-1:])
+        u8 = lambda x: (np.clip(x, 0, 1) * 255).astype(np.uint8)  # noqa: E731
         rows = []
-        for j in list(order[:2]) + list(order[-1:]):
+        for j in picked:
             i = held[j]
             g = render_view(i)[0]
-            u8 = lambda x: (np.clip(x, 0, 1) * 255).astype(np.uint8)  # noqa: E731
             rows.append([u8(g), u8(enh[i]), u8(4 * np.abs(g - enh[i]))])
-        picked = list(order[:2]) + list(order[-1:])
         write_png(a.out / "heldout_sheet.png", contact_sheet(rows, ["render", "enhanced", "|error| x4"]))
         print("  heldout_sheet.png rows: " + ", ".join(f"frame {held[j]} {ps[j]:.2f} dB" for j in picked))
         it = np.asarray(log["iter"])
