@@ -47,7 +47,8 @@ class FillerConfig:
     # smooth 0.36/0.53/0.54 -> 0.29/0.52/0.54, aggressive 1.04/1.05/1.05 -> 0.84/0.81/0.91;
     # corridor 0.47/0.38/0.58, 0.54/0.79/0.57 -> 0.47/0.50/0.61, 0.41/0.63/0.47; office
     # 0.58/0.40/0.47, 1.06/1.09/1.11 -> 0.46/0.38/0.40, 0.99/0.78/0.99 (18-run mean 0.70 -> 0.61;
-    # 100 gave 0.61, 1e5 -- a spline through the keyframes -- 0.75 on the room). Project choice, measured with bench/track.py.
+    # 100 gave 0.61, 1e5 -- a spline through the keyframes -- 0.75 on the room). Project choice,
+    # measured with bench/track.py.
     smooth_weight: float = 300.0
     # pose prior towards the se(3) interpolation, prior_weight x each frame's own diagonal data
     # curvature (the filler's previous regulariser; 0.3 before the acceleration prior). With the
