@@ -7,6 +7,7 @@ import typer
 
 from tomgs_cli import (cmd_depth, cmd_enhance, cmd_eval, cmd_export, cmd_ingest, cmd_map, cmd_mesh,
                        cmd_render, cmd_run, cmd_simulate, cmd_track)
+from tomgs_cli.common import set_debug
 from tomgs_recon import __version__
 
 app = typer.Typer(
@@ -45,8 +46,10 @@ def _version(value: bool) -> None:
 def _root(
     version: Optional[bool] = typer.Option(None, "--version", callback=_version, is_eager=True,
                                            help="Print the version and exit."),
+    debug: bool = typer.Option(False, "--debug", help="Show the full traceback of a failure (for bug reports)."),
 ) -> None:
     """tomgs: thermal odometry and Gaussian-splatting reconstruction."""
+    set_debug(debug)
 
 
 def main() -> None:

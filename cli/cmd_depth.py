@@ -38,6 +38,8 @@ def command(
         help="transformers models: network input target SIZE x SIZE (the processor keeps the aspect ratio "
              "and rounds to its multiple); default: the model's own (DA-V2 518). Smaller is faster on CPU"),
     no_preview: bool = typer.Option(False, "--no-preview", help="skip the colour-mapped NNNNNN.png previews"),
+    resize_priors: bool = typer.Option(False, "--resize-priors",
+                                       help="external: stretch maps whose aspect ratio differs from the frames'"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
 ) -> None:
     """Monocular depth priors -> WS/priors/NNNNNN.npy (float32, working resolution) + meta.json."""
@@ -54,5 +56,6 @@ def command(
         raise ValueError(f"--from/--prior-kind/--scale only apply to --model external (got --model {model})")
     cfg = DepthConfig(model=model, weights=str(weights) if weights else None, code_dir=str(code) if code else None,
                       from_dir=str(from_dir) if from_dir else None, prior_kind=prior_kind, scale=scale,
-                      metric=metric, device=device, batch=batch, input_size=input_size, preview=not no_preview)
+                      metric=metric, device=device, batch=batch, input_size=input_size, preview=not no_preview,
+                      resize_priors=resize_priors)
     print_result(run(Workspace(ws), cfg, force=force))

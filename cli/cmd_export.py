@@ -16,10 +16,13 @@ def command(
     compact: bool = typer.Option(False, "--compact", help="ply: DC-only layout (17 floats)"),
     fmt: str = typer.Option("tum", "--format", help="traj: tum | kitti"),
     include_frozen: bool = typer.Option(False, "--include-frozen", help="colmap: also export frozen (FFC) frames"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an OUT that tomgs did not write "
+                                   "(a non-empty folder, an existing file); a workspace is never replaced"),
 ) -> None:
     """Export a COLMAP dataset (images/ + sparse/0), a standard 3DGS PLY, or the trajectory."""
     from tomgs_formats.workspace import Workspace
     from tomgs_recon.stages.export import ExportConfig, run
 
-    cfg = ExportConfig(kind=kind, out=str(out), compact=compact, traj_format=fmt, include_frozen=include_frozen)
+    cfg = ExportConfig(kind=kind, out=str(out), compact=compact, traj_format=fmt, include_frozen=include_frozen,
+                       overwrite=overwrite)
     print_result(run(Workspace(ws), cfg))

@@ -21,11 +21,13 @@ def command(
                                     help="held-out renders with the keyframe appearance interpolated in time "
                                          "(canonical renders go to WS/renders/canonical/)"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="--out: replace a folder tomgs did not write "
+                                   "(a workspace is never replaced)"),
 ) -> None:
     """Render gray + depth from the map -> WS/renders/ (held-out frames) or --out."""
     from tomgs_formats.workspace import Workspace
     from tomgs_recon.stages.render import RenderConfig, run
 
     cfg = RenderConfig(every=every, poses=str(poses) if poses else None, out=str(out) if out else None,
-                       video=video, backend=backend, appearance=appearance)
+                       video=video, backend=backend, appearance=appearance, overwrite=overwrite)
     print_result(run(Workspace(ws), cfg, force=force))

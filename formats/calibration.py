@@ -123,7 +123,34 @@ def _model(name, where: str) -> str:
     return m
 
 
+MAX_FOCAL_PX = 1e6        # beyond any real lens/sensor pairing (a 1e6 px focal is a 0.01 deg field of view)
+MAX_DISTORTION = 1e3      # |coefficient| above this is a unit or layout error, not a lens
+MAX_IMAGE_SIDE = 1 << 16  # pixels per side
+
+
 def _check(c: Calibration, where: str) -> Calibration:
+    """Every value finite and in range, named in the error (NaN would poison every later stage)."""
+    for key in ("fx", "fy", "cx", "cy"):
+        v = getattr(c, key)
+        if not np.isfinite(v):
+            raise InputError(f"{where}: calibration value {key} = {v!r} is not finite")
+    for key in ("fx", "fy"):
+        v = getattr(c, key)
+        if not 0 < v <= MAX_FOCAL_PX:
+            raise InputError(f"{where}: calibration value {key} = {v!r} out of range (0, {MAX_FOCAL_PX:g}] px")
+    if not (0 <= c.width <= MAX_IMAGE_SIDE and 0 <= c.height <= MAX_IMAGE_SIDE):
+        raise InputError(f"{where}: calibration image size {c.width}x{c.height} out of range")
+    if c.width > 0 and c.height > 0:
+        for key, n in (("cx", c.width), ("cy", c.height)):
+            v = getattr(c, key)
+            if not -0.5 * n <= v <= 1.5 * n:
+                raise InputError(f"{where}: calibration value {key} = {v!r} lies far outside the "
+                                 f"{c.width}x{c.height} image")
+    names = {"equidistant": ["k1", "k2", "k3", "k4"]}.get(c.distortion_model, ["k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"])
+    for j, v in enumerate(c.distortion):
+        name = names[j] if j < len(names) else f"distortion[{j}]"
+        if not np.isfinite(v) or abs(v) > MAX_DISTORTION:
+            raise InputError(f"{where}: distortion coefficient {name} = {v!r} is not finite or out of range")
     size_ok = (c.width > 0 and c.height > 0) or (c.width == 0 and c.height == 0)  # 0x0: from the frames
     if not (c.fx > 0 and c.fy > 0 and size_ok):
         raise InputError(f"{where}: invalid calibration (fx={c.fx}, fy={c.fy}, size {c.width}x{c.height})")
@@ -255,6 +282,8 @@ def read_calibration(path: str | Path) -> Calibration:
 
     try:
         d = YAML(typ="safe", pure=True).load(text)
+    except RecursionError:
+        raise InputError(f"{path}: YAML nested too deeply to be a calibration") from None
     except YAMLError as e:
         d = _kitti_style(text)  # VIVID's "key: v1 v2 ..." files are not always valid YAML
         if not d:
@@ -353,4 +382,9 @@ def build_undistorter(cal: Calibration) -> Undistorter:
         m1, m2 = cv2.initUndistortRectifyMap(K, D, np.eye(3), newK, size, cv2.CV_32FC1)
     cam = PinholeCamera(float(newK[0, 0]), float(newK[1, 1]), float(newK[0, 2]), float(newK[1, 2]),
                         size[0], size[1])
+    zoom = cam.fx / cal.fx
+    if not (np.all(np.isfinite(newK)) and 0.2 < zoom < 5.0 and np.isfinite(m1).mean() > 0.99):
+        raise InputError(f"{cal.source}: the distortion coefficients {[round(float(v), 6) for v in cal.D]} give a "
+                         f"degenerate undistortion (working fx {cam.fx:.4g} from fx {cal.fx:.4g}); "
+                         "check the calibration's distortion model and values")
     return Undistorter(cam, m1, m2)

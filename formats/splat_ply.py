@@ -64,6 +64,12 @@ def write_splat_ply(path: str | Path, means, quats_wxyz, log_scales, opacity_log
     log_scales = _np(log_scales).reshape(n, 3)
     opac = _np(opacity_logits).reshape(n)
     gray = _np(gray).reshape(n)
+    for label, arr in (("position", means), ("rotation", quats), ("scale", log_scales), ("opacity", opac),
+                       ("colour", gray)):
+        bad = ~np.isfinite(arr).reshape(n, -1).all(axis=1)
+        if bad.any():  # viewers break on NaN/inf: never emit one
+            raise ValueError(f"{path}: {int(bad.sum())} Gaussian(s) with a non-finite {label} "
+                             f"(first: index {int(np.flatnonzero(bad)[0])}); not written")
     names = splat_property_names(compact)
     data = np.zeros(n, dtype=[(k, "<f4") for k in names])
     data["x"], data["y"], data["z"] = means.T

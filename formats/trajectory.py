@@ -6,10 +6,12 @@
 * **EuRoC / vicon2gt CSV**: comma separated, optional ``#``/text header, ``t[ns], px, py, pz,
   qw, qx, qy, qz, ...`` (w-first quaternion; further columns such as velocity and biases ignored).
 
-All readers return 4x4 ``T_wc`` stacks (float64); quaternions are normalised on read.
+All readers return 4x4 ``T_wc`` stacks (float64); quaternions are normalised on read. Every value
+must be finite, quaternions non-zero and KITTI blocks rotations: an error names the line otherwise.
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -40,8 +42,8 @@ def _load_rows(path: Path, delimiter: str | None, min_cols: int, name: str) -> n
     """Numeric rows of a text table, skipping blank, ``#`` and non-numeric header lines."""
     if not path.exists():
         raise InputError(f"{path}: {name} file not found")
-    rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    rows, lines = [], []
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
         s = line.strip()
         if not s or s.startswith("#") or s.startswith("%"):
             continue
@@ -54,10 +56,34 @@ def _load_rows(path: Path, delimiter: str | None, min_cols: int, name: str) -> n
             raise InputError(f"{path}:{lineno}: non-numeric {name} line {s[:60]!r}") from None
         if len(vals) < min_cols:
             raise InputError(f"{path}:{lineno}: {name} line has {len(vals)} values, expected {min_cols}")
+        bad = [v for v in vals[:min_cols] if not math.isfinite(v)]
+        if bad:
+            raise InputError(f"{path}:{lineno}: {name} line holds a non-finite value ({bad[0]!r})")
         rows.append(vals[:min_cols])
+        lines.append(lineno)
     if not rows:
         raise InputError(f"{path}: no {name} poses found")
-    return np.asarray(rows, dtype=np.float64)
+    return np.asarray(rows, dtype=np.float64), lines
+
+
+def _unit_quats(q_wxyz: np.ndarray, lines: list[int], path: Path) -> np.ndarray:
+    """Quaternions normalised; a (near-)zero one is an error naming its line."""
+    n = np.linalg.norm(q_wxyz, axis=1)
+    bad = np.flatnonzero(~(n > 1e-6))
+    if len(bad):
+        raise InputError(f"{path}:{lines[bad[0]]}: quaternion {q_wxyz[bad[0]].tolist()} has zero length")
+    return q_wxyz / n[:, None]
+
+
+def _rotations(M: np.ndarray, lines: list[int], path: Path) -> np.ndarray:
+    """KITTI rotation blocks, checked to be rotations (orthonormal within 1e-3, det +1)."""
+    err = np.abs(np.einsum("nji,njk->nik", M, M) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(M)
+    bad = np.flatnonzero(~((err < 1e-3) & (det > 0)))
+    if len(bad):
+        raise InputError(f"{path}:{lines[bad[0]]}: the 3x3 block is not a rotation "
+                         f"(|R^T R - I| = {err[bad[0]]:.3g}, det {det[bad[0]]:.3g})")
+    return M
 
 
 # --- TUM ------------------------------------------------------------------------------------
@@ -69,7 +95,7 @@ def write_tum(path: str | Path, timestamps, T_wc) -> None:
     if len(t) != len(T):
         raise ValueError(f"{path}: {len(t)} timestamps for {len(T)} poses")
     q = matrix_to_quat_wxyz(T[:, :3, :3]) if len(T) else np.zeros((0, 4))
-    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world)"]
+    lines = ["# timestamp tx ty tz qx qy qz qw (camera-to-world), written by tomgs"]
     for i in range(len(T)):
         x, y, z = T[i, :3, 3]
         w, qx, qy, qz = q[i]
@@ -80,8 +106,8 @@ def write_tum(path: str | Path, timestamps, T_wc) -> None:
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(t[N] seconds, T_wc[N,4,4]) from a TUM file."""
     path = Path(path)
-    a = _load_rows(path, None, 8, "TUM")
-    q_wxyz = a[:, [7, 4, 5, 6]]
+    a, lines = _load_rows(path, None, 8, "TUM")
+    q_wxyz = _unit_quats(a[:, [7, 4, 5, 6]], lines, path)
     return a[:, 0].copy(), _pose_stack(quat_wxyz_to_matrix(q_wxyz), a[:, 1:4])
 
 
@@ -97,18 +123,18 @@ def write_kitti(path: str | Path, T_wc) -> None:
 def read_kitti(path: str | Path) -> np.ndarray:
     """T_wc[N,4,4] from an N x 12 KITTI file (index-aligned with the frames)."""
     path = Path(path)
-    a = _load_rows(path, None, 12, "KITTI")
+    a, lines = _load_rows(path, None, 12, "KITTI")
     M = a.reshape(-1, 3, 4)
-    return _pose_stack(M[:, :, :3], M[:, :, 3])
+    return _pose_stack(_rotations(M[:, :, :3], lines, path), M[:, :, 3])
 
 
 # --- EuRoC / vicon2gt -----------------------------------------------------------------------
 def read_euroc(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(t[N] seconds, T_wc[N,4,4]) from an EuRoC / vicon2gt CSV (ns timestamps, qw first)."""
     path = Path(path)
-    a = _load_rows(path, ",", 8, "EuRoC")
+    a, lines = _load_rows(path, ",", 8, "EuRoC")
     t = a[:, 0] * 1e-9
-    return t, _pose_stack(quat_wxyz_to_matrix(a[:, 4:8]), a[:, 1:4])
+    return t, _pose_stack(quat_wxyz_to_matrix(_unit_quats(a[:, 4:8], lines, path)), a[:, 1:4])
 
 
 def write_euroc(path: str | Path, timestamps, T_wc) -> None:

@@ -127,7 +127,8 @@ class Workspace:
 
     @property
     def map_checkpoint(self) -> Path:
-        return self.map_dir / "checkpoint.pt"
+        """Resumable mapper state (``tomgs_formats.checkpoint``: npz + JSON, never a pickle)."""
+        return self.map_dir / "checkpoint.npz"
 
     @property
     def appearance_npz(self) -> Path:

@@ -107,10 +107,12 @@ class HFDepthBackend:
         transformers.utils.logging.disable_progress_bar()
         try:
             self.processor = AutoImageProcessor.from_pretrained(str(folder), local_files_only=True)
-            self.model = AutoModelForDepthEstimation.from_pretrained(str(folder), local_files_only=True)
-        except (OSError, ValueError, KeyError) as e:
+            # weights_only (the default in transformers 5) keeps a pickled .bin from running code
+            self.model = AutoModelForDepthEstimation.from_pretrained(str(folder), local_files_only=True,
+                                                                     weights_only=True)
+        except Exception as e:  # transformers raises many types on a bad folder; a pickle it refuses too
             msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise InputError(f"{folder}: cannot load {spec.name} ({msg})") from e
+            raise InputError(f"{folder}: cannot load {spec.name} ({type(e).__name__}: {msg[:200]})") from e
         self.model.to(self.device).eval()
         cfg = self.model.config
         model_type = getattr(cfg, "model_type", "")

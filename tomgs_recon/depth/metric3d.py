@@ -103,12 +103,13 @@ class Metric3DBackend:
             first = str(e).strip().splitlines()[0] if str(e).strip() else ""
             raise TomgsError(f"{code}: cannot build {spec.model_id} from the local Metric3D code "
                              f"({type(e).__name__}: {first})") from e
-        try:
+        try:  # tensors only: a checkpoint that needs more than that is refused, never executed
             state = torch.load(str(ckpt), map_location="cpu", weights_only=True)
-        except Exception:
-            # upstream checkpoints may pickle training metadata next to the tensors; it is the
-            # user's own local file, so fall back to a full load
-            state = torch.load(str(ckpt), map_location="cpu", weights_only=False)
+        except Exception as e:
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise InputError(f"{ckpt}: not loadable as plain tensors ({type(e).__name__}: {first[:160]}); "
+                             "tomgs loads weights with torch.load(weights_only=True) only "
+                             "(re-save the state dict alone)") from None
         sd = state.get("model_state_dict", state) if isinstance(state, dict) else state
         if not isinstance(sd, dict):
             raise InputError(f"{ckpt}: not a Metric3D checkpoint (no model_state_dict)")

@@ -123,15 +123,18 @@ class GaussianModel:
         """Arrays for ``tomgs_formats.splat_ply.write_splat_ply`` (keyword names match).
 
         ``quats_wxyz`` normalised, ``log_scales`` and ``opacity_logits`` as stored (the PLY stores
-        log scales and opacity logits), ``gray`` clipped to [0, 1].
+        log scales and opacity logits), ``gray`` clipped to [0, 1]. Gaussians with any non-finite
+        value are left out (viewers break on NaN/inf, and such a Gaussian renders nothing useful).
         """
-        return {
+        d = {
             "means": self.means.detach().cpu().numpy().astype(np.float32),
             "quats_wxyz": self.unit_quats.detach().cpu().numpy().astype(np.float32),
             "log_scales": self.log_scales.detach().cpu().numpy().astype(np.float32),
             "opacity_logits": self.opacity_logits.detach().cpu().numpy().astype(np.float32),
             "gray": self.gray.detach().clamp(0, 1).cpu().numpy().astype(np.float32),
         }
+        ok = np.all([np.isfinite(v.reshape(len(v), -1)).all(axis=1) for v in d.values()], axis=0)
+        return d if ok.all() else {k: v[ok] for k, v in d.items()}
 
     @classmethod
     def from_ply_arrays(cls, d: dict) -> "GaussianModel":

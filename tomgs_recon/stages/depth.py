@@ -17,6 +17,7 @@ folder is written inside ``atomic_dir``, so an interrupted run never leaves a fi
 """
 from __future__ import annotations
 
+import logging
 import shutil
 import time
 from dataclasses import asdict, dataclass
@@ -53,6 +54,19 @@ class DepthConfig:
     batch: int = 4                     # frames per network call
     input_size: int | None = None      # transformers: processor target size (DA-V2 518); None = model's own
     preview: bool = True               # colour-mapped NNNNNN.png beside every map
+    resize_priors: bool = False        # external only: also stretch maps of another aspect ratio
+
+
+def check_prior_size(path: Path, shape: tuple[int, int], cam, stretch: bool) -> None:
+    """A map of another size is resized to the working size only when it shows the same view.
+
+    Same aspect ratio (within 1 %): resized (the caller warns once per size). Another aspect ratio
+    means another crop or camera: refused unless ``stretch`` (``--resize-priors``).
+    """
+    h, w = shape
+    if abs((w / h) / (cam.width / cam.height) - 1.0) > 0.01 and not stretch:
+        raise InputError(f"{path}: prior is {w}x{h}, a different aspect ratio from the {cam.width}x{cam.height} "
+                         "frames (another crop or camera?); pass --resize-priors to stretch it anyway")
 
 
 def _load_frames(ws: Workspace):
@@ -140,6 +154,11 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
         for f, p in zip(frames, paths):
             raw = read_prior_map(p, scale)
             if raw.shape != (cam.height, cam.width):
+                check_prior_size(p, raw.shape, cam, cfg.resize_priors)
+                if raw.shape not in resized_from:
+                    logging.getLogger("tomgs").warning(
+                        f"{p}: prior maps are {raw.shape[1]}x{raw.shape[0]}, resized to the working "
+                        f"{cam.width}x{cam.height}")
                 resized_from.add(raw.shape)
             m, bad = prepare_map(raw, cam.width, cam.height)
             n_bad += bad

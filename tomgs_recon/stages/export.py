@@ -6,6 +6,10 @@
   Gaussians when a map exists, else from the tracker's sparse model).
 * ``ply OUT.ply``: the standard 62-float 3DGS PLY, or with ``compact`` the DC-only 17-float one.
 * ``traj OUT``: the trajectory as TUM (camera-to-world, with timestamps) or KITTI (N x 12).
+
+OUT is checked by :mod:`tomgs_formats.outputs` first: an export never replaces what tomgs did not
+write (a non-empty folder without the export marker, an existing file) unless ``overwrite``, and
+never a workspace or a part of one.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from tomgs_formats.colmap import read_colmap_model, write_colmap_model
 from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.images import write_png
 from tomgs_formats.manifest import StageResult
+from tomgs_formats.outputs import EXPORT_MARKER, check_output_dir, check_output_file, write_marker
 from tomgs_formats.splat_ply import read_splat_ply, write_splat_ply
 from tomgs_formats.workspace import Workspace, atomic_dir
 from tomgs_recon.errors import InputError, MissingArtifactError
@@ -35,6 +40,7 @@ class ExportConfig:
     max_points: int = 100_000      # colmap: cap on exported 3D points
     min_opacity: float = 0.5       # colmap: Gaussians below this opacity are not exported as points
     include_frozen: bool = False   # colmap: also export flat-field (repeated) frames
+    overwrite: bool = False        # replace an OUT that tomgs did not write (never a workspace)
 
 
 def _map_points(ws: Workspace, cfg: ExportConfig) -> tuple[np.ndarray, np.ndarray] | None:
@@ -54,16 +60,20 @@ def _map_points(ws: Workspace, cfg: ExportConfig) -> tuple[np.ndarray, np.ndarra
 
 
 def export_colmap(ws: Workspace, cfg: ExportConfig) -> dict:
-    out = Path(cfg.out)
+    out = check_output_dir(cfg.out, EXPORT_MARKER, cfg.overwrite)
     cam = read_camera(ws)
     frames = read_frames(ws)
     _, T_cw = load_trajectory(ws)
     if len(T_cw) != len(frames):
         raise InputError(f"{ws.trajectory_txt}: {len(T_cw)} poses for {len(frames)} frames")
     pts = _map_points(ws, cfg)
-    sel = [f for f in frames if cfg.include_frozen or not f.frozen]
+    sel = [f for f in frames if not f.dropout and (cfg.include_frozen or not f.frozen)]
     names = [f"{Path(f.name).stem}.png" for f in sel]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise InputError(f"{ws.frames_json}: several frames export as {dup[0]} (frame names must be unique)")
     with atomic_dir(out) as tmp:
+        write_marker(tmp, EXPORT_MARKER, {"kind": "colmap", "workspace": str(ws.root.resolve())})
         (tmp / "images").mkdir()
         for f, name in zip(sel, names):
             g = read_enhanced(ws, f.index)
@@ -76,6 +86,7 @@ def export_colmap(ws: Workspace, cfg: ExportConfig) -> dict:
 def export_ply(ws: Workspace, cfg: ExportConfig) -> dict:
     if not ws.splats_ply.exists():
         raise MissingArtifactError(f"{ws.splats_ply}: missing (run `tomgs map` first)")
+    check_output_file(cfg.out, cfg.overwrite)
     d = read_splat_ply(ws.splats_ply)
     write_splat_ply(cfg.out, d["means"], d["quats"], d["log_scales"], d["opacity_logits"], d["gray"],
                     compact=cfg.compact)
@@ -87,6 +98,9 @@ def export_traj(ws: Workspace, cfg: ExportConfig) -> dict:
     t, T_wc = traj_io.read_tum(ws.trajectory_txt) if ws.trajectory_txt.exists() else (None, None)
     if t is None:
         raise MissingArtifactError(f"{ws.trajectory_txt}: missing (run `tomgs track` first)")
+    if cfg.traj_format not in ("tum", "kitti"):
+        raise InputError(f"unknown trajectory format {cfg.traj_format!r} (tum|kitti)")
+    check_output_file(cfg.out, cfg.overwrite)
     if cfg.traj_format == "tum":
         traj_io.write_tum(cfg.out, t, T_wc)
     elif cfg.traj_format == "kitti":

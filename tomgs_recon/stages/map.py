@@ -15,27 +15,28 @@ render/eval stages use to pick held-out frames: every 5th frame not in this list
 
 Support views (``support_gap``, default 4): where tracker keyframes are more than 4 frames apart,
 tracked non-keyframes in between join the mapping as photometric-only views (their tracked pose,
-no proxy depth, no spawning; :func:`tomgs_recon.mapping.keyframes.support_frames`). Lost and
-frozen frames are never used.
+no proxy depth, no spawning; :func:`tomgs_recon.mapping.keyframes.support_frames`). Lost,
+frozen and dropout (dead) frames are never used.
 """
 from __future__ import annotations
 
 import json
+import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from tomgs_formats.appearance import AppearanceGrids, write_appearance
+from tomgs_formats.checkpoint import load_checkpoint, save_checkpoint
 from tomgs_formats.depthmaps import read_depth, write_depth
 from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, fingerprint_path, run_stage, stage_fingerprint
 from tomgs_formats.splat_ply import write_splat_ply
-from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, clean_stale_tmp, frame_stem, write_text_atomic
+from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem, write_text_atomic
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.evaluation import plots
 from tomgs_recon.geometry.camera import invert_pose
@@ -43,7 +44,8 @@ from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # npz + JSON layout (tomgs_formats.checkpoint)
+_log = logging.getLogger("tomgs")
 
 
 @dataclass
@@ -159,7 +161,7 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         bad = [k for k in kfs if not 0 <= k < n]
         if bad:
             raise InputError(f"{ws.keyframes_json}: keyframe index {bad[0]} outside 0..{n - 1}")
-        support = support_frames(kfs, n, cfg.support_gap, exclude=lost + [i for i, f in enumerate(frames) if f.frozen])
+        support = support_frames(kfs, n, cfg.support_gap, exclude=lost + [i for i, f in enumerate(frames) if f.no_info])
         T_all = _frame_poses(ws, frames)
         kind = _prior_kind(ws) if cfg.use_prior else None
         # --- proxy depth per keyframe (eq. 12-13) -------------------------------------------
@@ -195,17 +197,18 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         ck = ws.map_checkpoint
         if ck.exists() and not force:
             try:
-                state = torch.load(ck, map_location="cpu", weights_only=False)
-                if state.get("version") == CHECKPOINT_VERSION and state.get("key") == key:
+                state = load_checkpoint(ck)
+                if isinstance(state, dict) and state.get("version") == CHECKPOINT_VERSION \
+                        and state.get("key") == key:
                     resume = state["mapper"]
-            except Exception:  # a corrupt checkpoint is simply ignored (it is always rewritten atomically)
+            except InputError as e:  # a corrupt or foreign checkpoint is not used; mapping starts afresh
+                _log.warning(f"{e}; mapping starts from the beginning")
                 resume = None
         elif ck.exists():
             ck.unlink()
 
         def save_ck(st: dict) -> None:
-            with atomic_file(ck) as tmp:
-                torch.save({"version": CHECKPOINT_VERSION, "key": key, "mapper": st}, tmp)
+            save_checkpoint(ck, {"version": CHECKPOINT_VERSION, "key": key, "mapper": st})
 
         pixel_mask = None
         if ws.mask_png.exists():  # static mask: 0 = ignore, non-zero = use (COLMAP convention)

@@ -14,7 +14,9 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tomgs_formats.lock import workspace_lock
 from tomgs_formats.manifest import StageResult
+from tomgs_formats.outputs import check_workspace_root
 from tomgs_formats.workspace import Workspace
 
 STAGE_ORDER = ("ingest", "enhance", "depth", "track", "map", "render", "eval", "mesh")
@@ -90,10 +92,12 @@ def run_pipeline(ws: Workspace, cfg: PipelineConfig, console=None) -> list[Stage
     """Run every stage in order; returns their results (skipped ones included)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    check_workspace_root(ws.root)  # before the lock file makes a new folder non-empty
     stages = [s for s in STAGE_ORDER if s != "mesh" or cfg.mesh]
     over = default_overrides(cfg)
     results: list[StageResult] = []
-    with Progress(TextColumn("[bold]tomgs run[/bold] {task.description}"), BarColumn(),
+    with workspace_lock(ws.root, "run"), \
+            Progress(TextColumn("[bold]tomgs run[/bold] {task.description}"), BarColumn(),
                   TextColumn("{task.completed}/{task.total} stages"), TimeElapsedColumn(),
                   console=console, transient=False) as prog:
         task = prog.add_task("", total=len(stages))

@@ -28,12 +28,16 @@ from tomgs_formats.depthmaps import write_depth
 from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.images import write_png
 from tomgs_formats.manifest import StageResult, run_stage
+from tomgs_formats.outputs import check_output_dir, write_marker
 from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, frame_stem
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
 from tomgs_recon.mapping.appearance import apply_appearance, interpolate_grids
 from tomgs_recon.mapping.raster import rasterize
 from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
+
+
+RENDER_MARKER = ".tomgs-render.json"  # marks a --out folder that tomgs render wrote
 
 
 @dataclass
@@ -43,6 +47,7 @@ class RenderConfig:
     out: str | None = None         # output folder for --poses renders (default WS/renders_custom)
     video: bool = False            # MP4 flythrough along the full trajectory
     video_fps: float = 15.0
+    overwrite: bool = False        # --out: replace a folder that tomgs did not write (never a workspace)
     backend: str = "auto"          # rasterizer backend: auto | cpu | torch | gsplat
     bg: float = 0.0                # background gray
     appearance: bool = True        # held-out renders with the keyframe appearance interpolated in time
@@ -104,6 +109,8 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
 
     custom = Path(cfg.poses) if cfg.poses else None
     out_dir = Path(cfg.out) if cfg.out else (ws.root / "renders_custom" if custom else ws.renders_dir)
+    if cfg.out:  # a user-named folder: never replace what tomgs did not write
+        check_output_dir(out_dir, RENDER_MARKER, cfg.overwrite)
     inputs = [ws.splats_ply, ws.trajectory_txt, ws.camera_json] + ([custom] if custom else [ws.keyframes_json])
     if cfg.appearance and not custom and ws.appearance_npz.exists():
         inputs.append(ws.appearance_npz)
@@ -128,6 +135,8 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
         with atomic_dir(out_dir) as tmp, Progress(transient=True) as prog:
             task = prog.add_task("render", total=len(stems))
             (tmp / "depth").mkdir()
+            if cfg.out:
+                write_marker(tmp, RENDER_MARKER, {"kind": "render", "workspace": str(ws.root.resolve())})
             if grids is not None:
                 (tmp / "canonical").mkdir()
             for stem, (g, d, a, c) in zip(stems, render_views(splats, T_cw, cam, cfg.backend, cfg.bg, grids)):

@@ -29,6 +29,7 @@ from tomgs_formats.depthmaps import write_depth
 from tomgs_formats.images import write_png
 from tomgs_formats.manifest import StageResult
 from tomgs_formats.trajectory import write_tum
+from tomgs_formats.outputs import check_output_dir
 from tomgs_formats.workspace import atomic_dir, frame_stem, write_text_atomic
 from tomgs_recon.errors import InputError
 from tomgs_recon.simulate import SimConfig, SimSequence, simulate_sequence
@@ -77,6 +78,7 @@ def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = Fals
     if cfg.depth_every < 1:
         raise InputError(f"--depth-every {cfg.depth_every}: must be >= 1")
     params = _params(cfg)
+    check_output_dir(out, SIM_MARKER)  # never a workspace, nor a folder tomgs did not write
     if out.exists():
         if not out.is_dir():
             raise InputError(f"{out}: exists and is not a folder")
