@@ -11,15 +11,20 @@ from tomgs_cli.common import cli_errors, print_result
 
 @cli_errors
 def command(
-    input: Path = typer.Argument(..., help="image folder / sequence folder (thermal/, Thermal/data/) or bag "
-                                           "(ROS1 .bag, ROS2 folder, .db3, .mcap)"),
+    input: Path = typer.Argument(..., help="image folder / sequence folder (thermal/, Thermal/data/), bag "
+                                           "(ROS1 .bag, ROS2 folder, .db3, .mcap), video file (.avi, .mp4, "
+                                           ".mkv, ...) or multi-page TIFF"),
     ws: Path = typer.Argument(..., help="workspace folder to create"),
     calib: Optional[Path] = typer.Option(None, "--calib", help="calibration YAML (plain, Kalibr camchain, "
                                                               "ROS camera_info); default: one found in INPUT"),
     topic: Optional[str] = typer.Option(None, "--topic", help="bag image topic"),
     resize: str = typer.Option("320x256", "--resize", help="working resolution WxH, or 'native'"),
     mask: Optional[Path] = typer.Option(None, "--mask", help="static mask of the input size (0 = ignore)"),
-    fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input carries no timestamps"),
+    fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input carries no timestamps "
+                                                           "(default: a nominal 30 Hz, with a warning)"),
+    frames: Optional[str] = typer.Option(None, "--frames", help="A:B: only input frames A (inclusive) to B "
+                                                               "(exclusive); either side may be left out"),
+    stride: int = typer.Option(1, "--stride", help="keep every N-th input frame"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth (TUM, KITTI, EuRoC CSV); "
                                                          "default: INPUT/groundtruth.txt"),
     gt_format: str = typer.Option("auto", "--gt-format", help="auto | tum | kitti | euroc"),
@@ -30,6 +35,7 @@ def command(
     from tomgs_recon.stages.ingest import IngestConfig, run
 
     cfg = IngestConfig(input=str(input), calib=str(calib) if calib else None, topic=topic, resize=resize,
-                       mask=str(mask) if mask else None, fps=fps, gt=str(gt) if gt else None,
+                       mask=str(mask) if mask else None, fps=fps, frames=frames, stride=stride,
+                       gt=str(gt) if gt else None,
                        gt_format=gt_format)
     print_result(run(Workspace(ws), cfg, force=force))

@@ -11,12 +11,16 @@ from tomgs_cli.common import cli_errors, console
 
 @cli_errors
 def command(
-    input: Path = typer.Argument(..., help="raw input: image/sequence folder or bag (as for `tomgs ingest`)"),
+    input: Path = typer.Argument(..., help="raw input: image/sequence folder, bag, video file or multi-page "
+                                           "TIFF (as for `tomgs ingest`)"),
     ws: Path = typer.Argument(..., help="workspace folder"),
     calib: Optional[Path] = typer.Option(None, "--calib", help="calibration file (default: found in INPUT)"),
     topic: Optional[str] = typer.Option(None, "--topic", help="bag image topic"),
     resize: str = typer.Option("320x256", "--resize", help="working resolution WxH"),
-    fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input has no timestamps"),
+    fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input has no timestamps "
+                                                           "(default: a nominal 30 Hz, with a warning)"),
+    frames: Optional[str] = typer.Option(None, "--frames", help="A:B: only input frames A to B (exclusive)"),
+    stride: int = typer.Option(1, "--stride", help="keep every N-th input frame"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory for ATE"),
     enhance_method: str = typer.Option("fieldscale", "--enhance", help="16->8 bit method"),
     depth_model: str = typer.Option("auto", "--depth", help="auto | none | external | depth-anything-v2 | zoedepth | metric3d"),
@@ -36,7 +40,7 @@ def command(
 
     ov: dict[str, dict] = {
         "ingest": {"calib": str(calib) if calib else None, "topic": topic, "resize": resize, "fps": fps,
-                   "gt": str(gt) if gt else None},
+                   "frames": frames, "stride": stride, "gt": str(gt) if gt else None},
         "enhance": {"method": enhance_method},
         "track": {"operator": operator},
         "map": {"mapper.backend": backend},

@@ -15,13 +15,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import cv2
 import numpy as np
 
 from tomgs_formats.images import to_gray
 from tomgs_recon.errors import InputError
+
+if TYPE_CHECKING:
+    from tomgs_formats.imagefolder import FrameSelection
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 KNOWN_THERMAL_TOPICS = ("/sensor_platform/camera_thermal/img",)  # RRXIO (thermal.md §4.3)
@@ -150,20 +153,27 @@ class BagSequence:
     notes: list[str] = field(default_factory=list)
     kind: str = "bag"
     timestamps: np.ndarray | None = None
+    selected: range | None = None   # message indices kept by --frames/--stride (None: all)
 
     @property
     def where(self) -> str:
         return f"{self.path} {self.topic}"
 
     def __len__(self) -> int:
-        return self.count
+        return self.count if self.selected is None else len(self.selected)
 
     def iter_frames(self) -> Iterator[tuple[float, str, np.ndarray]]:
         from rosbags.highlevel import AnyReader
 
         with AnyReader([self.path], default_typestore=_typestore()) as r:
             conns = [c for c in r.connections if c.topic == self.topic]
+            sel = self.selected
             for i, (c, t_ns, raw) in enumerate(r.messages(connections=conns)):
+                if sel is not None:
+                    if not sel or i > sel[-1]:
+                        return
+                    if i < sel.start or (i - sel.start) % sel.step:
+                        continue  # not deserialised
                 where = f"{self.path} {self.topic} message {i}"
                 try:
                     msg = r.deserialize(raw, c.msgtype)
@@ -177,7 +187,7 @@ class BagSequence:
                 yield ns * 1e-9, f"{self.topic}@{ns}", img
 
 
-def open_bag(path: str | Path, topic: str | None = None) -> BagSequence:
+def open_bag(path: str | Path, topic: str | None = None, select: FrameSelection | None = None) -> BagSequence:
     """Open a bag and pick the thermal image topic (see module docstring)."""
     from rosbags.highlevel import AnyReader
 
@@ -193,4 +203,5 @@ def open_bag(path: str | Path, topic: str | None = None) -> BagSequence:
     typ, n = topics[t]
     if n == 0:
         raise InputError(f"{path}: image topic {t} has no messages")
-    return BagSequence(path, t, typ, n)
+    selected = None if select is None or select.is_all else select.indices(n)
+    return BagSequence(path, t, typ, n, selected=selected)

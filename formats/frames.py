@@ -6,7 +6,10 @@ frames.json::
                  "source": "<original file or bag topic@stamp>", "flags": []}, ...]}
 
 Timestamps are seconds, strictly increasing. ``flags`` may hold ``"frozen"`` (a flat-field /
-NUC repeat of the previous frame) and ``"gap_before"`` (a timestamp gap before the frame).
+NUC repeat of the previous frame), ``"dropout"`` (a dead frame: all-zero, constant or saturated)
+and ``"gap_before"`` (a timestamp gap before the frame). Frozen and dropout frames carry no image
+information of their own: they are never tracked, trained on or held out, and are posed by
+interpolation.
 
 camera.json::
 
@@ -24,6 +27,7 @@ from tomgs_recon.geometry.camera import PinholeCamera
 
 FLAG_FROZEN = "frozen"
 FLAG_GAP_BEFORE = "gap_before"
+FLAG_DROPOUT = "dropout"
 
 
 @dataclass
@@ -37,6 +41,15 @@ class FrameRecord:
     @property
     def frozen(self) -> bool:
         return FLAG_FROZEN in self.flags
+
+    @property
+    def dropout(self) -> bool:
+        return FLAG_DROPOUT in self.flags
+
+    @property
+    def no_info(self) -> bool:
+        """Frozen or dropout: not tracked, not a mapping or held-out view, posed by interpolation."""
+        return self.frozen or self.dropout
 
 
 def check_timestamps(timestamps: list[float], where: str) -> None:

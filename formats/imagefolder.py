@@ -16,7 +16,13 @@ Timestamps (first that applies)
        integer names are nanoseconds when their median step is >= 1e5 (a step of more than a day
        in seconds is implausible), seconds otherwise. Consecutive small integers (< 1e6, step 1,
        e.g. ``000001.png``) are frame counters, not times.
-    3. ``--fps F``: t_i = i / F.
+    3. ``--fps F``: t_i = i / F; without it a nominal 30 Hz (:data:`NOMINAL_FPS`) with a warning
+       (frame order is all odometry needs; every output then shares that time axis).
+
+Other inputs (:func:`open_input`): bags (:mod:`tomgs_formats.bags`), video files
+(:mod:`tomgs_formats.video`), multi-page TIFF stacks (:mod:`tomgs_formats.tiffstack`), or a
+folder holding one video file. :class:`FrameSelection` (``--frames A:B``, ``--stride N``) picks
+frames by their index in the input; the picked frames keep their own timestamps.
 """
 from __future__ import annotations
 
@@ -33,16 +39,70 @@ from tomgs_formats.images import read_image, sniff_format
 from tomgs_recon.errors import InputError
 
 IMAGE_EXTS = {".png", ".tif", ".tiff", ".jpg", ".jpeg", ".pgm", ".pnm"}
+NOMINAL_FPS = 30.0  # frame rate assumed for inputs without timestamps when --fps is not given
 TIME_FILES = ("times.txt", "timestamps.txt")
 _DT_RE = re.compile(r"^\s*(\d{4}-\d{2}-\d{2})[ T](\d{2}:\d{2}:\d{2}(?:\.\d+)?)\s*$")
 _NUM_RE = re.compile(r"^[+-]?\d+(?:\.\d+)?$")
+
+
+@dataclass(frozen=True)
+class FrameSelection:
+    """Frames ``start`` (inclusive) to ``stop`` (exclusive; None = to the end), every ``step``-th,
+    by index in the input (Python slice semantics, clamped to the input's length)."""
+
+    start: int = 0
+    stop: int | None = None
+    step: int = 1
+
+    def indices(self, n: int) -> range:
+        return range(n)[self.start:self.stop:self.step]
+
+    @property
+    def is_all(self) -> bool:
+        return self.start == 0 and self.stop is None and self.step == 1
+
+    def describe(self) -> str:
+        return f"--frames {self.start}:{'' if self.stop is None else self.stop} --stride {self.step}"
+
+
+def parse_selection(frames: str | None, stride: int = 1) -> FrameSelection:
+    """:class:`FrameSelection` from ``--frames A:B`` (either side may be empty) and ``--stride N``."""
+    if not isinstance(stride, int) or stride < 1:
+        raise InputError(f"--stride: expected a positive integer, got {stride!r}")
+    spec = (frames or "").strip()
+    if not spec or spec == ":":
+        return FrameSelection(0, None, stride)
+    parts = spec.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        a = int(parts[0]) if parts[0].strip() else 0
+        b = int(parts[1]) if parts[1].strip() else None
+        if a < 0 or (b is not None and b <= a):
+            raise ValueError
+    except ValueError:
+        raise InputError(f"--frames: expected A:B with 0 <= A < B (either may be left out), got {frames!r}") from None
+    return FrameSelection(a, b, stride)
+
+
+def nominal_times(n: int, fps: float | None, where: str, notes: list[str], why: str) -> tuple[np.ndarray, str]:
+    """t_i = i / fps for inputs without timestamps; the nominal rate, with a note, when fps is None."""
+    if fps is not None and fps > 0:
+        return np.arange(n) / float(fps), f"--fps {fps:g}"
+    if fps is not None:
+        raise InputError(f"--fps: expected a positive frame rate, got {fps!r}")
+    notes.append(f"{where}: no timestamps ({why}): frames used in order at a nominal {NOMINAL_FPS:g} Hz "
+                 f"(the default; set the rate with --fps)")
+    return np.arange(n) / NOMINAL_FPS, f"nominal {NOMINAL_FPS:g} Hz"
 
 
 class FrameSequence(Protocol):
     """A source of frames: ``len()``, ``where`` (for messages), and ``iter_frames()``.
 
     ``iter_frames`` yields ``(timestamp_s, source, image)`` in order; ``timestamps`` is the full
-    array when known up front (folders) or ``None`` (bags: known only while reading).
+    array when known up front (folders) or ``None`` (bags: known only while reading). ``notes``
+    are warnings for the user (e.g. nominal timestamps). The selection (``--frames``/``--stride``)
+    is applied by the opener, so ``len()`` and ``iter_frames`` cover the selected frames only.
     """
 
     kind: str
@@ -180,8 +240,9 @@ class ImageFolderSequence:
             yield float(t), str(p), read_image(p)
 
 
-def open_image_folder(input_path: str | Path, fps: float | None = None) -> ImageFolderSequence:
-    """Open an image-folder sequence; :class:`InputError` for no frames or no/invalid timestamps."""
+def open_image_folder(input_path: str | Path, fps: float | None = None,
+                      select: FrameSelection | None = None) -> ImageFolderSequence:
+    """Open an image-folder sequence; :class:`InputError` for no frames or invalid timestamps."""
     root = Path(input_path)
     if not root.is_dir():
         raise InputError(f"{root}: input folder not found")
@@ -189,6 +250,7 @@ def open_image_folder(input_path: str | Path, fps: float | None = None) -> Image
     if img_dir is None:
         raise InputError(f"{root}: no image frames found (looked in ., thermal/, Thermal/data/)")
     paths = list_frames(img_dir)
+    notes: list[str] = []
     tf = find_times_file(img_dir, root)
     if tf is not None:
         times, names = parse_time_lines(tf)
@@ -205,13 +267,14 @@ def open_image_folder(input_path: str | Path, fps: float | None = None) -> Image
         times = times_from_names(paths)
         source = "file names"
         if times is None:
-            if fps is None or fps <= 0:
-                raise InputError(f"{img_dir}: no timestamps (add times.txt or timestamps.txt, or pass --fps)")
-            times = [i / float(fps) for i in range(len(paths))]
-            source = f"--fps {fps:g}"
+            times, source = nominal_times(len(paths), fps, str(img_dir), notes,
+                                          "no times.txt or timestamps.txt, file names are not times")
     ts = np.asarray(times, dtype=np.float64)
     check_increasing(ts, source if tf is None else str(tf), [p.name for p in paths])
-    return ImageFolderSequence(img_dir, paths, ts, source)
+    if select is not None and not select.is_all:
+        idx = list(select.indices(len(paths)))
+        paths, ts = [paths[i] for i in idx], ts[idx]
+    return ImageFolderSequence(img_dir, paths, ts, source, notes)
 
 
 def check_increasing(ts: np.ndarray, where: str, labels: list[str] | None = None) -> None:
@@ -226,9 +289,11 @@ def check_increasing(ts: np.ndarray, where: str, labels: list[str] | None = None
                          f"previous {float(ts[i - 1])!r}")
 
 
-def open_input(input_path: str | Path, topic: str | None = None, fps: float | None = None) -> FrameSequence:
-    """A bag (ROS1 ``.bag``, ROS2 folder / ``.db3`` / ``.mcap``) or an image folder."""
-    from tomgs_formats import bags
+def open_input(input_path: str | Path, topic: str | None = None, fps: float | None = None,
+               select: FrameSelection | None = None) -> FrameSequence:
+    """A bag (ROS1 ``.bag``, ROS2 folder / ``.db3`` / ``.mcap``), a video file, a multi-page TIFF,
+    an image folder, or a folder holding a single video file."""
+    from tomgs_formats import bags, tiffstack, video
 
     p = Path(input_path)
     if not p.exists():
@@ -236,9 +301,24 @@ def open_input(input_path: str | Path, topic: str | None = None, fps: float | No
     is_folder_seq = p.is_dir() and not (p / "metadata.yaml").is_file() and find_image_folder(p) is not None
     bag = None if is_folder_seq else bags.find_bag(p)
     if bag is not None:
-        return bags.open_bag(bag, topic=topic)
-    if p.is_file():
-        raise InputError(f"{p}: not a bag (.bag, .db3, .mcap) nor an image folder")
+        return bags.open_bag(bag, topic=topic, select=select)
     if topic is not None:
         raise InputError(f"{p}: --topic {topic} given but the input is not a bag")
-    return open_image_folder(p, fps=fps)
+    if p.is_file():
+        if video.is_video_file(p):
+            return video.open_video(p, fps=fps, select=select)
+        try:
+            kind = sniff_format(p)
+        except OSError as e:
+            raise InputError(f"{p}: cannot read ({e.strerror})") from e
+        if kind == "tiff":
+            return tiffstack.open_tiff_stack(p, fps=fps, select=select)
+        raise InputError(f"{p}: not a bag (.bag, .db3, .mcap), a video ({', '.join(sorted(video.VIDEO_EXTS))}), "
+                         f"a multi-page TIFF nor an image folder")
+    if not is_folder_seq:
+        vids = sorted(q for q in p.iterdir() if q.is_file() and video.is_video_file(q))
+        if len(vids) == 1:
+            return video.open_video(vids[0], fps=fps, select=select)
+        if len(vids) > 1:
+            raise InputError(f"{p}: several videos ({', '.join(v.name for v in vids)}); pass one as INPUT")
+    return open_image_folder(p, fps=fps, select=select)

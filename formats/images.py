@@ -1,10 +1,15 @@
 """Single-frame image I/O: format detected from content (magic bytes), never from the extension.
 
 Real thermal datasets ship 16-bit PNGs named ``.tiff`` (Fieldscale's samples), so every reader
-decodes the bytes with OpenCV ``IMREAD_UNCHANGED`` and checks what came back.
+decodes the bytes with OpenCV ``IMREAD_UNCHANGED`` and checks what came back. TIFFs that OpenCV
+cannot decode (camera software writing no PhotometricInterpretation tag, unusual tag layouts) are
+read with tifffile instead: one 8- or 16-bit sample per pixel, the counts as stored (a missing
+photometric tag is never taken as "min-is-white"). Multi-page TIFFs as sequences are in
+:mod:`tomgs_formats.tiffstack`.
 """
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import cv2
@@ -46,12 +51,86 @@ def read_image(path: str | Path) -> np.ndarray:
     kind = sniff_format(path)
     if kind is None:
         raise InputError(f"{path}: not a PNG, TIFF or JPEG image")
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    try:
+        with quiet_opencv():
+            img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:  # e.g. a header declaring more pixels than OpenCV's decoder limit
+        why = (str(e).strip().splitlines() or ["decoder error"])[-1].strip()[:160]
+        raise InputError(f"{path}: OpenCV refuses to decode this {kind.upper()} ({why})") from None
+    if img is None and kind == "tiff":
+        return read_tiff_page(path, 0)
     if img is None:
         raise InputError(f"{path}: corrupt or truncated {kind.upper()} image")
     if kind == "png" and not _png_complete(buf):
         raise InputError(f"{path}: truncated PNG (no IEND chunk)")
     return to_gray(img, str(path))
+
+
+@contextlib.contextmanager
+def quiet_opencv():
+    """Silence OpenCV's own log lines (a failed decode is reported as an InputError instead)."""
+    log = getattr(getattr(cv2, "utils", None), "logging", None)
+    if log is None:
+        yield
+        return
+    old = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        log.setLogLevel(old)
+
+
+def tiff_frames(tif, where: str) -> int:
+    """Number of frames in the first series of an open ``tifffile.TiffFile``, after checking that
+    they are single-sample unsigned 8/16-bit (:class:`InputError` naming ``where`` otherwise)."""
+    if not tif.series or not len(tif.series[0].pages):
+        raise InputError(f"{where}: TIFF holds no image")
+    series = tif.series[0]
+    page = series.pages[0]
+    key = getattr(page, "keyframe", None) or page
+    spp = int(getattr(key, "samplesperpixel", 1))
+    if spp != 1:
+        raise InputError(f"{where}: TIFF with {spp} samples per pixel; expected one 8- or 16-bit sample "
+                         f"per pixel (a single-channel thermal frame)")
+    dt = np.dtype(series.dtype)
+    if dt not in (np.dtype(np.uint8), np.dtype(np.uint16)):
+        raise InputError(f"{where}: TIFF pixel type {dt} ({getattr(key, 'bitspersample', '?')} bits per "
+                         f"sample); expected unsigned 8- or 16-bit counts")
+    return len(series.pages)
+
+
+def tiff_frame(tif, index: int, where: str) -> np.ndarray:
+    """(H, W) frame ``index`` of the first series of an open ``tifffile.TiffFile``."""
+    try:
+        img = np.asarray(tif.asarray(key=index, series=0))
+    except Exception as e:  # tifffile raises its own types for truncated / undecodable data
+        raise InputError(f"{where}: corrupt or truncated TIFF image ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''})") from e
+    if img.ndim == 3 and img.shape[-1] == 1:
+        img = img[..., 0]
+    if img.ndim != 2:
+        raise InputError(f"{where}: TIFF frame of shape {img.shape}; expected a 2-D frame")
+    return np.ascontiguousarray(img.astype(img.dtype.newbyteorder("="), copy=False))
+
+
+def read_tiff_page(path: str | Path, index: int = 0) -> np.ndarray:
+    """Frame ``index`` of a TIFF through tifffile (see module docstring)."""
+    import tifffile
+
+    path = Path(path)
+    where = str(path) if index == 0 else f"{path} page {index}"
+    try:
+        with tifffile.TiffFile(path) as tif:
+            n = tiff_frames(tif, str(path))
+            if not 0 <= index < n:
+                raise InputError(f"{path}: TIFF has {n} page(s), no page {index}")
+            return tiff_frame(tif, index, where)
+    except InputError:
+        raise
+    except Exception as e:
+        raise InputError(f"{path}: corrupt or truncated TIFF image ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''})") from e
 
 
 def _png_complete(buf: np.ndarray) -> bool:

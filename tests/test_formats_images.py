@@ -134,8 +134,9 @@ def test_folder_name_timestamps_and_fps(tmp_path):
     _write_frames(tmp_path / "n", names=["1.5.png", "1.05.png", "1.25.png", "2.png"])  # by value, not text
     np.testing.assert_allclose(open_image_folder(tmp_path / "n").timestamps, [1.05, 1.25, 1.5, 2.0])
     _write_frames(tmp_path / "b", 3)
-    with pytest.raises(InputError, match="no timestamps"):
-        open_image_folder(tmp_path / "b")
+    seq = open_image_folder(tmp_path / "b")  # no times at all: the nominal rate, with a note
+    assert seq.time_source == "nominal 30 Hz" and "no timestamps" in seq.notes[0]
+    np.testing.assert_allclose(seq.timestamps, [0, 1 / 30, 2 / 30])
     seq = open_image_folder(tmp_path / "b", fps=20)
     np.testing.assert_allclose(seq.timestamps, [0, 0.05, 0.1])
 

@@ -145,7 +145,8 @@ def test_vivid_layout_no_flags(tmp_path):
     root = tmp_path / "indoor_robust_global"
     (root / "Thermal" / "data").mkdir(parents=True)
     for i in range(1, 4):
-        write_png(root / "Thermal" / "data" / f"{i:06d}.png", np.full((H, W), 2000 + i, np.uint16))
+        ramp = (np.arange(H * W).reshape(H, W) % 50).astype(np.uint16)  # not a dead (constant) frame
+        write_png(root / "Thermal" / "data" / f"{i:06d}.png", 2000 + i + ramp)
     (root / "Thermal" / "timestamps.txt").write_text(
         "2019-11-04 17:31:04.500000\n2019-11-04 17:31:04.550000\n2019-11-04 17:31:04.600000\n")
     (root / "calibration").mkdir()
@@ -203,7 +204,8 @@ def test_bad_truncated_bag_image(tmp_path):
     im = np.zeros((H, W), np.uint16)
     m = image_msg(TS2, False, 0, im, "mono16")
     m.data = m.data[:100]
-    bag = write_bag(tmp_path / "b", "sqlite3", {"/thermal": ("sensor_msgs/msg/Image", [m])})
+    ok = image_msg(TS2, False, 1, im, "mono16")
+    bag = write_bag(tmp_path / "b", "sqlite3", {"/thermal": ("sensor_msgs/msg/Image", [m, ok])})
     write_calibration(tmp_path / "c.yaml", Calibration(150, 150, 79.5, 63.5, W, H))
     res = ingest(bag, tmp_path / "ws", "--calib", tmp_path / "c.yaml")
     assert_not_ingested(tmp_path / "ws", res, "/thermal message 0", "does not fit")

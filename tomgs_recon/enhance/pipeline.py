@@ -51,10 +51,43 @@ class _Checked:
         return _check(self.frames[i], i)
 
 
+class _Subset:
+    """The frames at ``idx`` of an indexable sequence, as an indexable sequence."""
+
+    def __init__(self, frames: Sequence[np.ndarray], idx: np.ndarray):
+        self.frames, self.idx = frames, idx
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.frames[int(self.idx[i])]
+
+
 def iter_enhance(frames: Sequence[np.ndarray], method: str = "fieldscale",
-                 opts: EnhanceOptions | None = None) -> Iterator[np.ndarray]:
+                 opts: EnhanceOptions | None = None, skip: Sequence[bool] | None = None) -> Iterator[np.ndarray]:
     """Yield the uint8 conversion of each frame of ``frames`` (any indexable with ``len``; frames
-    are fetched on demand, so a lazy disk-backed sequence keeps memory at the window size)."""
+    are fetched on demand, so a lazy disk-backed sequence keeps memory at the window size).
+
+    ``skip`` (bool per frame) marks dead frames: they never enter a method's temporal statistics
+    (the other frames are converted exactly as if they were absent) and come out black."""
+    if skip is not None and np.any(skip):
+        skip = np.asarray(skip, bool)
+        if len(skip) != len(frames):
+            raise ValueError(f"enhance: {len(skip)} skip flags for {len(frames)} frames")
+        keep = np.flatnonzero(~skip)
+        shape = None
+        it = iter_enhance(_Subset(frames, keep), method, opts) if len(keep) else iter(())
+        for i in range(len(frames)):
+            if skip[i]:
+                if shape is None:
+                    shape = _check(frames[i], i).shape
+                yield np.zeros(shape, np.uint8)
+            else:
+                out = next(it)
+                shape = out.shape
+                yield out
+        return
     opts = opts or EnhanceOptions()
     frames = _Checked(frames)
     n = len(frames)

@@ -64,11 +64,11 @@ def mapping_frame_indices(ws: Workspace) -> list[int]:
 def heldout_indices(ws: Workspace, every: int = 5) -> list[int]:
     """The paper's (MonoGS) protocol: every ``every``-th frame that is not a mapping frame.
 
-    Frozen (flat-field) frames are excluded: they repeat an earlier image.
+    Frozen (flat-field) frames are excluded: they repeat an earlier image; dropout (dead) frames too.
     """
     frames = read_frames(ws)
     used = set(mapping_frame_indices(ws))
-    return [f.index for f in frames if f.index % every == 0 and f.index not in used and not f.frozen]
+    return [f.index for f in frames if f.index % every == 0 and f.index not in used and not f.no_info]
 
 
 def read_enhanced(ws: Workspace, index: int) -> np.ndarray:

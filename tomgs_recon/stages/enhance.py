@@ -3,7 +3,9 @@
 Reads the raw frames listed in ``WS/frames.json``, converts them with the chosen method
 (default Fieldscale in sequence mode), writes the 8-bit frames inside ``atomic_dir``, marks
 flat-field (NUC) repeats as ``frozen`` and timestamp gaps as ``gap_before`` in ``frames.json``
-(other flags are kept). Frozen frames still get enhanced images. ``--report`` adds
+(other flags are kept). Frozen frames still get enhanced images. Dead frames (``dropout``, flagged
+by ingest) enter no temporal statistic (field EMA, windows, ranges, the fixed-pattern median), so
+the frames after one come out as if it were absent; their own enhanced image is black. ``--report`` adds
 ``WS/enhanced/report.json`` and ``WS/enhanced/report/contact_sheet.png`` comparing every method
 (the sheet sits in a sub-folder so that ``enhanced/*.png`` holds only frames).
 
@@ -28,7 +30,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
-from tomgs_formats.frames import FLAG_FROZEN, FLAG_GAP_BEFORE, FrameRecord, read_frames, write_frames
+from tomgs_formats.frames import FLAG_DROPOUT, FLAG_FROZEN, FLAG_GAP_BEFORE, FrameRecord, read_frames, write_frames
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
@@ -106,7 +108,8 @@ def _raw_paths(ws: Workspace, frames: list[FrameRecord]) -> list[Path]:
 def _frames_digest(frames: list[FrameRecord]) -> str:
     """Fingerprint of frames.json without the flags this stage writes (so rewriting them does not
     invalidate the stage)."""
-    blob = json.dumps([[f.index, f.name, f.timestamp] for f in frames])
+    rows = [[f.index, f.name, f.timestamp] + ([FLAG_DROPOUT] if f.dropout else []) for f in frames]
+    blob = json.dumps(rows)
     return hashlib.sha1(blob.encode()).hexdigest()
 
 
@@ -122,7 +125,7 @@ def _update_flags(ws: Workspace, frames: list[FrameRecord], frozen: np.ndarray, 
     return changed
 
 
-def _report(raw: RawFrames, cfg: EnhanceConfig, out_dir: Path) -> dict:
+def _report(raw: RawFrames, cfg: EnhanceConfig, out_dir: Path, dead: np.ndarray) -> dict:
     """Every method on a contiguous clip: figures per method + a contact sheet."""
     n = len(raw)
     m = min(n, cfg.report_frames)
@@ -136,7 +139,7 @@ def _report(raw: RawFrames, cfg: EnhanceConfig, out_dir: Path) -> dict:
     for label, method, extra in variants:
         opts = EnhanceOptions(**{**base, **extra})
         t0 = time.perf_counter()
-        out = list(iter_enhance(clip, method, opts))
+        out = list(iter_enhance(clip, method, opts, skip=dead[start:start + m]))
         ms = (time.perf_counter() - t0) * 1e3 / max(m, 1)
         figures[label] = {**sequence_figures(out), "ms_per_frame": ms}
         rows[label] = [out[c] for c in cols]
@@ -168,8 +171,9 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
         t0 = time.perf_counter()
         frozen, gap = detect_frozen(raw, [f.timestamp for f in frames])
         t_frozen = time.perf_counter() - t0
+        dead = np.array([f.dropout for f in frames], bool)
         pattern, nuc_figs = estimate_fixed_pattern(raw, NUCConfig(enabled=cfg.nuc, sigma=cfg.nuc_sigma),
-                                                   usable=~np.asarray(frozen, bool))
+                                                   usable=~(np.asarray(frozen, bool) | dead))
         raw = CorrectedFrames(raw, pattern)
         n = len(frames)
         conv_s = 0.0
@@ -178,17 +182,18 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
         with atomic_dir(ws.enhanced_dir) as tmp, Progress(console=_console, transient=True,
                                                          disable=not _console.is_terminal) as bar:
             task = bar.add_task(f"enhance ({cfg.method})", total=n)
-            it = iter_enhance(raw, cfg.method, cfg.options())
+            it = iter_enhance(raw, cfg.method, cfg.options(), skip=dead)
             for k, f in enumerate(frames):
                 raw[k]  # read outside the timed conversion
                 t1 = time.perf_counter()
                 img = next(it)
                 conv_s += time.perf_counter() - t1
-                figs.append(frame_figures(img))
-                means.append(float(img.mean()))
+                if not dead[k]:  # a black dead frame would read as flicker
+                    figs.append(frame_figures(img))
+                    means.append(float(img.mean()))
                 write_png(Path(tmp) / f"{frame_stem(f.index)}.png", to_three_channel(img) if cfg.three_channel else img)
                 bar.advance(task)
-            report = _report(raw, cfg, Path(tmp)) if cfg.report else None
+            report = _report(raw, cfg, Path(tmp), dead) if cfg.report else None
             if report is not None:
                 report["run"] = {"method": cfg.method, "frames": n}
                 write_text_atomic(Path(tmp) / ws.enhance_report_json.name, json.dumps(report, indent=1))
@@ -199,11 +204,12 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
             "ms_per_frame": round(conv_s * 1e3 / n, 3),
             "frozen": int(frozen.sum()),
             "gaps": int(gap.sum()),
+            "dropout": int(dead.sum()),
             "frozen_ms_per_frame": round(t_frozen * 1e3 / n, 3),
             "entropy": round(float(np.mean([g["entropy"] for g in figs])), 3),
             "rms_local_contrast": round(float(np.mean([g["rms_local_contrast"] for g in figs])), 3),
             "saturated_pct": round(float(np.mean([g["saturated_pct"] for g in figs])), 3),
-            "flicker": round(float(np.mean(np.abs(np.diff(means)))) if n > 1 else 0.0, 4),
+            "flicker": round(float(np.mean(np.abs(np.diff(means)))) if len(means) > 1 else 0.0, 4),
         }
         out.update(nuc_figs)
         if report is not None:

@@ -1,5 +1,10 @@
-"""``tomgs ingest INPUT WS``: raw frames (image folder or bag) -> ``WS/raw``, ``frames.json``,
-``camera.json`` (+ ``mask.png``, ``groundtruth.txt``).
+"""``tomgs ingest INPUT WS``: raw frames (image folder, bag, video file or multi-page TIFF) ->
+``WS/raw``, ``frames.json``, ``camera.json`` (+ ``mask.png``, ``groundtruth.txt``).
+
+``--frames A:B`` / ``--stride N`` pick input frames by index (every input form); the picked
+frames keep their own timestamps. Dead frames (all-zero, constant, saturated:
+:mod:`tomgs_recon.enhance.dropout`) are written like the others and flagged ``dropout`` in
+``frames.json``; fewer than 2 usable frames is an input error.
 
 Per frame: check size / bit depth / timestamp order, undistort to a pinhole camera of the input
 size (``formats.calibration.build_undistorter``: alpha=0 / balance=0, every output pixel valid),
@@ -23,11 +28,12 @@ from rich.progress import Progress
 from tomgs_formats import trajectory as traj_io
 from tomgs_formats.bags import find_bag
 from tomgs_formats.calibration import Calibration, build_undistorter, find_calibration, read_calibration
-from tomgs_formats.frames import FrameRecord, write_camera, write_frames
-from tomgs_formats.imagefolder import ImageFolderSequence, find_image_folder, open_input
+from tomgs_formats.frames import FLAG_DROPOUT, FrameRecord, write_camera, write_frames
+from tomgs_formats.imagefolder import ImageFolderSequence, find_image_folder, open_input, parse_selection
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem
+from tomgs_recon.enhance.dropout import dropout_reason
 from tomgs_recon.errors import InputError
 
 _console = Console(stderr=True)
@@ -41,7 +47,9 @@ class IngestConfig:
     topic: str | None = None     # bag image topic; default: RRXIO thermal topic or the only image topic
     resize: str = "320x256"      # working resolution WxH (the paper's 320x256); "native" keeps the input size
     mask: str | None = None      # static mask image of the input size (0 = ignore)
-    fps: float | None = None     # frame rate when neither a times file nor numeric names give times
+    fps: float | None = None     # frame rate when the input has no timestamps; default a nominal 30 Hz (warned)
+    frames: str | None = None    # "A:B": input frames A (inclusive) to B (exclusive), either side optional
+    stride: int = 1              # keep every N-th of those frames (the kept frames keep their own times)
     gt: str | None = None        # ground truth (TUM, KITTI or EuRoC CSV); default: INPUT/groundtruth.txt,
                                  # VIVID poses_thermal.txt or RRXIO <seq>_gt.csv when present
     gt_format: str = "auto"      # auto | tum | kitti | euroc
@@ -143,11 +151,26 @@ def _check_frame(i, t, src, img, first, prev_t, where):
         raise InputError(f"{where}: {kind} timestamp {float(t)!r} at frame {i} ({src}), previous {float(prev_t)!r}")
 
 
+def _check_dropout(records: list[FrameRecord], dead: list[tuple[int, str, str]], where: str,
+                   notes: list[str]) -> None:
+    """Warn about dead frames; :class:`InputError` when fewer than 2 usable frames remain."""
+    if dead:
+        shown = ", ".join(f"{i} ({why})" for i, _, why in dead[:8]) + (" ..." if len(dead) > 8 else "")
+        _warn(f"{where}: {len(dead)} dead frame(s) flagged dropout (not enhanced, tracked or mapped; "
+              f"posed by interpolation): {shown}", notes)
+    usable = len(records) - len(dead)
+    if usable < 2:
+        raise InputError(f"{where}: only {usable} usable frame(s) of {len(records)} ({len(dead)} dead: "
+                         f"all-zero, constant or saturated); at least 2 are needed")
+
+
 def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibration,
            gt_path: Path | None) -> dict:
     """The work of the stage (``seq`` opened by :func:`run`)."""
     t0 = time.perf_counter()
     notes: list[str] = []
+    for note in getattr(seq, "notes", []):
+        _warn(note, notes)
     gt = traj_io.read_groundtruth(gt_path, cfg.gt_format) if gt_path is not None else None
     frames = iter(seq.iter_frames())
     head = next(frames, None)
@@ -162,7 +185,8 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibra
         raise InputError(f"{calib_path}: calibration is {cal.width}x{cal.height} but frame "
                          f"{first_src} is {fw}x{fh}")
     if first_img.dtype == np.uint8:
-        _warn(f"{seq.where}: 8-bit frames (thermal cameras usually give 14/16-bit raw); accepted as is", notes)
+        _warn(f"{seq.where}: 8-bit frames: radiometry is lost (display gray levels, often stretched per "
+              f"frame by the camera's AGC, not raw sensor counts); accepted as is, 14/16-bit raw is better", notes)
     und = build_undistorter(cal)
     work_size = parse_resize(cfg.resize, (cal.width, cal.height))
     if abs(work_size[0] / work_size[1] - cal.width / cal.height) > 0.01 * cal.width / cal.height:
@@ -178,6 +202,7 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibra
         mask = np.where(_resize(und.apply(m, nearest=True), work_size, nearest=True) > 0, 255, 0).astype(np.uint8)
 
     records: list[FrameRecord] = []
+    dead: list[tuple[int, str, str]] = []   # (frame, source, reason) of dead frames
     first = (first_img.shape, first_img.dtype, first_src)
     t_gt = T_wc = None
     with atomic_dir(ws.raw_dir) as tmp, Progress(console=_console, transient=True,
@@ -187,8 +212,12 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibra
             _check_frame(i, t, src, img, first, records[-1].timestamp if records else None, seq.where)
             name = f"{frame_stem(i)}.png"
             write_png(Path(tmp) / name, _resize(und.apply(img), work_size))
-            records.append(FrameRecord(i, name, float(t), src, []))
+            why = dropout_reason(img)
+            if why is not None:
+                dead.append((i, src, why))
+            records.append(FrameRecord(i, name, float(t), src, [FLAG_DROPOUT] if why else []))
             bar.advance(task)
+        _check_dropout(records, dead, seq.where, notes)
         if gt is not None:
             t_gt, T_wc = gt
             if t_gt is None:  # KITTI: index-aligned with the frames
@@ -222,6 +251,7 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibra
         "duration_s": round(float(ts[-1] - ts[0]), 3),
         "fps": round(float((len(ts) - 1) / (ts[-1] - ts[0])), 2) if len(ts) > 1 else 0.0,
         "mask": mask is not None, "gt_poses": n_gt, "ms_per_frame": round(1000 * dt / len(records), 2),
+        "times": getattr(seq, "time_source", "message stamps"), "dropout": len(dead),
     }
     if notes:
         figs["warnings"] = notes
@@ -232,7 +262,11 @@ def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
     inp = Path(cfg.input)
     if not inp.exists():
         raise InputError(f"{inp}: input not found")
-    seq = open_input(inp, topic=cfg.topic, fps=cfg.fps)
+    select = parse_selection(cfg.frames, cfg.stride)
+    seq = open_input(inp, topic=cfg.topic, fps=cfg.fps, select=select)
+    if len(seq) < 2:
+        picked = "" if select.is_all else f" selected by {select.describe()}"
+        raise InputError(f"{seq.where}: {len(seq)} frame(s){picked}; at least 2 are needed")
     calib_path, cal = resolve_calibration(cfg)
     gt_path = resolve_groundtruth(cfg)
     if isinstance(seq, ImageFolderSequence):

@@ -112,7 +112,7 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
         frames, camera, images, mask = _load(ws)
         prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.use_prior else None
         ts = np.array([f.timestamp for f in frames])
-        frozen = np.array([f.frozen for f in frames])
+        frozen = np.array([f.no_info for f in frames])  # frozen or dropout: interpolated only
         with Progress(TextColumn("track {task.fields[phase]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                       TimeElapsedColumn(), transient=True) as prog:
             task = prog.add_task("track", total=len(frames), phase="frontend")
