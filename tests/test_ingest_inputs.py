@@ -200,6 +200,13 @@ def test_video_12bit_through_pyav(tmp_path):
         np.testing.assert_array_equal(g, f)
 
 
+def test_video_needing_pyav_without_it_names_the_file(tmp_path, monkeypatch):
+    test_video_12bit_through_pyav(tmp_path)
+    monkeypatch.setitem(__import__("sys").modules, "av", None)  # `import av` now fails
+    with pytest.raises(InputError, match=r"rec12.mkv: 12-bit video .*pip install av"):
+        open_input(tmp_path / "rec12.mkv")
+
+
 def test_bag_frames_and_stride(tmp_path):
     import sys
 
