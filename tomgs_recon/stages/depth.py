@@ -63,6 +63,8 @@ def check_prior_size(path: Path, shape: tuple[int, int], cam, stretch: bool) -> 
     Same aspect ratio (within 1 %): resized (the caller warns once per size). Another aspect ratio
     means another crop or camera: refused unless ``stretch`` (``--resize-priors``).
     """
+    if len(shape) != 2 or min(shape) < 2:
+        raise InputError(f"{path}: prior map of shape {tuple(shape)} (a 2-D map is expected)")
     h, w = shape
     if abs((w / h) / (cam.width / cam.height) - 1.0) > 0.01 and not stretch:
         raise InputError(f"{path}: prior is {w}x{h}, a different aspect ratio from the {cam.width}x{cam.height} "
