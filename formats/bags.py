@@ -163,6 +163,15 @@ class BagSequence:
         return self.count if self.selected is None else len(self.selected)
 
     def iter_frames(self) -> Iterator[tuple[float, str, np.ndarray]]:
+        try:
+            yield from self._iter_frames()
+        except InputError:
+            raise
+        except Exception as e:  # rosbags' own errors for a corrupt chunk or index mid-bag
+            first = str(e).splitlines()[0] if str(e) else ""
+            raise InputError(f"{self.path}: unreadable bag ({type(e).__name__}: {first})") from e
+
+    def _iter_frames(self) -> Iterator[tuple[float, str, np.ndarray]]:
         from rosbags.highlevel import AnyReader
 
         with AnyReader([self.path], default_typestore=_typestore()) as r:

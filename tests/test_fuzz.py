@@ -43,7 +43,9 @@ class Target:
         assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
         if r.exit_code == 1:
             assert sum(ln.startswith("error:") for ln in r.output.splitlines()) == 1, r.output
-            assert tree_state(self.ws) == self.state, f"rejected input changed the workspace: {args}"
+            now = tree_state(self.ws)
+            changed = sorted(k for k in set(now) | set(self.state) if now.get(k) != self.state.get(k))
+            assert not changed, f"rejected input changed {changed} in the workspace: {args}; {r.output}"
         else:  # the mutation happened to be valid input: put the good workspace back
             shutil.rmtree(self.ws)
             shutil.copytree(self.pristine, self.ws)
