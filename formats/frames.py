@@ -19,6 +19,7 @@ camera.json::
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -53,7 +54,11 @@ class FrameRecord:
 
 
 def check_timestamps(timestamps: list[float], where: str) -> None:
-    """Raise ``ValueError`` naming ``where`` and the first offending value if not strictly increasing."""
+    """Raise ``ValueError`` naming ``where`` and the first offending value if not finite and
+    strictly increasing."""
+    for i, t in enumerate(timestamps):
+        if not math.isfinite(t):
+            raise ValueError(f"{where}: timestamp {t!r} at frame {i} is not finite")
     for i in range(1, len(timestamps)):
         if not timestamps[i] > timestamps[i - 1]:
             kind = "duplicate" if timestamps[i] == timestamps[i - 1] else "non-monotonic"
@@ -79,6 +84,14 @@ def read_frames(ws: Workspace) -> list[FrameRecord]:
                   for f in data["frames"]]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise ValueError(f"{p}: malformed frames file ({e})") from e
+    for i, f in enumerate(frames):
+        if f.index != i:
+            raise ValueError(f"{p}: frame {i} has index {f.index!r} (indices must be 0..N-1 in order)")
+    names = [f.name for f in frames]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise ValueError(f"{p}: frame name {dup!r} appears more than once (names must be unique)")
+    check_timestamps([float(f.timestamp) for f in frames], str(p))
     return frames
 
 
