@@ -5,7 +5,7 @@ trajectory.txt — or sparse/0 when the TUM file is absent — and depth/NNNNNN.
 NNNNNN_valid.png) and, when present, ``WS/priors/`` (meta.json ``kind`` depth | disparity).
 
 Writes ``WS/proxy_depth/`` (NNNNNN.npy + .png preview + NNNNNN_valid.png + meta.json, in one
-``atomic_dir``), and in ``WS/map/``: ``splats.ply`` (standard 3DGS layout), ``checkpoint.pt``
+``atomic_dir``), and in ``WS/map/``: ``splats.ply`` (standard 3DGS layout), ``checkpoint.npz``
 (periodic; a killed run resumes from it when parameters and inputs are unchanged),
 ``train_log.json``, ``loss_curve.png``, ``appearance.npz`` (per-keyframe appearance grids, when
 ``mapper.appearance.enabled``; ``tomgs render`` interpolates them in time for held-out frames) and
