@@ -424,3 +424,22 @@ def test_reingesting_identical_data_skips_later_stages(tmp_path):
     assert cli("ingest", src, ws, "--force").exit_code == 0   # rewrites raw/ with identical frames
     r = cli("enhance", ws)
     assert r.exit_code == 0 and "up to date" in r.output
+
+
+def test_render_after_a_killed_map_warns(ws_copy):
+    """A killed `tomgs map` leaves an earlier run's splats.ply and a manifest saying "running"."""
+    from tomgs_formats.splat_ply import write_splat_ply
+
+    rng = np.random.default_rng(0)
+    n = 200
+    write_splat_ply(ws_copy.splats_ply, rng.normal(0, 0.3, (n, 3)) + [0, 0, 2], np.tile([1.0, 0, 0, 0], (n, 1)),
+                    np.full((n, 3), -3.0), np.full(n, 2.0), rng.uniform(0, 1, n))
+    ws_copy.keyframes_json.write_text(json.dumps({"keyframes": [{"index": 1}, {"index": 3}]}))
+    man = Manifest(ws_copy)
+    data = man.load()
+    data["stages"]["map"] = {"status": "running", "started": "2026-01-01T00:00:00+00:00",
+                             "outputs": ["map/splats.ply", "proxy_depth", "map/train_log.json", "map/frames.json"]}
+    man.save(data)
+    r = cli("render", ws_copy.root, "--force", "--backend", "cpu")
+    assert r.exit_code == 0, r.output
+    assert "map/splats.ply: the map stage that writes it was interrupted" in r.output
