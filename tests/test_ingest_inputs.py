@@ -1,6 +1,5 @@
 """Input forms of `tomgs ingest`: TIFFs OpenCV cannot decode, TIFF stacks, video files, folders
 without timestamps, --frames/--stride, dead (dropout) frames, too few frames."""
-import json
 import struct
 from pathlib import Path
 
