@@ -257,8 +257,9 @@ def test_bad_rerun_keeps_the_earlier_complete_ingest(tmp_path):
     assert {n: (ws / n).read_bytes() for n in before} == before
     assert sorted((ws / "raw").iterdir()) == raw_before
     assert not [q for q in ws.iterdir() if ".tmp" in q.name]
+    # a rejected input leaves the manifest as it was too: the earlier ingest stays the record
     man = json.loads((ws / "manifest.json").read_text())["stages"]["ingest"]
-    assert man["status"] == "failed" and "000001.png" in man["error"]
+    assert man["status"] == "done" and "000001.png" in res.output
 
 
 def test_bad_kitti_rerun_keeps_the_earlier_ingest(tmp_path):
