@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 from _independent_readers import check_supersplat_header, parse_cameras_bin, parse_images_bin, parse_points_bin
 from tomgs_cli.app import app
 from tomgs_formats.appearance import read_appearance
+from tomgs_formats.images import read_image
 from tomgs_formats.manifest import Manifest
 from tomgs_formats.workspace import Workspace
 from tomgs_recon.stages.pipeline import PipelineConfig, run_pipeline
@@ -89,6 +90,11 @@ def test_every_artifact_present_and_well_formed(done_ws):
     assert str(m["lpips"]).startswith("unavailable")
     for f in ("metrics.md", "per_frame.csv", "trajectory_top.png", "ate_over_time.png", "contact_sheet.png"):
         assert (ws.eval_dir / f).exists(), f
+    # the contact sheet shows render / held-out frame / error rows, one per sampled held-out view
+    sheet = read_image(ws.eval_dir / "contact_sheet.png")
+    rows = min(6, len(renders))
+    assert sheet.shape[0] >= rows * 128 and sheet.shape[1] >= 3 * 160
+    assert sheet.std() > 10 and (sheet > 100).mean() > 0.05          # not blank
     assert ws.mesh_ply.exists()
     assert PlyData.read(str(ws.mesh_ply))["face"].count > 0
     man = Manifest(ws).load()["stages"]

@@ -80,7 +80,9 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
         return {"renders": "unavailable: no renders (run `tomgs render` first)"}
     model, reason = load_lpips() if cfg.lpips else (None, "disabled")
     rows, sheet = [], []
-    for p in renders:
+    n_sheet = min(cfg.sheet_frames, len(renders))   # evenly spread over the held-out views
+    on_sheet = set(np.linspace(0, len(renders) - 1, n_sheet).round().astype(int).tolist()) if n_sheet else set()
+    for i, p in enumerate(renders):
         ref_p = ws.enhanced_dir / p.name
         if not ref_p.exists():
             raise MissingArtifactError(f"{ref_p}: enhanced frame for render {p.name} is missing")
@@ -96,8 +98,7 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
         if model is not None:
             row["lpips"] = lpips_distance(model, a, b)
         rows.append(row)
-        if len(sheet) < cfg.sheet_frames and (len(renders) <= cfg.sheet_frames
-                                              or len(rows) % max(1, len(renders) // cfg.sheet_frames) == 1):
+        if i in on_sheet:
             err = np.clip(np.abs(a - b) * 4.0, 0, 1)
             sheet.append([(a * 255).astype(np.uint8), (b * 255).astype(np.uint8), (err * 255).astype(np.uint8)])
     keys = ["psnr", "ssim"] + (["lpips"] if model is not None else [])
@@ -105,7 +106,7 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
         keys += ["psnr_canonical", "ssim_canonical"]
     lines = [",".join(["frame"] + keys)] + [",".join([r["frame"]] + [f"{r[k]:.6f}" for k in keys]) for r in rows]
     (out / "per_frame.csv").write_text("\n".join(lines) + "\n")
-    write_png(out / "contact_sheet.png", plots.contact_sheet(sheet, ["render", "enhanced", "|error| x4"]))
+    write_png(out / "contact_sheet.png", plots.contact_sheet(sheet, ["render", "held-out frame", "|error| x4"]))
     figs = {"n_renders": len(rows)}
     for k in keys:
         figs[k] = float(np.mean([r[k] for r in rows]))

@@ -6,6 +6,10 @@ frames keep their own timestamps. Dead frames (all-zero, constant, saturated:
 :mod:`tomgs_recon.enhance.dropout`) are written like the others and flagged ``dropout`` in
 ``frames.json``; fewer than 2 usable frames is an input error.
 
+Without a calibration file the camera is self-calibrated from a strided subset of the frames
+(``stages/calibrate.self_calibrate_input``: focal length and radial distortion by SfM, or the
+``fov_deg`` guess when that fails), recorded in ``camera.json`` under ``original.self_calibration``.
+
 Per frame: check size / bit depth / timestamp order, undistort to a pinhole camera of the input
 size (``formats.calibration.build_undistorter``: alpha=0 / balance=0, every output pixel valid),
 resize to the working resolution (INTER_AREA when shrinking, linear otherwise), keep 16- or
@@ -54,6 +58,9 @@ class IngestConfig:
                                  # VIVID poses_thermal.txt or RRXIO <seq>_gt.csv when present
     gt_format: str = "auto"      # auto | tum | kitti | euroc
 
+    self_calibrate: bool = True  # no calibration file: estimate focal + radial distortion from the frames
+    fov_deg: float = 45.0        # no calibration file: horizontal field-of-view guess (self-calibration's
+                                 # start; used as the camera when self-calibration fails or is off)
 
 def parse_resize(spec: str | None, native: tuple[int, int]) -> tuple[int, int]:
     """(W, H) from ``"WxH"``; ``native``/``none``/``0`` keep the input size."""
@@ -85,7 +92,8 @@ def _input_dirs(inp: Path) -> list[Path]:
     return dirs
 
 
-def resolve_calibration(cfg: IngestConfig) -> tuple[Path, Calibration]:
+def resolve_calibration(cfg: IngestConfig) -> tuple[Path | None, Calibration | None]:
+    """The calibration file and its contents; (None, None) when INPUT has none (self-calibration)."""
     if cfg.calib:
         p = Path(cfg.calib)
         return p, read_calibration(p)
@@ -93,8 +101,7 @@ def resolve_calibration(cfg: IngestConfig) -> tuple[Path, Calibration]:
         p = find_calibration(d)
         if p is not None:
             return p, read_calibration(p)
-    raise InputError(f"{cfg.input}: no calibration file found (calib.yaml, camera_info.yaml, *.yaml); "
-                     f"pass one with --calib FILE")
+    return None, None
 
 
 def resolve_groundtruth(cfg: IngestConfig) -> Path | None:
@@ -164,14 +171,22 @@ def _check_dropout(records: list[FrameRecord], dead: list[tuple[int, str, str]],
                          f"all-zero, constant or saturated); at least 2 are needed")
 
 
-def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibration,
+def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: Calibration | None,
            gt_path: Path | None) -> dict:
-    """The work of the stage (``seq`` opened by :func:`run`)."""
+    """The work of the stage (``seq`` opened by :func:`run`; ``cal`` None: self-calibrate first)."""
     t0 = time.perf_counter()
     notes: list[str] = []
     for note in getattr(seq, "notes", []):
         _warn(note, notes)
     gt = traj_io.read_groundtruth(gt_path, cfg.gt_format) if gt_path is not None else None
+    selfcal = None
+    if cal is None:  # no calibration file: estimate one from the frames (stages/calibrate.py)
+        from tomgs_recon.stages.calibrate import calibration_record, self_calibrate_input
+        cal, selfcal = self_calibrate_input(seq, cfg.fov_deg, run_sfm=cfg.self_calibrate)
+        calib_path = Path("self-calibration")
+        if not selfcal.ok:
+            _warn(f"{seq.where}: no calibration file; using a {cfg.fov_deg:g} deg field-of-view guess "
+                  f"(f={selfcal.focal:.1f} px, no distortion): {selfcal.reason}", notes)
     frames = iter(seq.iter_frames())
     head = next(frames, None)
     if head is None:
@@ -238,6 +253,7 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibra
                 "undistorted": und.camera.to_dict(),
                 "undistortion": ("none" if und.map1 is None else
                                  "cv2.fisheye balance=0" if cal.distortion_model == "equidistant"
+                **({"self_calibration": calibration_record(selfcal)} if selfcal is not None else {}),
                                  else "cv2.getOptimalNewCameraMatrix alpha=0 (isotropic)")}
     write_camera(ws, cam, original)
     write_frames(ws, records)  # last: its presence marks a finished ingest
@@ -256,6 +272,9 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path, cal: Calibra
     if notes:
         figs["warnings"] = notes
     return figs
+    if selfcal is not None:
+        figs["calibration"] = selfcal.summary()
+        figs["self_calibrated"] = selfcal.ok
 
 
 def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
@@ -273,10 +292,10 @@ def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
         inputs = [seq.folder] + ([Path(seq.time_source)] if Path(seq.time_source).is_file() else [])
     else:
         inputs = [find_bag(inp) or inp]
-    inputs += [calib_path] + ([Path(cfg.mask)] if cfg.mask else []) + ([gt_path] if gt_path else [])
+    inputs += ([calib_path] if calib_path else []) + ([Path(cfg.mask)] if cfg.mask else []) + ([gt_path] if gt_path else [])
     outputs = [ws.frames_json, ws.camera_json, ws.raw_dir] + ([ws.mask_png] if cfg.mask else []) + \
         ([ws.gt_trajectory] if gt_path else [])
-    params = {**asdict(cfg), "resolved_calib": str(calib_path), "resolved_gt": str(gt_path) if gt_path else None,
+    params = {**asdict(cfg), "resolved_calib": str(calib_path) if calib_path else "self-calibration", "resolved_gt": str(gt_path) if gt_path else None,
               "topic_used": getattr(seq, "topic", None)}
     ws.root.mkdir(parents=True, exist_ok=True)
     clean_stale_tmp(ws.root)  # leftovers of a killed earlier run
