@@ -42,7 +42,7 @@ from tomgs_recon.mapping.appearance import AppearanceConfig, appearance_penalty,
 from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
 from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, update_window
 from tomgs_recon.mapping.losses import LossWeights, isotropic_loss, mapping_loss
-from tomgs_recon.mapping.raster import rasterize
+from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.mapping.strategy import AbsGSStrategy, StrategyConfig, make_optimizer
 
 
@@ -113,9 +113,7 @@ class Mapper:
 
     def __init__(self, images, T_cw, proxy, valid, camera: PinholeCamera, cfg: MapConfig,
                  pixel_mask: np.ndarray | None = None, support: np.ndarray | None = None):
-        self.backend = _resolve(cfg.backend)
-        # gsplat needs CUDA tensors; the CPU backends run on the CPU
-        self.device = torch.device("cuda") if self.backend == "gsplat" else torch.device("cpu")
+        self.backend, self.device = resolve(cfg.backend)
         self.img_np = np.asarray(images, np.float32)
         self.img = torch.as_tensor(self.img_np).to(self.device)
         self.T_cw = np.asarray(T_cw, np.float64)
@@ -490,28 +488,6 @@ def _inv(T: np.ndarray) -> np.ndarray:
     Ti[:3, :3] = T[:3, :3].T
     Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return Ti
-
-
-def _resolve(backend: str) -> str:
-    """``auto`` -> ``gsplat`` with CUDA + gsplat, else ``cpu`` when the fast CPU backend imports,
-    else ``torch``."""
-    from tomgs_recon.mapping.raster import BACKENDS
-    from tomgs_recon.errors import InputError
-    if backend == "auto":
-        from tomgs_recon.mapping.raster import gsplat_available
-        if gsplat_available():
-            return "gsplat"
-    if backend != "auto":
-        if backend not in BACKENDS:
-            raise InputError(f"map: unknown rasterizer backend {backend!r} (choose auto, {', '.join(BACKENDS)})")
-        if backend == "gsplat" and not torch.cuda.is_available():
-            raise InputError("map: --backend gsplat needs a CUDA GPU and torch with CUDA (use auto, cpu or torch)")
-        return backend
-    try:
-        from tomgs_recon.mapping import raster_cpu  # noqa: F401
-        return "cpu"
-    except ImportError:
-        return "torch"
 
 
 def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapConfig | None = None,

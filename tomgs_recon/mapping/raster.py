@@ -244,8 +244,39 @@ def gsplat_available() -> bool:
     return True
 
 
+def resolve(backend: str = "auto") -> tuple[str, torch.device]:
+    """The one backend policy: ``(backend, device)`` for a stage that is about to place tensors.
+
+    * ``auto``: ``gsplat`` on CUDA when CUDA and gsplat are present, else the numba ``cpu``
+      rasterizer (``torch`` if numba is missing), both on the CPU;
+    * ``gsplat``: CUDA + gsplat required (:class:`InputError` otherwise);
+    * ``torch``: the reference backend, on CUDA when available, else the CPU;
+    * ``cpu``: the numba rasterizer on the CPU.
+
+    Map, render and mesh all call this, then create their tensors on the returned device.
+    """
+    if backend != "auto" and backend not in BACKENDS:
+        raise InputError(f"unknown rasterizer backend {backend!r} (choose auto, {', '.join(BACKENDS)})")
+    cuda = torch.cuda.is_available()
+    if backend == "gsplat" or (backend == "auto" and gsplat_available()):
+        if not cuda:
+            raise InputError("--backend gsplat needs a CUDA GPU and torch with CUDA (use auto, cpu or torch)")
+        if not gsplat_available():
+            raise InputError("--backend gsplat needs the gsplat package (pip install -e '.[gpu]')")
+        return "gsplat", torch.device("cuda")
+    if backend == "torch":
+        return "torch", torch.device("cuda" if cuda else "cpu")
+    if backend == "auto":
+        try:
+            from tomgs_recon.mapping import raster_cpu  # noqa: F401  (numba present)
+        except ImportError:
+            return "torch", torch.device("cpu")
+    return "cpu", torch.device("cpu")
+
+
 def resolve_backend(backend: str, device: torch.device | str = "cpu") -> str:
-    """Map ``"auto"`` to a concrete backend for tensors on ``device``; validate the name."""
+    """The backend :func:`rasterize` uses for tensors already on ``device`` (``auto`` follows
+    :func:`resolve`'s policy for that device); validates the name."""
     if backend == "auto":
         if torch.device(device).type == "cuda":
             return "gsplat" if gsplat_available() else "torch"

@@ -13,6 +13,7 @@ from tomgs_formats.meshes import write_mesh_ply
 from tomgs_formats.workspace import Workspace, atomic_dir
 from tomgs_recon.errors import TomgsError
 from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mapping.raster import resolve
 from tomgs_recon.mesh.cleanup import CleanupConfig, clean_mesh, gaussian_normals, poisson_mesh
 from tomgs_recon.mesh.tsdf import Mesh, TSDFConfig, fuse_tsdf
 from tomgs_recon.stages.common import load_splats, load_trajectory, mapping_frame_indices
@@ -51,12 +52,13 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
 
     def work() -> dict:
         cam = read_camera(ws)
-        splats = load_splats(ws)
+        backend, device = resolve(cfg.backend)
+        splats = load_splats(ws, device)
         _, T_all = load_trajectory(ws)
         idx = mapping_frame_indices(ws)
         T_cw = T_all[idx]
         depths, grays = [], []
-        for g, d, a, _ in render_views(splats, T_cw, cam, cfg.backend, 0.0):
+        for g, d, a, _ in render_views(splats, T_cw, cam, backend, 0.0):
             depths.append(np.where(a >= cfg.min_alpha, d, 0.0).astype(np.float32))
             grays.append(g)
         mesh = fuse_tsdf(depths, grays, T_cw, cam.K, cfg.tsdf)
@@ -70,9 +72,9 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
         with atomic_dir(ws.mesh_dir) as out:
             write_mesh_ply(out / "mesh.ply", mesh.vertices, mesh.faces, mesh.colors)
             if cfg.poisson:
-                means = splats["means"].numpy().astype(np.float64)
-                keep = splats["opacities"].numpy() > 0.3
-                n = gaussian_normals(splats["quats"].numpy()[keep], splats["scales"].numpy()[keep],
+                means = splats["means"].cpu().numpy().astype(np.float64)
+                keep = splats["opacities"].cpu().numpy() > 0.3
+                n = gaussian_normals(splats["quats"].cpu().numpy()[keep], splats["scales"].cpu().numpy()[keep],
                                      means[keep], invert_pose(T_cw)[:, :3, 3])
                 pm = trim_to_points(poisson_mesh(means[keep], n, cfg.poisson_depth), means[keep])
                 pm = clean_mesh(pm, cfg.cleanup)

@@ -33,7 +33,7 @@ from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, frame_st
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
 from tomgs_recon.mapping.appearance import apply_appearance, interpolate_grids
-from tomgs_recon.mapping.raster import rasterize
+from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
 
 
@@ -61,14 +61,15 @@ def render_views(splats: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: st
                  grids: list[np.ndarray] | None = None):
     """Yield (gray uint8 [H,W], depth float32 [H,W], alpha float32 [H,W], canonical gray uint8 or
     None) for each pose; with ``grids`` (one appearance grid per pose) ``gray`` has it applied."""
-    K = torch.as_tensor(cam.K, dtype=torch.float32)
+    dev = splats["means"].device
+    K = torch.as_tensor(cam.K, dtype=torch.float32, device=dev)
     with torch.no_grad():
         for i, T in enumerate(T_cw):
             out = rasterize(splats["means"], splats["quats"], splats["scales"], splats["opacities"],
-                            splats["gray"], torch.as_tensor(T, dtype=torch.float32), K,
+                            splats["gray"], torch.as_tensor(T, dtype=torch.float32, device=dev), K,
                             cam.width, cam.height, backend=backend, bg=bg)
             canon = _u8(out.gray)
-            gray = _u8(apply_appearance(out.gray, torch.as_tensor(grids[i]))) if grids is not None else canon
+            gray = _u8(apply_appearance(out.gray, torch.as_tensor(grids[i], device=dev))) if grids is not None else canon
             yield (gray, out.depth.cpu().numpy().astype(np.float32), out.alpha.cpu().numpy().astype(np.float32),
                    canon if grids is not None else None)
 
@@ -117,7 +118,8 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
 
     def work() -> dict:
         cam = read_camera(ws)
-        splats = load_splats(ws)
+        backend, device = resolve(cfg.backend)
+        splats = load_splats(ws, device)
         if custom:
             stems, T_cw = _custom_poses(ws, custom)
         else:
@@ -139,7 +141,7 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
                 write_marker(tmp, RENDER_MARKER, {"kind": "render", "workspace": str(ws.root.resolve())})
             if grids is not None:
                 (tmp / "canonical").mkdir()
-            for stem, (g, d, a, c) in zip(stems, render_views(splats, T_cw, cam, cfg.backend, cfg.bg, grids)):
+            for stem, (g, d, a, c) in zip(stems, render_views(splats, T_cw, cam, backend, cfg.bg, grids)):
                 write_png(tmp / f"{stem}.png", g)
                 if c is not None:
                     write_png(tmp / "canonical" / f"{stem}.png", c)
@@ -148,7 +150,7 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
             if cfg.video:
                 _, T_all = load_trajectory(ws)
                 vg = [interpolate_grids(app.grids, app.frames, i) for i in range(len(T_all))] if app else None
-                vid = [g for g, _, _, _ in render_views(splats, T_all, cam, cfg.backend, cfg.bg, vg)]
+                vid = [g for g, _, _, _ in render_views(splats, T_all, cam, backend, cfg.bg, vg)]
                 _write_video(tmp / "flythrough.mp4", vid, cfg.video_fps)
         dt = time.perf_counter() - t0
         return {"views": len(stems), "gaussians": int(splats["means"].shape[0]), "appearance": grids is not None,
