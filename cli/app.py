@@ -5,7 +5,7 @@ from typing import Optional
 
 import typer
 
-from tomgs_cli import (cmd_depth, cmd_enhance, cmd_eval, cmd_export, cmd_ingest, cmd_map, cmd_mesh,
+from tomgs_cli import (cmd_calibrate, cmd_depth, cmd_enhance, cmd_eval, cmd_export, cmd_ingest, cmd_map, cmd_mesh,
                        cmd_render, cmd_run, cmd_simulate, cmd_track)
 from tomgs_cli.common import set_debug
 from tomgs_recon import __version__
@@ -21,6 +21,7 @@ app = typer.Typer(
 
 _STAGES = [
     ("ingest", cmd_ingest, "Read raw frames (folder or bag), undistort, resize -> WS/raw, frames.json, camera.json."),
+    ("calibrate", cmd_calibrate, "Self-calibrate focal length and radial distortion from the frames (SfM) -> camera.json."),
     ("enhance", cmd_enhance, "16->8 bit conversion (Fieldscale, Shin, CLAHE, ...) + frozen-frame flags -> WS/enhanced."),
     ("depth", cmd_depth, "Monocular depth priors (Depth Anything V2, ZoeDepth, Metric3D, imported) -> WS/priors."),
     ("track", cmd_track, "TIO odometry: factor graph + dense BA + DSO depth fusion -> WS/tracking (COLMAP, TUM)."),

@@ -28,6 +28,10 @@ def command(
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth (TUM, KITTI, EuRoC CSV); "
                                                          "default: INPUT/groundtruth.txt"),
     gt_format: str = typer.Option("auto", "--gt-format", help="auto | tum | kitti | euroc"),
+    fov_deg: float = typer.Option(45.0, "--fov-deg", help="no calibration file: horizontal field-of-view "
+                                  "guess, the self-calibration's start and its fallback"),
+    no_self_calib: bool = typer.Option(False, "--no-self-calib", help="no calibration file: use the "
+                                       "--fov-deg guess as it is (no self-calibration)"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
 ) -> None:
     """Read raw frames, undistort, resize -> WS/raw, frames.json, camera.json (+ mask.png, groundtruth.txt)."""
@@ -37,5 +41,5 @@ def command(
     cfg = IngestConfig(input=str(input), calib=str(calib) if calib else None, topic=topic, resize=resize,
                        mask=str(mask) if mask else None, fps=fps, frames=frames, stride=stride,
                        gt=str(gt) if gt else None,
-                       gt_format=gt_format)
+                       gt_format=gt_format, fov_deg=fov_deg, self_calibrate=not no_self_calib)
     print_result(run(Workspace(ws), cfg, force=force))

@@ -21,6 +21,8 @@ def command(
                                                            "(default: a nominal 30 Hz, with a warning)"),
     frames: Optional[str] = typer.Option(None, "--frames", help="A:B: only input frames A to B (exclusive)"),
     stride: int = typer.Option(1, "--stride", help="keep every N-th input frame"),
+    fov_deg: float = typer.Option(45.0, "--fov-deg", help="no calibration file: horizontal field-of-view "
+                                  "guess, the self-calibration's start and its fallback"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory for ATE"),
     enhance_method: str = typer.Option("fieldscale", "--enhance", help="16->8 bit method"),
     depth_model: str = typer.Option("auto", "--depth", help="auto | none | external | depth-anything-v2 | zoedepth | metric3d"),
@@ -40,7 +42,7 @@ def command(
 
     ov: dict[str, dict] = {
         "ingest": {"calib": str(calib) if calib else None, "topic": topic, "resize": resize, "fps": fps,
-                   "frames": frames, "stride": stride, "gt": str(gt) if gt else None},
+                   "frames": frames, "stride": stride, "fov_deg": fov_deg, "gt": str(gt) if gt else None},
         "enhance": {"method": enhance_method},
         "track": {"operator": operator},
         "map": {"mapper.backend": backend},

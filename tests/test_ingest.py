@@ -229,11 +229,16 @@ def test_bad_calibration_size(tmp_path):
     assert_not_ingested(tmp_path / "ws", res, "calib.yaml", "640x512", "160x128")
 
 
-def test_bad_missing_calibration(tmp_path):
+def test_missing_calibration_falls_back_to_the_fov_guess(tmp_path):
+    # noise frames: self-calibration (tests/test_calibrate.py) finds no structure, the guess is used
     make_sequence(tmp_path / "seq", n=2)
     (tmp_path / "seq" / "calib.yaml").unlink()
-    res = ingest(tmp_path / "seq", tmp_path / "ws")
-    assert_not_ingested(tmp_path / "ws", res, "no calibration file found", "--calib")
+    res = ingest(tmp_path / "seq", tmp_path / "ws", "--fov-deg", "60")
+    assert res.exit_code == 0, res.output
+    assert "field-of-view guess" in res.output
+    cam = json.loads((tmp_path / "ws" / "camera.json").read_text())
+    assert cam["original"]["self_calibration"]["self_calibrated"] is False
+    assert cam["original"]["fx"] == pytest.approx(0.5 * W / np.tan(np.radians(30)))
 
 
 @pytest.mark.parametrize("times,kind", [([0.0, 0.1, 0.1, 0.3], "duplicate"), ([0.0, 0.2, 0.1, 0.3], "non-monotonic")])

@@ -1,0 +1,127 @@
+"""Self-calibration of a monocular sequence: focal length and radial distortion from the frames.
+
+Incremental SfM (:func:`tomgs_recon.tracking.sfm.run_sfm`) on an evenly strided subset of the
+frames with the intrinsics refined in bundle adjustment: one focal length (square pixels), radial
+terms k1 (``SIMPLE_RADIAL``) or k1, k2 (``RADIAL``, default: thermal lenses often need k2; on the
+45-frame DUNR survey RADIAL gives 766.0 px against the 767.1 px of its Metashape calibration,
+SIMPLE_RADIAL 760.5 px), and the principal point held at the image centre (a single walk-through
+rarely constrains it). The start is a field-of-view guess; when SfM registers too few frames, the
+guess itself is returned, marked as such.
+
+Radial terms map to OpenCV ``radtan`` (k1, k2, p1 = p2 = 0): COLMAP's RADIAL model is the same
+polynomial in normalised coordinates.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from tomgs_recon.tracking.sfm import SfmConfig, run_sfm
+
+
+@dataclass
+class SelfCalibConfig:
+    """Self-calibration parameters (project values)."""
+
+    model: str = "RADIAL"             # RADIAL (f, k1, k2) | SIMPLE_RADIAL (f, k1)
+    fov_deg: float = 45.0             # horizontal field-of-view guess: SfM's start, the fallback if SfM fails
+    #   (COLMAP's default start, focal 1.2 x the larger side, is ~45 deg)
+    max_frames: int = 40              # evenly strided subset of at most this many frames
+    max_width: int = 1024             # wider frames are shrunk first (focal scaled back); at 320 px
+    #   instead of DUNR's native 640 the focal came out 4 % high
+    min_registered: float = 0.5       # SfM must register this share of the subset (and >= 5 frames)
+    min_frame_std: float = 1.0        # counts: flatter frames (dead, lens cap) are left out of the subset
+    sfm: SfmConfig = field(default_factory=SfmConfig)
+
+
+@dataclass
+class SelfCalibration:
+    """Estimated intrinsics in OpenCV pixel convention at the frames' full size."""
+
+    width: int
+    height: int
+    focal: float                      # fx = fy (px)
+    cx: float
+    cy: float
+    radial: list[float]               # k1[, k2]
+    method: str                       # "sfm" | "fov-guess"
+    residual_px: float                # mean reprojection error (px at full size; nan for the guess)
+    frames_used: list[int]            # frame indices the SfM ran on
+    registered: list[int]             # ... and those it registered
+    reason: str = ""                  # why the guess was used (method "fov-guess")
+    figures: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.method == "sfm"
+
+    def summary(self) -> str:
+        if not self.ok:
+            return (f"guess f={self.focal:.1f} px ({self.figures.get('fov_deg', '?')} deg field of view), "
+                    f"no distortion: {self.reason}")
+        k = ", ".join(f"k{i + 1} {v:+.4f}" for i, v in enumerate(self.radial))
+        return (f"self-calibrated f={self.focal:.1f} px ({k}), residual {self.residual_px:.2f} px, "
+                f"{len(self.registered)}/{len(self.frames_used)} frames registered")
+
+
+def fov_focal(width: int, fov_deg: float) -> float:
+    """Focal length (px) of a horizontal field of view over ``width`` pixels."""
+    if not 1.0 < fov_deg < 179.0:
+        raise ValueError(f"field of view must be in (1, 179) degrees, got {fov_deg}")
+    return 0.5 * width / math.tan(math.radians(fov_deg) / 2.0)
+
+
+def select_frames(n: int, max_frames: int) -> list[int]:
+    """Evenly strided frame indices, at most ``max_frames``, first and last included."""
+    if n <= max_frames:
+        return list(range(n))
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, max_frames)})
+
+
+def guess(width: int, height: int, fov_deg: float, reason: str, frames: list[int] | None = None) -> SelfCalibration:
+    """The field-of-view guess: centred principal point, no distortion."""
+    return SelfCalibration(width, height, fov_focal(width, fov_deg), (width - 1) / 2.0, (height - 1) / 2.0, [],
+                           "fov-guess", float("nan"), list(frames or []), [], reason, {"fov_deg": fov_deg})
+
+
+def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mask: np.ndarray | None = None,
+                   focal0: float | None = None, principal: tuple[float, float] | None = None) -> SelfCalibration:
+    """Self-calibrate from ``frames`` (list of 2-D uint8/uint16 arrays of one size, the subset to use,
+    in time order); ``indices`` their frame numbers in the sequence (for the record). ``focal0``
+    (px) replaces the field-of-view start; ``principal`` (cx, cy) the image centre."""
+    cfg = cfg or SelfCalibConfig()
+    if cfg.model not in ("RADIAL", "SIMPLE_RADIAL"):
+        raise ValueError(f"self-calibration model must be RADIAL or SIMPLE_RADIAL, got {cfg.model!r}")
+    h, w = np.asarray(frames[0]).shape
+    idx = list(range(len(frames))) if indices is None else [int(i) for i in indices]
+    keep = [k for k, f in enumerate(frames) if float(np.asarray(f, np.float32).std()) >= cfg.min_frame_std]
+    frames, idx = [frames[k] for k in keep], [idx[k] for k in keep]
+    if len(frames) < 5:
+        return guess(w, h, cfg.fov_deg, f"only {len(frames)} frames with content", idx)
+    s = min(1.0, cfg.max_width / w)
+    if s < 1.0:
+        size = (int(round(w * s)), int(round(h * s)))
+        frames = [cv2.resize(np.asarray(f), size, interpolation=cv2.INTER_AREA) for f in frames]
+        sw, sh = size
+    else:
+        sw, sh = w, h
+    cx, cy = principal if principal is not None else ((w - 1) / 2.0, (h - 1) / 2.0)
+    f0 = focal0 * s if focal0 else fov_focal(sw, cfg.fov_deg)
+    # the resizing rule of geometry/camera.py: x -> (x + 0.5) s - 0.5
+    params = [f0, (cx + 0.5) * s - 0.5, (cy + 0.5) * s - 0.5, 0.0] + ([0.0] if cfg.model == "RADIAL" else [])
+    res = run_sfm(frames, cfg.model, params, refine=True, cfg=cfg.sfm, mask=mask)
+    reg = [idx[k] for k in np.flatnonzero(res.registered)]
+    need = max(5, int(math.ceil(cfg.min_registered * len(frames))))
+    figs = {**res.figures, "scale": round(s, 4), "fov_deg": cfg.fov_deg}
+    if len(reg) < need:
+        g = guess(w, h, cfg.fov_deg, f"SfM registered {len(reg)} of {len(frames)} frames (need {need})", idx)
+        g.figures.update(figs)
+        return g
+    focal = float(res.params[0]) / s
+    radial = res.radial
+    return SelfCalibration(w, h, focal, float(cx), float(cy), radial, "sfm",
+                           float(res.reproj_error) / s, idx, reg,
+                           figures={**figs, "fov_deg_estimated": round(math.degrees(2 * math.atan(0.5 * w / focal)), 2)})
