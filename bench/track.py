@@ -3,6 +3,7 @@
     python bench/track.py [--size 320x256] [--frames 120] [--motions smooth aggressive]
                           [--no-colmap] [--no-prior] [--no-nuc] [--seed S] [--write-results]
                           [--perturb drop|occlude|noise:FIRST:COUNT]
+                          [--tracking-image local|enhanced|both] [--gain-jitter]
 
 For each motion: simulate (``tomgs_recon.simulate``), apply the scene-based NUC and enhance
 (Fieldscale) as ``tomgs enhance`` does by default (``--no-nuc`` skips the NUC), track without and
@@ -10,6 +11,11 @@ with the simulated depth prior (DSO layer), and run COLMAP (pycolmap: SIFT, sequ
 incremental mapping, known PINHOLE intrinsics, the largest model). Reports ATE RMSE after Sim(3)
 Umeyama alignment (absolute and % of path length), fraction of frames posed, time per frame and
 the median relative keyframe-depth error (after median scaling) with and without the prior.
+The tracker sees the locally normalised image of the NUC-corrected raw frames
+(``tracking/tracking_image.py``, what ``tomgs track`` uses by default) or, with
+``--tracking-image enhanced``, the enhanced frames; ``both`` runs each in the same process.
+``--gain-jitter`` gives every 8-bit frame a random gain 0.8-1.2 and offset +-20 gray levels (8-bit
+AGC footage): the enhanced frames are jittered and the local image is made from them.
 Targets (issue 5): every frame posed, ATE <= 0.5 % (smooth) / 1 % (aggressive) of the path,
 <= 0.2 s/frame on 2 cores, DSO lowering ATE or keyframe depth error.
 """
@@ -33,6 +39,7 @@ from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.simulate import SimConfig, simulate_sequence
 from tomgs_recon.simulate.sensor import SensorConfig
 from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
+from tomgs_recon.tracking.tracking_image import tracking_images
 
 
 def kf_depth_error(res, seq) -> float:
@@ -71,19 +78,29 @@ def perturb(seq, images, spec: str):
     return seq, images
 
 
-def run_tracker(seq, images, prior: bool) -> dict:
+def gain_jitter(images: np.ndarray, seed: int) -> np.ndarray:
+    """Every 8-bit frame through its own gain U(0.8, 1.2) and offset U(-20, 20) gray levels,
+    clipped to [0, 255] (AGC footage that restretches each frame)."""
+    rng = np.random.default_rng(1000 + seed)
+    g = rng.uniform(0.8, 1.2, len(images))
+    o = rng.uniform(-20, 20, len(images))
+    out = images.astype(np.float32) * g[:, None, None] + o[:, None, None]
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def run_tracker(seq, images, prior: bool, label: str = "") -> dict:
     t = time.perf_counter()
     try:
         res = track_sequence(images, seq.camera, seq.timestamps, seq.frozen,
                              seq.prior_disp if prior else None, None, TrackerConfig())
     except TrackingFailure as e:
-        print(f"  tracking failed: {e}", flush=True)
+        print(f"  {label}: tracking failed: {e}", flush=True)
         return {"ate": float("nan"), "ate_pct": float("nan"), "posed": 0.0,
                 "s_per_frame": (time.perf_counter() - t) / len(images)}
     dt = time.perf_counter() - t
     a = ate(camera_to_world(res.T_cw)[:, :3, 3], seq.T_wc[:, :3, 3])
     if res.failures:
-        print(f"  lost frames {res.figures['failure_ranges']}, restarts at {res.figures.get('restarts', [])}", flush=True)
+        print(f"  {label}: lost frames {res.figures['failure_ranges']}, restarts at {res.figures.get('restarts', [])}", flush=True)
     return {"ate": a.rmse, "ate_pct": a.rmse_percent_of_path, "posed": 1.0, "s_per_frame": dt / len(images),
             "keyframes": len(res.keyframes), "depth_err": kf_depth_error(res, seq),
             "failures": res.figures["failures"]}
@@ -157,6 +174,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-nuc", action="store_true", help="skip the scene-based NUC that `tomgs enhance` applies")
     ap.add_argument("--netd-mk", type=float, default=None,
                     help="sensor temporal noise (NETD, mK) [default: SensorConfig's, 50 mK; 116 = sessions 1-6]")
+    ap.add_argument("--tracking-image", choices=["local", "enhanced", "both"], default="local",
+                    help="what the tracker sees: the locally normalised raw frames (default, as `tomgs "
+                         "track`), the enhanced frames, or both in turn")
+    ap.add_argument("--gain-jitter", action="store_true",
+                    help="random per-frame gain 0.8-1.2 and offset +-20 on the 8-bit frames (AGC)")
     ap.add_argument("--write-results", action="store_true", help="append the table to bench/RESULTS.md")
     args = ap.parse_args(argv)
     W, H = (int(v) for v in args.size.lower().split("x"))
@@ -170,21 +192,38 @@ def main(argv=None) -> int:
             pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
             raw = [apply_fixed_pattern(r, pattern) for r in raw]
         images = np.stack(enhance_sequence(raw))
+        local = tracking_images(raw)
+        if args.gain_jitter:
+            images = gain_jitter(images, args.seed)
+            local = tracking_images(images)
         if args.perturb:
-            seq, images = perturb(seq, images, args.perturb)
+            seq0, before = seq, images
+            seq, images = perturb(seq0, images, args.perturb)
+            if args.perturb.startswith("drop"):
+                _, local = perturb(seq0, local, args.perturb)
+            else:   # the tracking image of what the camera saw instead (the occluder, the noise)
+                changed = np.flatnonzero((images != before).reshape(len(images), -1).any(axis=1))
+                local[changed] = tracking_images(images[changed])
         path = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
-        runs = [("tio flow", run_tracker(seq, images, prior=False))]
-        if not args.no_prior:
-            runs.append(("tio flow + DSO prior", run_tracker(seq, images, prior=True)))
+        kinds = ["local", "enhanced"] if args.tracking_image == "both" else [args.tracking_image]
+        runs = []
+        for kind in kinds:
+            tag = "" if kind == "local" else " (enhanced)"
+            timgs = local if kind == "local" else images
+            runs.append(("tio flow" + tag, run_tracker(seq, timgs, prior=False, label=motion + " tio flow" + tag)))
+            if not args.no_prior:
+                runs.append(("tio flow + DSO prior" + tag,
+                             run_tracker(seq, timgs, prior=True, label=motion + " tio flow + DSO prior" + tag)))
         if not args.no_colmap:
             runs.append(("colmap", run_colmap(seq, images)))
         for name, r in runs:
             rows.append((motion, name, path, r))
             print(f"{motion:10s} {name:22s} ATE {r['ate']:.4f} ({r['ate_pct']:.2f} % of {path:.2f}) "
-                  f"posed {100 * r['posed']:.0f} %  {r['s_per_frame']:.3f} s/frame"
+                  f"posed {100 * r['posed']:.0f} %  {r['s_per_frame']:.3f} s/frame  kf {r.get('keyframes', 0)}"
                   + (f"  kf-depth err {100 * r['depth_err']:.1f} %" if "depth_err" in r else ""), flush=True)
     lines = [f"### Tracking ({args.scene}, {W}x{H}, {args.frames} frames, seed {args.seed}, "
-             f"sensor NETD {sensor.netd_mk:.0f} mK)", "",
+             f"sensor NETD {sensor.netd_mk:.0f} mK, tracking image {args.tracking_image}"
+             + (", gain jitter" if args.gain_jitter else "") + ")", "",
              "| motion | method | ATE RMSE | % of path | posed | s/frame | kf depth err |",
              "|---|---|---|---|---|---|---|"]
     for motion, name, path, r in rows:

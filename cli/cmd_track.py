@@ -16,6 +16,9 @@ def command(
     weights: Optional[Path] = typer.Option(None, "--weights", help="droid.pth for --operator droid"),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda (droid operator)"),
     no_prior: bool = typer.Option(False, "--no-prior", help="ignore WS/priors (no DSO layer)"),
+    tracking_image: str = typer.Option("local", "--tracking-image",
+                                       help="what the tracker sees: local (normalised raw frames, default) "
+                                            "| enhanced (the 8-bit enhanced frames)"),
     filter_thresh: Optional[float] = typer.Option(None, "--filter-thresh",
                                                   help="motion filter threshold, grid px at DROID size (2.4)"),
     keyframe_thresh: Optional[float] = typer.Option(None, "--keyframe-thresh",
@@ -29,7 +32,7 @@ def command(
     from tomgs_recon.stages.track import TrackConfig, run
 
     cfg = TrackConfig(operator=operator, weights=str(weights) if weights else None, device=device,
-                      use_prior=not no_prior, text=text)
+                      use_prior=not no_prior, text=text, tracking_image=tracking_image)
     if filter_thresh is not None:
         cfg.tracker.frontend.filter_thresh = filter_thresh
     if keyframe_thresh is not None:

@@ -227,8 +227,10 @@ def test_track_stage_writes_outputs_that_pycolmap_parses(seq, tmp_path):
     write_frames(ws, [FrameRecord(i, f"{frame_stem(i)}.png", float(s.timestamps[i])) for i in range(n)])
     write_camera(ws, s.camera)
     ws.enhanced_dir.mkdir()
+    ws.raw_dir.mkdir()
     for i in range(n):
         write_png(ws.enhanced_frame(i), e[i])
+        write_png(ws.raw_frame(i), s.raw[i])     # the default tracking image is made from these
     cfg = TrackConfig()
     cfg.tracker.backend.steps1, cfg.tracker.backend.steps2 = 2, 2
     res = run(ws, cfg)
@@ -250,6 +252,13 @@ def test_track_stage_writes_outputs_that_pycolmap_parses(seq, tmp_path):
     assert man["status"] == "done" and "keyframes" in man["figures"] and "failures" in man["figures"]
     # a rerun with unchanged inputs is skipped
     assert run(ws, cfg).skipped
+    # the raw frames are the local tracking image's input: without them the stage says so
+    import shutil
+    from tomgs_recon.errors import MissingArtifactError
+    shutil.rmtree(ws.raw_dir)
+    ws.raw_dir.mkdir()
+    with pytest.raises(MissingArtifactError, match="raw frame 0 missing"):
+        run(ws, cfg, force=True)
 
 
 def test_frozen_frames_are_posed_by_interpolation():

@@ -71,6 +71,20 @@ def heldout_indices(ws: Workspace, every: int = 5) -> list[int]:
     return [f.index for f in frames if f.index % every == 0 and f.index not in used and not f.no_info]
 
 
+def read_raw(ws: Workspace, record) -> np.ndarray:
+    """The ingested raw frame of ``record`` (a ``FrameRecord``; 2-D uint16 or uint8) from
+    ``WS/raw``, by index or, failing that, by its recorded name."""
+    p = ws.raw_frame(record.index)
+    if not p.exists() and record.name and (ws.raw_dir / record.name).exists():
+        p = ws.raw_dir / record.name
+    if not p.exists():
+        raise MissingArtifactError(f"{p}: raw frame {record.index} missing (rerun `tomgs ingest`)")
+    im = read_image(p)
+    if im.ndim != 2:
+        raise InputError(f"{p}: raw frames must be single-channel, got shape {im.shape}")
+    return im
+
+
 def read_enhanced(ws: Workspace, index: int) -> np.ndarray:
     """The 8-bit enhanced frame ``index`` (2-D uint8); clear errors when missing or not 8-bit."""
     p = ws.enhanced_frame(index)

@@ -1,7 +1,13 @@
-"""``tomgs track``: TIO odometry on the enhanced frames -> ``WS/tracking/``.
+"""``tomgs track``: TIO odometry -> ``WS/tracking/``.
 
-Reads ``WS/enhanced/``, ``WS/frames.json`` (timestamps, frozen flags), ``WS/camera.json``, the
-optional ``WS/priors/`` (DSO layer) and ``WS/mask.png``. Writes, atomically:
+The tracker sees its own image (``--tracking-image local``, the default): the locally normalised
+raw frames of ``WS/raw`` after the scene-based fixed-pattern removal
+(:mod:`tomgs_recon.tracking.tracking_image`), the same whatever ``tomgs enhance --method`` was
+used and unchanged by a global gain/offset change between frames; ``--tracking-image enhanced``
+tracks on the 8-bit enhanced frames instead. The enhanced frames give the points' gray values.
+
+Reads ``WS/raw/``, ``WS/enhanced/``, ``WS/frames.json`` (timestamps, frozen flags),
+``WS/camera.json``, the optional ``WS/priors/`` (DSO layer) and ``WS/mask.png``. Writes, atomically:
 
 * ``trajectory.txt`` -- TUM, camera-to-world, every frame, the input timestamps;
 * ``sparse/0/`` -- COLMAP model (PINHOLE working camera, one image per frame named like its
@@ -27,9 +33,10 @@ from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.priors import read_priors
 from tomgs_formats.trajectory import write_tum
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
-from tomgs_recon.stages.common import read_enhanced
+from tomgs_recon.stages.common import read_enhanced, read_raw
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
+from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_images
 
 
 @dataclass
@@ -42,7 +49,28 @@ class TrackConfig:
     use_prior: bool = True            # DSO layer when WS/priors exists
     point_stride: int = 4             # subsample keyframe depth every N pixels for points3D
     text: bool = False                # COLMAP text instead of binary
+    tracking_image: str = "local"     # local (normalised raw counts) | enhanced (the 8-bit enhanced frames)
+    nuc: bool = True                  # scene-based fixed-pattern removal of the raw frames (as enhance)
+    local_image: TrackingImageConfig = field(default_factory=TrackingImageConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+
+
+TRACKING_IMAGES = ("local", "enhanced")
+
+
+def tracking_frames(ws: Workspace, frames, cfg: TrackConfig, mask: np.ndarray | None,
+                    shape: tuple[int, int]) -> np.ndarray:
+    """The frames the tracker sees (N, H, W) uint8: :func:`tracking_images` of the raw frames
+    after the fixed-pattern removal (frozen frames excluded from its estimate)."""
+    from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
+    raw = [read_raw(ws, f) for f in frames]
+    for f, r in zip(frames, raw):
+        if r.shape != tuple(shape):
+            raise InputError(f"{ws.raw_frame(f.index)}: raw frame is {r.shape[1]}x{r.shape[0]}, enhanced "
+                             f"frames are {shape[1]}x{shape[0]} (rerun `tomgs enhance`)")
+    pattern, _ = estimate_fixed_pattern(raw, NUCConfig(enabled=cfg.nuc),
+                                        usable=~np.array([f.frozen for f in frames]))
+    return tracking_images((apply_fixed_pattern(r, pattern) for r in raw), cfg.local_image, mask)
 
 
 def _load(ws: Workspace):
@@ -101,7 +129,12 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
     tcfg = cfg.tracker
     tcfg.operator, tcfg.weights, tcfg.device = cfg.operator, cfg.weights, cfg.device
     tcfg.use_prior = cfg.use_prior
+    if cfg.tracking_image not in TRACKING_IMAGES:
+        raise InputError(f"--tracking-image {cfg.tracking_image!r}: unknown "
+                         f"(choose from {', '.join(TRACKING_IMAGES)})")
     inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir]
+    if cfg.tracking_image == "local":
+        inputs.append(ws.raw_dir)
     if ws.priors_dir.exists():
         inputs.append(ws.priors_dir)
     if ws.mask_png.exists():
@@ -116,7 +149,9 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
         with Progress(TextColumn("track {task.fields[phase]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                       TimeElapsedColumn(), transient=True) as prog:
             task = prog.add_task("track", total=len(frames), phase="frontend")
-            res = track_sequence(images, camera, ts, frozen, prior, mask, tcfg,
+            seen = images if cfg.tracking_image == "enhanced" else \
+                tracking_frames(ws, frames, cfg, mask, images.shape[1:])
+            res = track_sequence(seen, camera, ts, frozen, prior, mask, tcfg,
                                  progress=lambda ph, i, n: prog.update(task, completed=i, phase=ph))
         names = [f"{frame_stem(f.index)}.png" for f in frames]
         xyz, gray = keyframe_points(res, camera, images, max(1, cfg.point_stride))
