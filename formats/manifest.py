@@ -23,11 +23,12 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from tomgs_formats.workspace import Workspace, write_text_atomic
+from tomgs_recon import __version__
 from tomgs_recon.errors import InputError
 
 log = logging.getLogger("tomgs")
 
-SOFTWARE_VERSION = "0.1.0"
+SOFTWARE_VERSION = __version__  # the one version string (tomgs_recon/__init__.py)
 
 
 def _now() -> str:

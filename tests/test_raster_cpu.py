@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from tomgs_recon.mapping.raster import rasterize, random_scene
-from tomgs_recon.mapping.raster_cpu_kernels import choose_cache_dir
+from tomgs_recon.numba_cache import choose_cache_dir
 
 
 def _run(backend, scene, w, h, bg, seed=0):

@@ -10,11 +10,8 @@ Both use :func:`exp_neg` (polynomial, relative error < 1e-12) instead of libm's 
 cannot vectorise, the polynomial can, and it made the kernels 20 % (forward) and 30-38 %
 (backward) faster at 50k Gaussians (bench/RESULTS.md).
 
-**Numba cache.** Kernels are compiled with ``cache=True``. numba writes its cache next to this file
-(``__pycache__``); when that folder is not writable (read-only install) and ``NUMBA_CACHE_DIR`` is
-not set, :func:`choose_cache_dir` points numba at ``$XDG_CACHE_HOME/tomgs/numba`` (default
-``~/.cache/tomgs/numba``) or, failing that, ``<tmp>/tomgs-numba-<uid>``. Set ``NUMBA_CACHE_DIR`` to
-override. The first call in a fresh cache pays the JIT compile (observed 30 s on the shared
+**Numba cache.** Kernels are compiled with ``cache=True``, in the folder
+:mod:`tomgs_recon.numba_cache` chooses. The first call in a fresh cache pays the JIT compile (observed 30 s on the shared
 2-core machine); later processes load the cache (about 0.9 s).
 
 **Threading.** Kernels are parallel over tiles / Gaussians (``prange``) with ``numba.get_num_threads()``
@@ -26,43 +23,14 @@ imported* -- ``bench/raster.py`` does; the CLI entry point should too.
 from __future__ import annotations
 
 import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
+from tomgs_recon.numba_cache import configure
 
-def _writable(d: Path) -> bool:
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=d, prefix=".w", delete=True):
-            pass
-        return True
-    except OSError:
-        return False
-
-
-def choose_cache_dir(module_dir: Path | str) -> str | None:
-    """Folder numba should cache into, or None when its default (``module_dir/__pycache__``) works."""
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return os.environ["NUMBA_CACHE_DIR"]
-    if _writable(Path(module_dir) / "__pycache__"):
-        return None
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    for cand in (Path(base) / "tomgs" / "numba",
-                 Path(tempfile.gettempdir()) / f"tomgs-numba-{os.getuid() if hasattr(os, 'getuid') else 0}"):
-        if _writable(cand):
-            return str(cand)
-    return None
-
-
-_cache = choose_cache_dir(Path(__file__).parent)
-import numba  # noqa: E402  (configured before the first @njit below)
+configure(__file__)  # before the first @njit below
+import numba  # noqa: E402
 from numba import njit, prange  # noqa: E402
-
-if _cache and not os.environ.get("NUMBA_CACHE_DIR"):
-    os.environ["NUMBA_CACHE_DIR"] = _cache
-    numba.config.CACHE_DIR = _cache
 
 
 def _prefer_workqueue() -> None:

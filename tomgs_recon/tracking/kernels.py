@@ -14,42 +14,17 @@ exactly (same validity test, depth clamp, Jacobian formulas); only the order of 
 sums differs (results agree to ~1e-15 relative). Serial kernels (no threads): the tracker keeps
 the CPU for OpenCV's flow, and numba's and torch's thread pools fight on small machines.
 
-Kernels are compiled with ``cache=True`` (first call in a fresh cache: a few seconds of JIT);
-when this package's ``__pycache__`` is not writable and ``NUMBA_CACHE_DIR`` is unset, numba is
-pointed at ``$XDG_CACHE_HOME/tomgs/numba`` (the rule of the mapping rasterizer's kernels).
+Kernels are compiled with ``cache=True`` (first call in a fresh cache: a few seconds of JIT), in
+the folder :mod:`tomgs_recon.numba_cache` chooses.
 """
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
-
 import numpy as np
 
+from tomgs_recon.numba_cache import configure
 
-def _cache_dir() -> str | None:
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return None
-    here = Path(__file__).parent / "__pycache__"
-    base = Path(os.environ.get("XDG_CACHE_HOME") or (Path.home() / ".cache")) / "tomgs" / "numba"
-    for cand in (here, base, Path(tempfile.gettempdir()) / f"tomgs-numba-{os.getuid()}"):
-        try:
-            cand.mkdir(parents=True, exist_ok=True)
-            with tempfile.NamedTemporaryFile(dir=cand, prefix=".w", delete=True):
-                pass
-        except OSError:
-            continue
-        return None if cand == here else str(cand)
-    return None
-
-
-_cd = _cache_dir()
-import numba  # noqa: E402
+configure(__file__)  # before the first @njit below
 from numba import njit  # noqa: E402
-
-if _cd:
-    os.environ["NUMBA_CACHE_DIR"] = _cd
-    numba.config.CACHE_DIR = _cd
 
 MIN_DEPTH = 0.2   # as projective.MIN_DEPTH
 
