@@ -390,10 +390,11 @@ class Mapper:
                         self.vis[kk] = self.vis[kk][~mask]
                 self.log["events"].append({"iter": self.global_iter, "obs_pruned": n})
 
-    def run(self, progress=None, task=None, checkpoint_cb=None) -> None:
+    def run(self, on_step=None, checkpoint_cb=None) -> None:
+        """Run to completion (or on from a loaded state); ``on_step()`` after each progress unit."""
         c = self.cfg
         n_kf = self.img.shape[0]
-        adv = (lambda: progress.advance(task)) if progress is not None else (lambda: None)
+        adv = on_step if on_step is not None else (lambda: None)
         while self.phase == "map" and self.next_cand < n_kf:
             k = self.next_cand
             if self.support[k]:
@@ -491,14 +492,15 @@ def _inv(T: np.ndarray) -> np.ndarray:
 
 
 def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapConfig | None = None,
-              progress: bool = True, resume_state: dict | None = None, checkpoint_cb=None,
+              progress=None, resume_state: dict | None = None, checkpoint_cb=None,
               pixel_mask: np.ndarray | None = None, support: np.ndarray | None = None):
     """Optimise a Gaussian map over K keyframes with fixed poses (paper § II-B).
 
     ``images`` [K,H,W] float in [0,1] (enhanced keyframes), ``T_cw`` [K,4,4] world-to-camera,
     ``proxy_depth`` [K,H,W] (eq. 12–13; 0 = invalid), ``valid`` [K,H,W] bool, ``camera`` at the
     image resolution. ``resume_state`` is a :meth:`Mapper.state_dict` from ``checkpoint_cb``.
-    Returns ``(GaussianModel, log)``; ``log`` holds per-iteration losses, events, the kept and
+    ``progress(done, total, info)`` (optional) is called as iterations complete (see
+    :mod:`tomgs_recon.stages.progress`). Returns ``(GaussianModel, log)``; ``log`` holds per-iteration losses, events, the kept and
     dropped keyframe indices (into the K inputs), timing and rasterizer throughput, and
     ``log["appearance"]``: the per-keyframe appearance grids [K, 2, gh, gw] (numpy; None when
     ``cfg.appearance.enabled`` is off), with ``log["appearance_cell_px"]``.
@@ -517,24 +519,25 @@ def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapC
         torch.set_num_threads(threads_before)
 
 
+def _progress_steps(mapper: Mapper, progress):
+    """Turn ``progress(done, total, info)`` into the mapper's per-unit ``on_step()``."""
+    done = [mapper.iterations_done()]
+    progress(done[0], mapper.total_planned, "")
+
+    def on_step() -> None:
+        done[0] += 1
+        if done[0] % 10 == 0 or done[0] == mapper.total_planned:
+            progress(done[0], mapper.total_planned, f"{len(mapper.model)} gaussians")
+    return on_step
+
+
 def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_state, checkpoint_cb,
                pixel_mask=None, support=None):
     t0 = time.perf_counter()
     mapper = Mapper(images, T_cw, proxy_depth, valid, camera, cfg, pixel_mask, support)
     if resume_state is not None:
         mapper.load_state_dict(resume_state)
-    if progress:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-        with Progress(TextColumn("map"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TextColumn("{task.fields[info]}"), TimeRemainingColumn(), transient=False) as prog:
-            task = prog.add_task("map", total=mapper.total_planned, completed=mapper.iterations_done(), info="")
-
-            class _P:  # adds the Gaussian count to the bar
-                def advance(self, t):
-                    prog.update(t, advance=1, info=f"{len(mapper.model)} gaussians")
-            mapper.run(_P(), task, checkpoint_cb)
-    else:
-        mapper.run(None, None, checkpoint_cb)
+    mapper.run(_progress_steps(mapper, progress) if callable(progress) else None, checkpoint_cb)
     log = dict(mapper.log)
     log.update({
         "keyframes_used": [int(k) for k in mapper.kept], "keyframes_dropped": [int(k) for k in mapper.dropped],

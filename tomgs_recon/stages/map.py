@@ -13,6 +13,11 @@ Writes ``WS/proxy_depth/`` (NNNNNN.npy + .png preview + NNNNNN_valid.png + meta.
 tracker keyframes minus the redundant ones it dropped, plus the support views — which the
 render/eval stages use to pick held-out frames: every 5th frame not in this list).
 
+Held out (``holdout_every``, default 5): every 5th frame is never a mapping view, neither as a
+tracker keyframe nor as a support view, so render/eval always have test views to score whatever
+the keyframe rule (a photo set where every frame is a keyframe included). Frames without a pose
+(``keyframes.json["unregistered"]``, SfM) are never used either.
+
 Support views (``support_gap``, default 4): where tracker keyframes are more than 4 frames apart,
 tracked non-keyframes in between join the mapping as photometric-only views (their tracked pose,
 no proxy depth, no spawning; :func:`tomgs_recon.mapping.keyframes.support_frames`). Lost,
@@ -43,6 +48,8 @@ from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
+from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout
+from tomgs_recon.stages.progress import progress_bar
 
 CHECKPOINT_VERSION = 2  # npz + JSON layout (tomgs_formats.checkpoint)
 _log = logging.getLogger("tomgs")
@@ -55,6 +62,8 @@ class MapStageConfig:
     use_prior: bool = True        # fill high-error pixels with the aligned prior (eq. 13)
     support_gap: int = 4          # support views: tracked non-keyframes added so that mapping views
     #   are at most this many frames apart (photometric only; mapping/keyframes.support_frames; 0 = off)
+    holdout_every: int = HELDOUT_EVERY  # every N-th frame never trains the map: the held-out views that
+    #   render/eval score (stages/common.is_heldout; 0 = train on every keyframe)
     progress: bool = True
     mapper: MapConfig = field(default_factory=MapConfig)
     proxy: ProxyDepthConfig = field(default_factory=ProxyDepthConfig)
@@ -79,9 +88,12 @@ def _frame_poses(ws: Workspace, frames) -> np.ndarray:
             return invert_pose(T_wc)
         ts = np.array([f.timestamp for f in frames])
         j = np.abs(t[None, :] - ts[:, None]).argmin(axis=1)
-        if np.abs(t[j] - ts).max() > 1e-3:
+        ok = np.abs(t[j] - ts) < 1e-3
+        if not ok.any():
             raise InputError(f"{ws.trajectory_txt}: {len(t)} poses do not match the {n} frames' timestamps")
-        return invert_pose(T_wc[j])
+        out = np.full((n, 4, 4), np.nan)  # frames without a pose (unregistered): NaN, never used
+        out[ok] = invert_pose(T_wc[j[ok]])
+        return out
     if ws.sparse_dir.exists():
         from tomgs_formats.colmap import read_colmap_model
         m = read_colmap_model(ws.sparse_dir)
@@ -103,6 +115,7 @@ def _keyframes(ws: Workspace) -> tuple[list[int], list[int]]:
         doc = json.loads(p.read_text())
         kfs = [int(k["index"]) for k in doc["keyframes"]]
         lost = [f for r in doc.get("failures", []) for f in range(int(r["first"]), int(r["last"]) + 1)]
+        lost += [int(f) for f in doc.get("unregistered", [])]
     except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
         raise InputError(f"{p}: malformed keyframes file ({e})") from e
     if not kfs:
@@ -161,8 +174,17 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         bad = [k for k in kfs if not 0 <= k < n]
         if bad:
             raise InputError(f"{ws.keyframes_json}: keyframe index {bad[0]} outside 0..{n - 1}")
-        support = support_frames(kfs, n, cfg.support_gap, exclude=lost + [i for i, f in enumerate(frames) if f.no_info])
+        heldout = [i for i in range(n) if is_heldout(i, cfg.holdout_every)]
+        kfs = [k for k in kfs if not is_heldout(k, cfg.holdout_every)]
+        if not kfs:
+            raise InputError(f"{ws.keyframes_json}: every keyframe is a held-out frame (every "
+                             f"{cfg.holdout_every}th); nothing to map")
+        support = support_frames(kfs, n, cfg.support_gap,
+                                 exclude=lost + heldout + [i for i, f in enumerate(frames) if f.no_info])
         T_all = _frame_poses(ws, frames)
+        unposed = [k for k in kfs + support if not np.isfinite(T_all[k]).all()]
+        if unposed:
+            raise InputError(f"{ws.trajectory_txt}: no pose for mapping frame {unposed[0]}")
         kind = _prior_kind(ws) if cfg.use_prior else None
         # --- proxy depth per keyframe (eq. 12-13) -------------------------------------------
         imgs, proxies, valids, fits = [], [], [], []
@@ -223,9 +245,10 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         v_img = [imgs[pos[k]] if k in pos else _read_enhanced(ws, k, cam) for k in views]
         v_prox = [proxies[pos[k]] if k in pos else blank_d for k in views]
         v_val = [valids[pos[k]] if k in pos else blank_v for k in views]
-        model, log = train_map(np.stack(v_img), T_all[views], np.stack(v_prox), np.stack(v_val), cam,
-                               cfg.mapper, progress=cfg.progress, resume_state=resume, checkpoint_cb=save_ck,
-                               pixel_mask=pixel_mask, support=np.array([k not in pos for k in views]))
+        with progress_bar("map", cfg.progress) as bar:
+            model, log = train_map(np.stack(v_img), T_all[views], np.stack(v_prox), np.stack(v_val), cam,
+                                   cfg.mapper, progress=bar, resume_state=resume, checkpoint_cb=save_ck,
+                                   pixel_mask=pixel_mask, support=np.array([k not in pos for k in views]))
         used = [views[i] for i in log["keyframes_used"]]
         dropped = [views[i] for i in log["keyframes_dropped"]]
         support_used = [views[i] for i in log["support_used"]]
