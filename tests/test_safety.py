@@ -357,13 +357,25 @@ def test_priors_of_another_aspect_refused_unless_asked(ws_copy, tmp_path):
     for i in range(N):
         np.save(pri / f"{i:06d}.npy", np.full((30, 30), 2.0, np.float32))
     line = one_error_line(cli("depth", ws_copy.root, "--model", "external", "--from", pri, "--prior-kind", "depth"))
-    assert "aspect ratio" in line and "--resize-priors" in line
+    assert "30x30" in line and "aspect ratio" in line and "--resize-priors" in line
     r = cli("depth", ws_copy.root, "--model", "external", "--from", pri, "--prior-kind", "depth", "--resize-priors")
-    assert r.exit_code == 0, r.output
-    for i in range(N):  # same aspect, another size: resized with a warning
+    assert r.exit_code == 0 and "resized to the working" in r.output, r.output
+    for i in range(N):  # same aspect, another size: resized, with a warning
         np.save(pri / f"{i:06d}.npy", np.full((2 * H, 2 * W), 2.0, np.float32))
     r = cli("depth", ws_copy.root, "--model", "external", "--from", pri, "--prior-kind", "depth")
-    assert r.exit_code == 0 and "resized to the working" in r.output
+    assert r.exit_code == 0 and "resized to the working" in r.output, r.output
+
+
+def test_priors_at_the_input_size_are_resized_like_the_frames(tmp_path):
+    src = make_input(tmp_path / "in")
+    ws = tmp_path / "ws"
+    assert cli("ingest", src, ws, "--resize", f"{W // 2}x{H // 2}").exit_code == 0
+    pri = tmp_path / "pri"
+    pri.mkdir()
+    for i in range(N):
+        np.save(pri / f"{i:06d}.npy", np.full((H, W), 2.0, np.float32))
+    r = cli("depth", ws, "--model", "external", "--from", pri, "--prior-kind", "depth")
+    assert r.exit_code == 0 and f"resized to the working {W // 2}x{H // 2}" in r.output, r.output
 
 
 def test_all_invalid_priors_switch_dso_off(ws_copy, tmp_path, caplog):

@@ -57,17 +57,18 @@ class DepthConfig:
     resize_priors: bool = False        # external only: also stretch maps of another aspect ratio
 
 
-def check_prior_size(path: Path, shape: tuple[int, int], cam, stretch: bool) -> None:
-    """A map of another size is resized to the working size only when it shows the same view.
+def check_prior_size(path: Path, shape: tuple[int, int], cam, resize: bool) -> None:
+    """A map is resized to the working size only when it shows the same view.
 
-    Same aspect ratio (within 1 %): resized (the caller warns once per size). Another aspect ratio
-    means another crop or camera: refused unless ``stretch`` (``--resize-priors``).
+    Same aspect ratio as the frames (within 1 %: a network's or the input's resolution): resized,
+    and the caller warns once per size. Another aspect ratio means another crop or camera: refused
+    unless ``resize`` (``--resize-priors``), and then stretched.
     """
     if len(shape) != 2 or min(shape) < 2:
         raise InputError(f"{path}: prior map of shape {tuple(shape)} (a 2-D map is expected)")
     h, w = shape
-    if abs((w / h) / (cam.width / cam.height) - 1.0) > 0.01 and not stretch:
-        raise InputError(f"{path}: prior is {w}x{h}, a different aspect ratio from the {cam.width}x{cam.height} "
+    if abs((w / h) / (cam.width / cam.height) - 1.0) > 0.01 and not resize:
+        raise InputError(f"{path}: prior is {w}x{h}, another aspect ratio than the {cam.width}x{cam.height} "
                          "frames (another crop or camera?); pass --resize-priors to stretch it anyway")
 
 
