@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from tomgs_formats.imagefolder import FrameSelection
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
-KNOWN_THERMAL_TOPICS = ("/sensor_platform/camera_thermal/img",)  # RRXIO (thermal.md §4.3)
+KNOWN_THERMAL_TOPICS = ("/sensor_platform/camera_thermal/img",)  # RRXIO (docs/thermal.md §4.3)
 _ENC = {  # encoding -> (numpy base dtype, channels)
     "mono16": ("u2", 1), "16uc1": ("u2", 1),
     "mono8": ("u1", 1), "8uc1": ("u1", 1),

@@ -22,7 +22,7 @@ Readable layouts (detected from the keys):
   one whose ``rostopic`` contains "therm" if several.
 * **ROS camera_info YAML** (``image_width``, ``image_height``, ``camera_matrix.data``,
   ``distortion_model: plumb_bob|rational_polynomial|equidistant``, ``distortion_coefficients.data``).
-* **VIVID** ``calib_ther_to_rgb.yaml`` (``K_Thermal: v1 .. v9`` KITTI-style lines, thermal.md
+* **VIVID** ``calib_ther_to_rgb.yaml`` (``K_Thermal: v1 .. v9`` KITTI-style lines, docs/thermal.md
   §4.1): pinhole without distortion; it states no image size, so the frames' size is used.
 * **OpenCV FileStorage YAML** (``%YAML:1.0`` or ``!!opencv-matrix`` nodes, ``camera_matrix``/``K``, ``distortion_coefficients``/
   ``D``, ``image_width``/``image_height``).

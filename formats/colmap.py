@@ -3,7 +3,7 @@
 Written models hold one PINHOLE camera, one image per pose (world-to-camera ``T_cw``, image ids
 1..N in the given order) and points3D with colours and empty tracks. pycolmap 4.x also writes
 ``rigs`` and ``frames`` files; the three classic files keep graphdeco's binary layout, so 3DGS
-trainers read them (reference splatting.md §8).
+trainers read them (docs/splatting.md §8).
 
 Pixel convention: our intrinsics put pixel centres at integer coordinates (OpenCV); COLMAP puts
 them at +0.5. The writer stores cx + 0.5, cy + 0.5 and the reader subtracts 0.5 again.
@@ -76,7 +76,7 @@ def build_reconstruction(camera: PinholeCamera, names, T_cw, points_xyz=None, po
 
 
 _P3D_DTYPE = np.dtype([("id", "<u8"), ("xyz", "<f8", (3,)), ("rgb", "u1", (3,)), ("error", "<f8"),
-                       ("track_len", "<u8")])  # 51-byte record with an empty track (splatting.md §8)
+                       ("track_len", "<u8")])  # 51-byte record with an empty track (docs/splatting.md §8)
 
 
 def write_points3d(dir: str | Path, xyz, rgb8, text: bool = False) -> None:

@@ -8,7 +8,7 @@ antimatter15's viewer misreads), in the order::
 
 ``opacity`` is the logit, ``scale_*`` the log scale, ``rot_*`` the quaternion (w, x, y, z); normals
 and ``f_rest`` are zero. Gray g in [0, 1] is stored in all three DC channels as (g - 0.5) / C0 with
-C0 = 0.28209479177387814 (reference splatting.md §4). ``compact=True`` writes the DC-only variant
+C0 = 0.28209479177387814 (docs/splatting.md §4). ``compact=True`` writes the DC-only variant
 ``x y z f_dc_0..2 opacity scale_0..2 rot_0..3`` (17 floats) accepted by SuperSplat / Spark.
 """
 from __future__ import annotations

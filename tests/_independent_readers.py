@@ -1,6 +1,6 @@
 """Independent readers used by several tests (written from the published layouts, not from
 the project's own writers): the classic COLMAP binary model (graphdeco's colmap_loader layout,
-splatting.md §8) and a 3DGS PLY header check with the rules SuperSplat's parser applies
+docs/splatting.md §8) and a 3DGS PLY header check with the rules SuperSplat's parser applies
 (playcanvas ply.js: binary only, known type names only, no unknown header keywords)."""
 from __future__ import annotations
 

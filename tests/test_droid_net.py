@@ -11,7 +11,7 @@ from tomgs_recon.tracking.droid_net import (DroidNet, all_pairs_correlation, con
                                             correlation_lookup, correlation_pyramid)
 
 # Published layout of droid.pth after stripping "module." and slicing the heads
-# (shared/reference/odometry.md Sec. 2.2). Every conv has .weight (shape below) and .bias [out].
+# (docs/odometry.md §2.2). Every conv has .weight (shape below) and .bias [out].
 ENCODER = [
     ("conv1", [32, 3, 7, 7]),
     ("layer1.0.conv1", [32, 32, 3, 3]), ("layer1.0.conv2", [32, 32, 3, 3]),
@@ -55,7 +55,7 @@ def test_state_dict_equals_published_layout():
     for k, v in sd.items():
         assert tuple(v.shape) == EXPECTED[k], k
     assert len(sd) == 102
-    # parameter counts of odometry.md 2.2 (fnet 714,560; cnet 731,072; update 2,556,933; ~4.00 M)
+    # parameter counts of docs/odometry.md §2.2 (fnet 714,560; cnet 731,072; update 2,556,933; ~4.00 M)
     assert _count("fnet.") == 714_560
     assert _count("cnet.") == 731_072
     assert _count("update.") == 2_556_933

@@ -226,7 +226,7 @@ def test_fixed_range_is_flicker_free_on_pure_offset_jitter():
 # --fieldscale-reference vs a direct step-by-step transcription of the published algorithm
 # ------------------------------------------------------------------------------------------
 def _transcription(img, max_diff, min_diff, iteration=7, gamma=1.5, clahe=True):
-    """Loop-based transcription of the reference code's behaviour (thermal.md §1.1, §1.3)."""
+    """Loop-based transcription of the reference code's behaviour (docs/thermal.md §1.1, §1.3)."""
     h, w = img.shape
     ph, pw = h // 8, w // 8
     gmin = np.zeros((8, 8), np.uint16)

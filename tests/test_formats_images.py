@@ -21,7 +21,7 @@ def test_real_fieldscale_frames_are_16bit_pngs_named_tiff():
         assert sniff_format(f) == "png"
         img = read_image(f)
         assert img.dtype == np.uint16 and img.shape == (512, 640)
-        # 14-bit raw counts: thermal.md §5 gives values ~3..5656 for this clip
+        # 14-bit raw counts: docs/thermal.md §5 gives values ~3..5656 for this clip
         assert 0 < img.min() < 200 and 3000 < img.max() <= 5656
         assert img.max() > 255  # really 16-bit, not an 8-bit image in a 16-bit container
     seq = open_image_folder(REAL, fps=30.0)

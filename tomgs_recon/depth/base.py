@@ -10,7 +10,7 @@ frame at the same resolution::
 ``kind`` says whether values are z-depth or disparity (inverse depth), ``metric`` whether they are
 in metres (ZoeDepth, Metric3D, DA-V2 metric fine-tunes) or only relative (affine-invariant
 disparity of Depth Anything V2). The odometry fuses priors as disparity with a per-frame
-scale/shift (``theta * D_mono + gamma``, GlORIE-SLAM DSPO; odometry reference Sec. 3.2-3.3), so
+scale/shift (``theta * D_mono + gamma``, GlORIE-SLAM DSPO; docs/odometry.md §3.2-3.3), so
 relative disparity is enough; :func:`to_disparity` converts depth priors.
 
 Backends load weights only from local folders; nothing here ever contacts a model hub.

@@ -1,4 +1,4 @@
-"""Baseline 16->8-bit conversions (thermal.md §3): per-frame min-max, naive CLAHE, per-frame
+"""Baseline 16->8-bit conversions (docs/thermal.md §3): per-frame min-max, naive CLAHE, per-frame
 percentile clip, and the sequence-global ("fixed") percentile range.
 
 All take uint8/uint16 (or float) (H, W) frames and return uint8 (H, W). Flat frames map to 0.
@@ -68,7 +68,7 @@ def percentile(img: np.ndarray, lo_pct: float = 1.0, hi_pct: float = 99.0) -> np
 def sequence_percentile_range(frames: Iterable[np.ndarray], lo_pct: float = 1.0, hi_pct: float = 99.0,
                               subsample: int = 4) -> tuple[float, float]:
     """One lo/hi percentile range from the histogram of all frames, each subsampled by
-    ``subsample`` x ``subsample`` (the RRXIO "fixed AGC" preparation, thermal.md §3)."""
+    ``subsample`` x ``subsample`` (the RRXIO "fixed AGC" preparation, docs/thermal.md §3)."""
     hist = np.zeros(256, np.int64)
     floats = []
     for f in frames:

@@ -1,7 +1,7 @@
 """Fieldscale: 14/16-bit thermal -> 8-bit through spatially varying min/max fields.
 
 Gil, Jeon, Kim, "Fieldscale: Locality-Aware Field-based Adaptive Rescaling for Thermal Infrared
-Image", RA-L 2024. Steps as described in ``shared/reference/thermal.md`` §1.1 (numbered (1)-(8)
+Image", RA-L 2024. Steps as described in docs/thermal.md §1.1 (numbered (1)-(8)
 below and cited in each function's docstring):
 
 (1) 8x8 grid of patch minima/maxima, (2) local-extrema suppression (LES, threshold T_LES, Chebyshev
@@ -13,7 +13,7 @@ Two variants:
 
 * ``reference=False`` (default, "fixed"): LES suppresses hot extremes of the **max** grid and cold
   extremes of the **min** grid, synchronous (Jacobi) in float; zero field ranges are guarded.
-* ``reference=True``: reproduces the published reference code's behaviour (thermal.md §1.3): LES runs
+* ``reference=True``: reproduces the published reference code's behaviour (docs/thermal.md §1.3): LES runs
   twice on the max grid (max mode with ``max_diff``, then min mode with ``min_diff``) and never on the
   min grid, as an in-place raster-order (Gauss-Seidel) scan on the integer grid, so every assignment
   truncates to the input's integer type. Only the 1e-6 range guard differs (the reference produces
@@ -29,12 +29,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-GRID = 8  # thermal.md §1.1 (1): fixed 8x8 grid of patches
+GRID = 8  # docs/thermal.md §1.1 (1): fixed 8x8 grid of patches
 
 
 @dataclass
 class FieldscaleConfig:
-    """Fieldscale parameters (thermal.md §1.2)."""
+    """Fieldscale parameters (docs/thermal.md §1.2)."""
 
     t_les: float = 100.0         # LES threshold T_LES (max_diff = min_diff); paper reproduction 100,
                                  # reference-code constructor default 400
@@ -43,7 +43,7 @@ class FieldscaleConfig:
     clahe: bool = True           # paper reproduction uses CLAHE (clip 2.0, 8x8); README video example off
     clahe_clip: float = 2.0
     clahe_tiles: int = 8
-    ema_new: float = 0.1         # video mode: field = 0.1 * new + 0.9 * previous (thermal.md §1.1 (5))
+    ema_new: float = 0.1         # video mode: field = 0.1 * new + 0.9 * previous (docs/thermal.md §1.1 (5))
     reference: bool = False      # reproduce the published code's quirks exactly
 
 

@@ -1,4 +1,4 @@
-"""Shin's "temperature-consistent" conversion (ThermalMonoDepth, RA-L 2022; thermal.md §2).
+"""Shin's "temperature-consistent" conversion (ThermalMonoDepth, RA-L 2022; docs/thermal.md §2).
 
 For each frame, over a window of frames around it (default 3):
 

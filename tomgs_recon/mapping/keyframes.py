@@ -2,7 +2,7 @@
 
 :func:`is_new_keyframe` (MonoGS ``is_keyframe``) and :func:`update_window` (``add_to_window``) work
 on occlusion-aware visibility masks of the Gaussians (bool tensors over the map); the thresholds
-come from :class:`~tomgs_recon.mapping.mapper.MapConfig` (reference splatting.md §5.2).
+come from :class:`~tomgs_recon.mapping.mapper.MapConfig` (docs/splatting.md §5.2).
 """
 from __future__ import annotations
 

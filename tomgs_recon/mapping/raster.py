@@ -14,7 +14,7 @@ Backends (all produce the same numbers up to floating-point rounding):
   (CPU tensors) or ``torch`` (CUDA tensors without gsplat).
 
 Conventions (shared by all backends, aligned with gsplat 1.5.3, see
-``shared/reference/splatting.md`` sections 1-3):
+docs/splatting.md §1-3):
 
 * Camera: ``T_cw`` world-to-camera 4x4, ``K`` OpenCV intrinsics -- pixel (u, v) has its centre at
   image coordinate (u, v) (:mod:`tomgs_recon.geometry.camera`). gsplat puts pixel centres at +0.5;
@@ -53,7 +53,7 @@ BACKENDS = ("torch", "cpu", "gsplat")
 
 @dataclass(frozen=True)
 class RasterConfig:
-    """Rasterizer constants (defaults = gsplat 1.5.3 ``rasterization`` defaults, splatting.md §2-3)."""
+    """Rasterizer constants (defaults = gsplat 1.5.3 ``rasterization`` defaults, docs/splatting.md §2-3)."""
 
     eps2d: float = 0.3            # 2-D low-pass blur added to the projected covariance (px^2), gsplat
     near_plane: float = 0.01      # cull Gaussians closer than this camera depth, gsplat default

@@ -2,7 +2,7 @@
 
 Call: ``gsplat.rasterization(means, quats, scales, opacities, colors=gray[:, None], viewmats=T_cw[None],
 Ks=K'[None], width, height, render_mode="RGB+ED", absgrad=True, packed=False, eps2d, near_plane,
-far_plane, tile_size)`` (splatting.md §2). Conversions:
+far_plane, tile_size)`` (docs/splatting.md §2). Conversions:
 
 * pixel centres: gsplat puts them at +0.5, so ``K' = K`` with ``cx + 0.5, cy + 0.5``; the returned
   ``means2d`` is ``meta["means2d"][0] - 0.5`` (gradients are unchanged by the shift).

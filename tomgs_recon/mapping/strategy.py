@@ -1,6 +1,6 @@
 """AbsGS densification and pruning, observation-count pruning, Gaussian cap, Adam-state surgery.
 
-AbsGS (TY424/AbsGS ``densify_and_prune``; reference splatting.md §5.1):
+AbsGS (TY424/AbsGS ``densify_and_prune``; docs/splatting.md §5.1):
 
 * per rendered view, for every visible Gaussian (radius > 0) accumulate the norm of its signed
   2-D-mean gradient and the norm of its *absolute* (homodirectional) gradient, both converted from

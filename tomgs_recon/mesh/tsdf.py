@@ -1,6 +1,6 @@
 """TSDF fusion of depth maps with open3d (legacy ScalableTSDFVolume, open3d 0.19).
 
-open3d 0.20's legacy TSDF extracts empty meshes (see packages.md §3.3); the project pins 0.19.
+open3d 0.20's legacy TSDF extracts empty meshes (see docs/packages.md §3.3); the project pins 0.19.
 Defaults follow 2DGS's bounded mesh extraction: ``sdf_trunc = 5 * voxel``.
 """
 from __future__ import annotations

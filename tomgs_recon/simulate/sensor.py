@@ -5,7 +5,7 @@ Sensor chain per frame (all vectorised over the image):
 
 1. optics PSF (Gaussian blur of the temperature image),
 2. radiometric response: Planck-shaped counts curve ``S(T) = R / (exp(B/T) - F) - O``
-   (FLIR form and MS2 constants, reference thermal.md §3), rescaled to ``counts_per_kelvin`` at
+   (FLIR form and MS2 constants, docs/thermal.md §3), rescaled to ``counts_per_kelvin`` at
    20 degC around ``offset_counts`` -> low contrast (a few hundred counts of scene range),
 3. per-pixel gain (PRNU) and cos^4-like vignetting on the scene signal,
 4. fixed-pattern offsets: column stripes + per-pixel offsets, and a radial housing "bowl",
@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-# Planck-form counts curve constants (MS2 utils.py, reference thermal.md §3).
+# Planck-form counts curve constants (MS2 utils.py, docs/thermal.md §3).
 PLANCK_R, PLANCK_B, PLANCK_F, PLANCK_O = 380747.0, 1428.0, 1.0, -88.539
 MAX_COUNT = (1 << 14) - 1
 
@@ -79,7 +79,7 @@ class SensorConfig:
 
 def planck_counts(temp_c: np.ndarray) -> np.ndarray:
     """Radiometric counts curve ``S(T) = R / (exp(B / T) - F) - O`` with T in kelvin (FLIR
-    Planck form, reference thermal.md §3)."""
+    Planck form, docs/thermal.md §3)."""
     Tk = np.asarray(temp_c, np.float64) + 273.15
     return PLANCK_R / (np.exp(PLANCK_B / Tk) - PLANCK_F) - PLANCK_O
 

@@ -23,7 +23,7 @@ from tomgs_recon.simulate.sensor import (
 from tomgs_recon.simulate.trajectory import MOTIONS, camera_path, corridor_path_length
 
 # radtan coefficients used with ``distortion=True`` (moderate barrel distortion of a wide
-# thermal lens; same order of magnitude as the RRXIO Boson calibration, reference thermal.md §4.3)
+# thermal lens; same order of magnitude as the RRXIO Boson calibration, docs/thermal.md §4.3)
 DEFAULT_DISTORTION = (-0.12, 0.05, 0.0008, -0.0005)
 
 

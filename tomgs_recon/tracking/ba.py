@@ -2,7 +2,7 @@
 
     E(G, d) = sum_(i,j) || p*_ij - Pi(G_ij o Pi^-1(p_i, d_i)) ||^2_{Sigma_ij},  Sigma_ij = diag(w_ij)
 
-solved by damped Gauss-Newton (DROID-SLAM's ``ba`` kernel, odometry.md § 2.4): 6x6 pose blocks per
+solved by damped Gauss-Newton (DROID-SLAM's ``ba`` kernel, docs/odometry.md §2.4): 6x6 pose blocks per
 edge, a diagonal disparity block per pixel, the Schur complement ``S = H - E C^-1 E^T`` solved
 in float64 (dense Cholesky, or scipy's sparse LU for large graphs), pose damping
 ``diag += ep + lm * diag``, disparity damping ``C += eta``, left retraction ``G <- exp(dx) G``.
@@ -225,7 +225,7 @@ def motion_only_ba(kf_poses: torch.Tensor, kf_disps: torch.Tensor, frame_poses: 
                    prior: torch.Tensor | None = None, prior_weight: float = 0.0) -> torch.Tensor:
     """Motion-only eq. (2): refine the poses of (non-key)frames ``jj`` against fixed keyframes
     ``ii`` (poses and disparities fixed); one batched 6x6 damped Gauss-Newton system per frame
-    (DROID's trajectory filler, odometry.md § 2.5; terms from :func:`motion_terms`). With ``prior``
+    (DROID's trajectory filler, docs/odometry.md §2.5; terms from :func:`motion_terms`). With ``prior``
     (F, 4, 4) and ``prior_weight`` > 0 each frame's system gets a diagonal pose prior towards
     ``prior``, ``prior_weight`` times the diagonal of its own data Hessian."""
     frame_poses = frame_poses.to(torch.float64).clone()

@@ -1,5 +1,5 @@
 """Backend: final global bundle adjustment (+ DSO) over all keyframes (DROID-SLAM
-``droid_backend.py``, odometry.md § 2.5).
+``droid_backend.py``, docs/odometry.md §2.5).
 
 The map is rescaled to mean disparity 1 (monocular), a new graph over all keyframes is built
 from temporal edges (|i - j| <= radius) and proximity edges (frame distance < ``thresh``, added by
@@ -20,7 +20,7 @@ from tomgs_recon.tracking.projective import frame_distance
 
 @dataclass
 class BackendConfig:
-    """Global BA parameters (DROID backend values, odometry.md § 2.5)."""
+    """Global BA parameters (DROID backend values, docs/odometry.md §2.5)."""
 
     enabled: bool = True
     thresh: float = 22.0          # proximity edges below this frame distance (grid px, DROID 22)

@@ -1,5 +1,5 @@
 """The DROID-SLAM update network, written for this project from the published architecture facts
-(``shared/reference/odometry.md`` Sec. 2.1-2.2), with a state_dict layout that strictly loads the
+(docs/odometry.md §2.1-2.2), with a state_dict layout that strictly loads the
 public ``droid.pth`` (after :func:`tomgs_recon.tracking.droid_operator.load_droid_weights` strips
 ``module.`` and slices the heads).
 
@@ -24,7 +24,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-CORR_LEVELS = 4        # pyramid levels (odometry.md 2.1)
+CORR_LEVELS = 4        # pyramid levels (docs/odometry.md §2.1)
 CORR_RADIUS = 3        # lookup radius -> 7x7 = 49 samples per level
 CORR_CHANNELS = CORR_LEVELS * (2 * CORR_RADIUS + 1) ** 2   # 196
 HIDDEN = 128           # GRU hidden / context channels
@@ -68,7 +68,7 @@ class ResidualBlock(nn.Module):
 
 
 class BasicEncoder(nn.Module):
-    """Image [N,3,H,W] (DROID-normalised) -> features [N,out,H/8,W/8] (odometry.md 2.1)."""
+    """Image [N,3,H,W] (DROID-normalised) -> features [N,out,H/8,W/8] (docs/odometry.md §2.1)."""
 
     def __init__(self, out_dim: int, norm: str):
         super().__init__()
@@ -90,7 +90,7 @@ class BasicEncoder(nn.Module):
 # correlation
 # ---------------------------------------------------------------------------------------------
 def all_pairs_correlation(fmap1: torch.Tensor, fmap2: torch.Tensor) -> torch.Tensor:
-    """All-pairs correlation C[e, n, y, x] = <f1[e,:,n] / 4, f2[e,:,y,x] / 4> (odometry.md 2.1).
+    """All-pairs correlation C[e, n, y, x] = <f1[e,:,n] / 4, f2[e,:,y,x] / 4> (docs/odometry.md §2.1).
 
     ``fmap1, fmap2``: [E, C, h, w]; returns [E, h*w, h, w] with source pixel n = y1*w + x1.
     """
@@ -147,7 +147,7 @@ def correlation_lookup(pyramid: list[torch.Tensor], coords: torch.Tensor,
     """Correlation features [E, levels*(2r+1)^2, h, w] at ``coords`` [E, h, w, 2] (x, y grid px).
 
     Level i is sampled at coords / 2^i + (dx, dy) for dx, dy in [-r, r]; channels are level-major,
-    then x-offset, then y-offset (odometry.md 2.1).
+    then x-offset, then y-offset (docs/odometry.md §2.1).
     """
     e, h, w, _ = coords.shape
     dx, dy = lookup_offsets(radius, coords.device)
@@ -177,7 +177,7 @@ class CorrBlock:
 # update operator
 # ---------------------------------------------------------------------------------------------
 class ConvGRU(nn.Module):
-    """Convolutional GRU with a global-context term (odometry.md 2.1): gates see
+    """Convolutional GRU with a global-context term (docs/odometry.md §2.1): gates see
     [net | inputs] (128 + 320 = 448 channels) plus 1x1 ``conv*_glo`` of the spatial mean of
     sigmoid(w(net)) * net."""
 
@@ -293,7 +293,7 @@ class DroidNet(nn.Module):
 # ---------------------------------------------------------------------------------------------
 def convex_upsample(data: torch.Tensor, mask: torch.Tensor, padding: str = "zeros") -> torch.Tensor:
     """Convex 8x upsampling: every full-resolution pixel is a softmax-weighted combination of the
-    3x3 grid neighbours of its block (odometry.md 2.1, ``cvx_upsample``).
+    3x3 grid neighbours of its block (docs/odometry.md §2.1, ``cvx_upsample``).
 
     ``data`` [B,h,w,D], ``mask`` [B,576,h,w] with channel = k*64 + sy*8 + sx (k the row-major 3x3
     neighbour, (sx, sy) the position inside the 8x8 block) -> [B,8h,8w,D]. ``padding="zeros"`` is

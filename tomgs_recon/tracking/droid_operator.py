@@ -2,8 +2,8 @@
 :mod:`tomgs_recon.tracking.droid_net`, for users who have the public ``droid.pth``.
 
 * :func:`load_droid_weights` - strip ``module.``, slice the two heads to 2 outputs, strict load
-  (``shared/reference/odometry.md`` Sec. 2.2).
-* :func:`droid_normalize` - DROID's input normalisation (RGB, /255, ImageNet mean/std; Sec. 2.3).
+  (docs/odometry.md §2.2).
+* :func:`droid_normalize` - DROID's input normalisation (RGB, /255, ImageNet mean/std; docs/odometry.md §2.3).
   Enhanced thermal frames are 8-bit gray, replicated into three channels as the thermal forks do.
 * :func:`droid_image_size` / :func:`droid_resize` - DROID's sizing (area ~384x512, aspect kept,
   crop bottom/right to multiples of 8, intrinsics scaled). The tracker's working resolution
@@ -30,9 +30,9 @@ from tomgs_recon.tracking.droid_net import (UPSAMPLE, DroidNet, all_pairs_correl
                                             correlation_pyramid)
 from tomgs_recon.tracking.operator import UpdateOperator, UpdateOut
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)   # odometry.md 2.3 (RGB order)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)   # docs/odometry.md §2.3 (RGB order)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-DROID_AREA = 384 * 512                  # odometry.md 2.3, demo image_stream target area
+DROID_AREA = 384 * 512                  # docs/odometry.md §2.3, demo image_stream target area
 SLICED_HEADS = ("update.weight.2.weight", "update.weight.2.bias",
                 "update.delta.2.weight", "update.delta.2.bias")
 WEIGHTS_HINT = "droid.pth (from the DROID-SLAM release page, github.com/princeton-vl/DROID-SLAM)"
@@ -42,7 +42,7 @@ WEIGHTS_HINT = "droid.pth (from the DROID-SLAM release page, github.com/princeto
 # checkpoint
 # ---------------------------------------------------------------------------------------------
 def prepare_droid_state_dict(state: dict) -> dict:
-    """DROID's ``load_weights`` preprocessing (odometry.md 2.2): strip the DataParallel prefix
+    """DROID's ``load_weights`` preprocessing (docs/odometry.md §2.2): strip the DataParallel prefix
     ``module.`` and keep the first 2 output channels of ``update.{weight,delta}.2.*``."""
     out = {}
     for k, v in state.items():
@@ -96,7 +96,7 @@ def load_droid_weights(path: str | Path, device: str | torch.device = "cpu") -> 
 # input normalisation and sizing
 # ---------------------------------------------------------------------------------------------
 def droid_normalize(images_u8: np.ndarray, bgr: bool = True) -> torch.Tensor:
-    """DROID input normalisation (odometry.md 2.3): uint8 ``[n,H,W]`` gray (replicated to 3
+    """DROID input normalisation (docs/odometry.md §2.3): uint8 ``[n,H,W]`` gray (replicated to 3
     channels) or ``[n,H,W,3]`` (BGR as OpenCV reads it when ``bgr``) -> float32 ``[n,3,H,W]`` RGB,
     divided by 255, minus ImageNet mean, over ImageNet std."""
     a = np.asarray(images_u8)
@@ -125,7 +125,7 @@ class DroidSize:
 
 
 def droid_image_size(width: int, height: int, area: int = DROID_AREA) -> DroidSize:
-    """DROID's sizing (odometry.md 2.3): scale both sides by sqrt(area / (W*H)) (truncated to
+    """DROID's sizing (docs/odometry.md §2.3): scale both sides by sqrt(area / (W*H)) (truncated to
     int), then crop bottom/right to multiples of 8."""
     s = np.sqrt(area / float(width * height))
     w1, h1 = int(width * s), int(height * s)
@@ -134,7 +134,7 @@ def droid_image_size(width: int, height: int, area: int = DROID_AREA) -> DroidSi
 
 def droid_resize(images_u8: np.ndarray, camera: PinholeCamera, area: int = DROID_AREA,
                  convention: str = "project") -> tuple[np.ndarray, PinholeCamera]:
-    """Resize frames ``[n,H,W(,3)]`` and intrinsics by DROID's rule (odometry.md 2.3).
+    """Resize frames ``[n,H,W(,3)]`` and intrinsics by DROID's rule (docs/odometry.md §2.3).
 
     ``convention="droid"`` scales fx, cx by w1/w0 and fy, cy by h1/h0 as DROID does;
     ``"project"`` (default) uses the pixel-centre rule of :mod:`tomgs_recon.geometry.camera`
@@ -161,7 +161,7 @@ def droid_resize(images_u8: np.ndarray, camera: PinholeCamera, area: int = DROID
 
 def droid_grid_intrinsics(camera: PinholeCamera) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) of the 1/8 grid as DROID uses them: plain K/8 with no half-pixel
-    correction (odometry.md 2.3). DROID's stride-8 encoders centre grid cell x on image pixel 8x,
+    correction (docs/odometry.md §2.3). DROID's stride-8 encoders centre grid cell x on image pixel 8x,
     so this - not ``camera.scaled(1/8)`` (which centres it on 8x + 3.5) - matches the features."""
     return camera.fx / 8.0, camera.fy / 8.0, camera.cx / 8.0, camera.cy / 8.0
 
@@ -175,7 +175,7 @@ class DroidOperatorConfig:
 
     weights: str | None = None   # path to droid.pth (required unless a net is passed in)
     device: str = "cpu"          # "cpu" or "cuda"
-    motion_clamp: float = 64.0   # flow-encoder input clamp, odometry.md 2.1 (+-64)
+    motion_clamp: float = 64.0   # flow-encoder input clamp, docs/odometry.md §2.1 (+-64)
     encode_batch: int = 8        # frames per encoder call (bounds memory)
     corr_half: bool = False      # store correlation pyramids in float16 (DROID does on GPU)
 
@@ -368,7 +368,7 @@ class DroidOperator(UpdateOperator):
 
     @torch.no_grad()
     def frame_motion(self, a_id: int, img_b: np.ndarray) -> float:
-        """DROID's motion-filter distance (odometry.md 2.5): features of ``img_b`` only (fnet), one
+        """DROID's motion-filter distance (docs/odometry.md §2.5): features of ``img_b`` only (fnet), one
         GRU step from registered frame ``a_id`` (its context, identity coordinates, zero motion
         input) and the mean |delta| in grid pixels. Keeps no state."""
         fr = self._frames.get(int(a_id))

@@ -1,4 +1,4 @@
-"""DSO layer (GlORIE-SLAM, odometry.md § 3): fuse a monocular disparity prior into the tracked
+"""DSO layer (GlORIE-SLAM, docs/odometry.md §3): fuse a monocular disparity prior into the tracked
 disparities with a per-keyframe affine (scale theta_i, shift gamma_i), poses fixed.
 
 * :func:`multiview_consistency` -- § 3.1: a pixel is consistent when its 3-D point agrees with
@@ -23,7 +23,7 @@ from tomgs_recon.tracking.projective import iproj, projective_transform
 
 @dataclass
 class DSOConfig:
-    """DSO parameters (GlORIE-SLAM values, odometry.md § 3)."""
+    """DSO parameters (GlORIE-SLAM values, docs/odometry.md §3)."""
 
     alpha1: float = 0.01        # prior weight on high-error (inconsistent) pixels (paper alpha1)
     alpha2: float = 0.1         # prior gradient weight on consistent pixels (paper alpha2)

@@ -1,4 +1,4 @@
-"""Trajectory filler (DROID-SLAM ``trajectory_filler.py``, odometry.md § 2.5): pose every frame.
+"""Trajectory filler (DROID-SLAM ``trajectory_filler.py``, docs/odometry.md §2.5): pose every frame.
 
 Keyframes keep their optimised pose. Every other frame t gets the se(3) interpolation in time
 between the keyframes around it, ``exp(a log(P_t1 P_t0^-1)) P_t0`` with ``a = (tau - tau0) /

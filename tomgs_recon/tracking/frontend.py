@@ -1,4 +1,4 @@
-"""TIO frontend (DROID-SLAM ``droid_frontend.py`` / ``motion_filter.py`` semantics, odometry.md § 2.5).
+"""TIO frontend (DROID-SLAM ``droid_frontend.py`` / ``motion_filter.py`` semantics, docs/odometry.md §2.5).
 
 For every non-frozen frame: motion filter (mean flow to the last keyframe, grid pixels); a frame
 whose motion exceeds ``filter_thresh`` becomes a keyframe, initialised by the damped linear motion
@@ -27,7 +27,7 @@ from tomgs_recon.tracking.two_view import TwoViewConfig, essential_pose
 
 @dataclass
 class FrontendConfig:
-    """Frontend parameters; thresholds in 1/8-grid pixels (odometry.md § 2.5)."""
+    """Frontend parameters; thresholds in 1/8-grid pixels (docs/odometry.md §2.5)."""
 
     filter_thresh: float = 2.4     # motion filter: new keyframe above this mean flow (DROID demo 2.4)
     keyframe_thresh: float = 4.0   # redundancy: remove t1-2 if d(t1-3, t1-2) below (DROID demo 4.0)

@@ -24,7 +24,7 @@ from tomgs_recon.tracking.projective import projective_transform
 
 @dataclass
 class BAOptions:
-    """Solver settings of one update (DROID frontend defaults, odometry.md § 2.4)."""
+    """Solver settings of one update (DROID frontend defaults, docs/odometry.md §2.4)."""
 
     ba_iters: int = 2             # Gauss-Newton iterations per update (DROID itrs=2)
     lm: float = 1e-4              # multiplicative pose damping (frontend 1e-4, backend 1e-5)

@@ -4,7 +4,7 @@ reprojection of keyframe i's pixels into keyframe j through ``T_j T_i^-1`` and i
 Points are homogeneous ``X = [(x - cx)/fx, (y - cy)/fy, 1, d]`` (d = disparity), so a transform
 acts as ``X_j = T_ji X`` and depth never appears in a division before projection (DROID-SLAM's
 parametrisation). Pose Jacobians are for left perturbations ``T <- exp(xi) T`` in frame j's
-tangent space; ``J_i = -J_j Ad(T_ji)`` (odometry.md § 2.4).
+tangent space; ``J_i = -J_j Ad(T_ji)`` (docs/odometry.md §2.4).
 """
 from __future__ import annotations
 
@@ -136,7 +136,7 @@ def frame_distance(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor,
                    jj: torch.Tensor, beta: float = 0.3, min_valid: float = 0.75) -> torch.Tensor:
     """DROID frame distance: mean induced flow in grid pixels, beta * full-pose flow +
     (1 - beta) * translation-only flow, 1000 where < ``min_valid`` of pixels are valid,
-    averaged over both directions (odometry.md § 2.5)."""
+    averaged over both directions (docs/odometry.md §2.5)."""
 
     def one(a, b):
         f1, v1 = induced_flow(poses, disps, intr, a, b)

@@ -76,7 +76,7 @@ def make_operator(cfg: TrackerConfig) -> UpdateOperator:
 def grid_intrinsics(camera: PinholeCamera, operator: str = "flow") -> torch.Tensor:
     """(fx, fy, cx, cy) of the 1/8 grid: for the ``flow`` operator the resizing rule of
     geometry/camera.py with s = 1/8 (cell centred on the 8x8 block it pools); for ``droid``
-    DROID's plain K/8 (:func:`droid_grid_intrinsics`, odometry.md 2.3: its stride-8 encoders
+    DROID's plain K/8 (:func:`droid_grid_intrinsics`, docs/odometry.md §2.3: its stride-8 encoders
     centre cell x on pixel 8x)."""
     if operator == "droid":
         from tomgs_recon.tracking.droid_operator import droid_grid_intrinsics
