@@ -12,6 +12,7 @@ A workspace ``WS`` is a folder that the stages read from and write to::
     WS/tracking/              trajectory.txt, sparse/0/, keyframes.json, depth/   (track)
     WS/proxy_depth/           proxy depth per keyframe                    (map)
     WS/map/splats.ply         the Gaussian map (standard 3DGS PLY)        (map)
+    WS/map/frames.json        mapping views; train_log.json, loss_curve.png, checkpoint.npz
     WS/renders/               held-out renders (+ depth/)                 (render)
     WS/eval/metrics.json      metrics                                     (eval)
     WS/mesh/mesh.ply          TSDF mesh                                   (mesh)
@@ -133,6 +134,19 @@ class Workspace:
     @property
     def appearance_npz(self) -> Path:
         return self.map_dir / "appearance.npz"
+
+    @property
+    def map_frames_json(self) -> Path:
+        """The frames the mapper trained on (``tomgs_formats.mapdocs``)."""
+        return self.map_dir / "frames.json"
+
+    @property
+    def train_log_json(self) -> Path:
+        return self.map_dir / "train_log.json"
+
+    @property
+    def loss_curve_png(self) -> Path:
+        return self.map_dir / "loss_curve.png"
 
     # --- render / eval / mesh -------------------------------------------------------------
     @property

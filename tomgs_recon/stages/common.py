@@ -9,6 +9,7 @@ import torch
 from tomgs_formats import trajectory as traj_io
 from tomgs_formats.frames import read_frames
 from tomgs_formats.images import read_image
+from tomgs_formats.mapdocs import read_map_frames
 from tomgs_formats.splat_ply import read_splat_ply
 from tomgs_formats.workspace import Workspace
 from tomgs_recon.errors import InputError, MissingArtifactError
@@ -52,13 +53,8 @@ def keyframe_indices(ws: Workspace) -> list[int]:
 
 def mapping_frame_indices(ws: Workspace) -> list[int]:
     """Frames the mapper trained on (``WS/map/frames.json`` when present, else tracking keyframes)."""
-    p = ws.map_dir / "frames.json"
-    if p.exists():
-        try:
-            return [int(i) for i in json.loads(p.read_text())["frames"]]
-        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
-            raise InputError(f"{p}: malformed mapping frame list ({e})") from e
-    return keyframe_indices(ws)
+    doc = read_map_frames(ws)
+    return doc.frames if doc is not None else keyframe_indices(ws)
 
 
 def heldout_indices(ws: Workspace, every: int = 5) -> list[int]:

@@ -39,9 +39,10 @@ from tomgs_formats.checkpoint import load_checkpoint, save_checkpoint
 from tomgs_formats.depthmaps import read_depth, write_depth
 from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.images import read_image, write_png
+from tomgs_formats.mapdocs import MapFrames, write_map_frames, write_train_log
 from tomgs_formats.manifest import StageResult, fingerprint_path, run_stage, stage_fingerprint
 from tomgs_formats.splat_ply import write_splat_ply
-from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem, write_text_atomic
+from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.evaluation import plots
 from tomgs_recon.geometry.camera import invert_pose
@@ -163,7 +164,7 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
     inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir, ws.tracking_dir, ws.mask_png]
     if cfg.use_prior and ws.priors_dir.exists():
         inputs.append(ws.priors_dir)
-    outputs = [ws.splats_ply, ws.proxy_depth_dir, ws.map_dir / "train_log.json", ws.map_dir / "frames.json"]
+    outputs = [ws.splats_ply, ws.proxy_depth_dir, ws.train_log_json, ws.map_frames_json]
 
     def work() -> dict:
         t_start = time.perf_counter()
@@ -263,11 +264,9 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         log_out.update({"frames_used": used, "frames_dropped": dropped, "tracker_keyframes": kfs,
                         "support_frames": support_used,
                         "proxy_depth": fits, "config": asdict(cfg.mapper)})
-        write_text_atomic(ws.map_dir / "train_log.json", json.dumps(log_out, default=float))
-        _loss_curve_png(ws.map_dir / "loss_curve.png", log)
-        write_text_atomic(ws.map_dir / "frames.json", json.dumps(
-            {"frames": used, "dropped": dropped, "support": support_used,
-             "note": "mapping views (frame indices): kept tracker keyframes and support views"}, indent=1))
+        write_train_log(ws, log_out)
+        _loss_curve_png(ws.loss_curve_png, log)
+        write_map_frames(ws, MapFrames(used, dropped, support_used))
         n_it = len(log["iter"])
         tail = log["loss"][-50:] if log["loss"] else [float("nan")]
         res = [f["residual"] for f in fits if f["used_prior"]]
