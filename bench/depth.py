@@ -73,7 +73,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    from tomgs_recon.depth.base import build_backend, gray_to_rgb
+    from tomgs_formats.priors import read_hf_config
+    from tomgs_recon.depth.base import LocalWeights, build_backend, gray_to_rgb
     from tomgs_recon.depth.hf import sample_to_frame
 
     data = frames(args.frames)
@@ -84,7 +85,8 @@ def main(argv=None) -> int:
               f"{torch.get_num_threads()} threads")
         rows = []
         for label, size in (("model input", None), ("native input", 252)):
-            be = build_backend("depth-anything-v2-small", weights=tmp, device="cpu", input_size=size)
+            weights = LocalWeights(Path(tmp), config=read_hf_config(Path(tmp)))
+            be = build_backend("depth-anything-v2-small", weights, device="cpu", input_size=size)
             fps = time_batches(be.predict, data, args.batch)
             ih, iw = be.info.input_size
             rows.append((label, f"{iw}x{ih}", fps))

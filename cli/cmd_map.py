@@ -30,7 +30,7 @@ def command(
 ) -> None:
     """Proxy depth + Gaussian map with the tracked poses fixed -> WS/proxy_depth, WS/map/splats.ply."""
     from tomgs_formats.workspace import Workspace
-    from tomgs_recon.mapping.mapper import MapConfig
+    from tomgs_recon.stages.map import MapConfig
     from tomgs_recon.stages.map import MapStageConfig, run
 
     mc = MapConfig(backend=backend, seed=seed, covis_filter=not no_covis)

@@ -21,8 +21,7 @@ def command(
 ) -> None:
     """TSDF mesh from rendered depth (+ pymeshlab cleanup) -> WS/mesh/mesh.ply."""
     from tomgs_formats.workspace import Workspace
-    from tomgs_recon.mesh.cleanup import CleanupConfig
-    from tomgs_recon.mesh.tsdf import TSDFConfig
+    from tomgs_recon.stages.mesh import CleanupConfig, TSDFConfig
     from tomgs_recon.stages.mesh import MeshConfig, run
 
     cfg = MeshConfig(tsdf=TSDFConfig(voxel=voxel), cleanup=CleanupConfig(target_faces=target_faces),

@@ -23,13 +23,17 @@ def parse_size(text: str) -> tuple[int, int]:
 def command(
     out: Path = typer.Argument(..., help="output sequence folder (created; replaced if it is an older simulation)"),
     scene: str = typer.Option("room", "--scene", help="room | corridor | office"),
-    motion: str = typer.Option("smooth", "--motion", help="smooth | aggressive (fast pans and shake)"),
+    motion: str = typer.Option("smooth", "--motion", help="smooth | aggressive (fast pans and shake) | pan (yaw "
+                               "~100 deg/s, bursts to 300) | drive (corridor, 6 m/s forward) | revisit (out and back)"),
     frames: int = typer.Option(240, "--frames", help="number of frames"),
     size: str = typer.Option("640x512", "--size", help="image size WxH"),
     fps: float = typer.Option(30.0, "--fps", help="frame rate (Hz)"),
     seed: int = typer.Option(0, "--seed", help="random seed (output is bit-identical per seed)"),
     ffc: bool = typer.Option(False, "--ffc", help="flat-field corrections: bursts of frozen frames (ffc.txt)"),
     distortion: bool = typer.Option(False, "--distortion", help="render through radtan lens distortion"),
+    moving_object: bool = typer.Option(False, "--moving-object", help="a warm box crossing the view on its own path"),
+    blank: str = typer.Option(None, "--blank", help="A:N: frames A..A+N-1 see a covered lens (uniform scene)",
+                              show_default=False),
     netd_mk: float = typer.Option(None, "--netd-mk", help="sensor temporal noise as NETD in mK [default: 50, a FLIR "
                                   "Boson-class core; 0 = noise-free]", show_default=False),
     prior_format: str = typer.Option("npy", "--prior-format", help="npy (float32) | png16 (uint16, value = png / scale)"),
@@ -38,12 +42,18 @@ def command(
     force: bool = typer.Option(False, "--force", help="redo even if OUT holds a simulation with the same settings"),
 ) -> None:
     """Render a synthetic raw thermal sequence (14-bit frames, GT poses and depth, calibration, prior)."""
-    from tomgs_recon.simulate import SimConfig
+    from tomgs_recon.stages.simulate import SimConfig
     from tomgs_recon.stages.simulate import SimulateConfig, run
 
     w, h = parse_size(size)
     sim = SimConfig(scene=scene, motion=motion, frames=frames, width=w, height=h, fps=fps, seed=seed,
-                    ffc=ffc, distortion=distortion)
+                    ffc=ffc, distortion=distortion, moving_object=moving_object)
+    if blank:
+        try:
+            a, n = (int(v) for v in blank.split(":"))
+        except ValueError:
+            raise ValueError(f"--blank {blank!r}: expected FIRST:COUNT, e.g. 100:12") from None
+        sim.blank = (a, n)
     if netd_mk is not None:
         sim.sensor = sim.sensor.with_netd(netd_mk)
     argv = sys.argv[1:]

@@ -9,7 +9,9 @@ import torch
 
 from tomgs_recon.evaluation.ate import ate
 from tomgs_recon.evaluation.image_metrics import SSIM_C1, SSIM_C2, psnr, ssim, ssim_map
+from tomgs_formats.weights import LPIPS_BACKBONE_FILE, LPIPS_LINEAR_FILE
 from tomgs_recon.evaluation import lpips as lp
+from tomgs_recon.stages.eval import load_lpips
 from tomgs_recon.geometry.align import associate, umeyama
 from tomgs_recon.geometry.camera import matrix_to_quat_wxyz
 
@@ -85,8 +87,8 @@ def test_ssim_hand_values():
 def test_lpips_unavailable_without_weights(tmp_path, monkeypatch):
     monkeypatch.setenv("TOMGS_LPIPS_DIR", str(tmp_path))
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "th"))
-    model, reason = lp.load_lpips()
-    assert model is None and lp.BACKBONE_FILE in reason
+    model, reason = load_lpips()
+    assert model is None and LPIPS_BACKBONE_FILE in reason
 
 
 def test_lpips_loads_local_weights(tmp_path, monkeypatch):
@@ -95,10 +97,10 @@ def test_lpips_loads_local_weights(tmp_path, monkeypatch):
     backbone = {f"features.{k}": v for k, v in ref.features.state_dict().items()}
     backbone["classifier.1.weight"] = torch.zeros(2, 2)       # torchvision files carry a classifier too
     linear = {f"lin{i}.model.1.weight": torch.rand(1, c, 1, 1) for i, c in enumerate(lp._CHANNELS)}
-    torch.save(backbone, tmp_path / lp.BACKBONE_FILE)
-    torch.save(linear, tmp_path / lp.LINEAR_FILE)
+    torch.save(backbone, tmp_path / LPIPS_BACKBONE_FILE)
+    torch.save(linear, tmp_path / LPIPS_LINEAR_FILE)
     monkeypatch.setenv("TOMGS_LPIPS_DIR", str(tmp_path))
-    model, reason = lp.load_lpips()
+    model, reason = load_lpips()
     assert model is not None, reason
     assert torch.equal(model.lins[3].weight, linear["lin3.model.1.weight"])
     rng = np.random.default_rng(3)
@@ -106,6 +108,6 @@ def test_lpips_loads_local_weights(tmp_path, monkeypatch):
     assert lp.lpips_distance(model, x, x) == pytest.approx(0.0, abs=1e-7)
     assert lp.lpips_distance(model, x, rng.random((64, 64))) > 0.0
     # a corrupt linear file is reported, never replaced by random weights
-    torch.save({"bogus": torch.zeros(1)}, tmp_path / lp.LINEAR_FILE)
-    model, reason = lp.load_lpips()
+    torch.save({"bogus": torch.zeros(1)}, tmp_path / LPIPS_LINEAR_FILE)
+    model, reason = load_lpips()
     assert model is None and "unusable" in reason

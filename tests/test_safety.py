@@ -206,7 +206,8 @@ def test_no_loader_runs_a_planted_pickle(tmp_path, monkeypatch):
     with pytest.raises(InputError):
         load_droid_weights(droid)
     # LPIPS weights
-    from tomgs_recon.evaluation.lpips import BACKBONE_FILE, LINEAR_FILE, load_lpips
+    from tomgs_formats.weights import LPIPS_BACKBONE_FILE as BACKBONE_FILE, LPIPS_LINEAR_FILE as LINEAR_FILE
+    from tomgs_recon.stages.eval import load_lpips
     lp = tmp_path / "lpips"
     _plant_pickle(lp / BACKBONE_FILE, marker)
     _plant_pickle(lp / LINEAR_FILE, marker)

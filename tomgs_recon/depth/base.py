@@ -18,6 +18,7 @@ Backends load weights only from local folders; nothing here ever contacts a mode
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import cv2
@@ -39,6 +40,22 @@ class BackendInfo:
     weights_sha1: str = ""          # sha1 over the weight + config files
     input_size: tuple[int, int] | None = None   # network input (h, w); set by the first predict()
     extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class LocalWeights:
+    """Weights a stage runner found and read (``tomgs_formats.priors`` / ``.weights``) for a backend.
+
+    ``path``: the Hugging Face model folder or the checkpoint file; ``sha1`` over the weight files;
+    ``config``: the folder's parsed config.json (HF); ``code``: the local Metric3D clone;
+    ``state``: the checkpoint's tensors, already loaded with ``weights_only=True`` (Metric3D).
+    """
+
+    path: Path
+    sha1: str = ""
+    config: dict = field(default_factory=dict)
+    code: Path | None = None
+    state: dict | None = None
 
 
 @runtime_checkable
@@ -90,8 +107,8 @@ def model_choices() -> list[str]:
     return sorted(set(MODELS) | set(ALIASES))
 
 
-def build_backend(name: str, weights=None, device: str = "cpu", **opts) -> DepthBackend:
-    """Load the backend for model ``name`` (see :data:`MODELS`) from local ``weights``."""
+def build_backend(name: str, weights: LocalWeights, device: str = "cpu", **opts) -> DepthBackend:
+    """Build the backend for model ``name`` (see :data:`MODELS`) from resolved local ``weights``."""
     spec = resolve_model(name)
     if spec.family not in _FAMILIES:      # lazy: importing transformers costs seconds
         if spec.family == "hf":

@@ -26,8 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tomgs_formats.priors import files_sha1, hf_weight_files, read_hf_config, resolve_hf_weights
-from tomgs_recon.depth.base import BackendInfo, ModelSpec, check_device, gray_to_rgb, register_family
+from tomgs_recon.depth.base import BackendInfo, LocalWeights, ModelSpec, check_device, gray_to_rgb, register_family
 from tomgs_recon.errors import InputError, TomgsError
 
 # ZoeDepth pads each side with reflection by int(sqrt(size / 2) * 3) px before resizing
@@ -90,10 +89,10 @@ def sample_to_frame(pred, box: tuple[float, float, float, float], height: int, w
 class HFDepthBackend:
     """A transformers ``AutoModelForDepthEstimation`` + ``AutoImageProcessor`` on local files."""
 
-    def __init__(self, spec: ModelSpec, weights: str | Path | None = None, device: str = "cpu",
+    def __init__(self, spec: ModelSpec, weights: LocalWeights, device: str = "cpu",
                  input_size: int | None = None, **_ignored) -> None:
-        folder = resolve_hf_weights(spec.name, spec.model_id, weights)       # fast, no imports
-        self._check_family(spec, str(read_hf_config(folder).get("model_type", "")), folder)
+        folder = Path(weights.path)
+        self._check_family(spec, str(weights.config.get("model_type", "")), folder)   # before any import
         self.device = check_device(device)
         force_offline()
         try:
@@ -125,9 +124,8 @@ class HFDepthBackend:
             if int(input_size) < 14:
                 raise InputError(f"--input-size {input_size}: too small")
             self._overrides["size"] = {"height": int(input_size), "width": int(input_size)}
-        present, _ = hf_weight_files(folder)
         self.info = BackendInfo(model=spec.name, kind=kind, metric=metric, model_id=spec.model_id,
-                                model_type=model_type, weights=str(folder), weights_sha1=files_sha1(present))
+                                model_type=model_type, weights=str(folder), weights_sha1=weights.sha1)
         self._box_cache: dict = {}
 
     @staticmethod
@@ -176,7 +174,7 @@ class HFDepthBackend:
         return out.cpu().numpy().astype(np.float32)
 
 
-def _build(spec: ModelSpec, weights=None, device: str = "cpu", **opts) -> HFDepthBackend:
+def _build(spec: ModelSpec, weights: LocalWeights, device: str = "cpu", **opts) -> HFDepthBackend:
     return HFDepthBackend(spec, weights=weights, device=device, **opts)
 
 

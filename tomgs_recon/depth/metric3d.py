@@ -8,7 +8,8 @@ Set-up on a machine with internet, then copy both folders over::
     tomgs depth WS --model metric3d-vit-small --weights metric_depth_vit_small_800k.pth --code Metric3D/
 
 Loading is ``torch.hub.load(code_dir, entry, source="local", pretrain=False)`` (``pretrain=True``
-would download), then the checkpoint's ``model_state_dict`` is loaded from the local file.
+would download), then the checkpoint's ``model_state_dict`` (read by the stage runner with
+``torch.load(weights_only=True)``, :mod:`tomgs_formats.weights`) is loaded into it.
 
 Inference follows the upstream recipe (``hubconf.py`` ``__main__``): keep-ratio resize so the frame
 fits the network input (616 x 1064 ViT, 544 x 1216 ConvNeXt), constant padding with the mean
@@ -22,8 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tomgs_formats.priors import files_sha1, resolve_metric3d
-from tomgs_recon.depth.base import BackendInfo, ModelSpec, check_device, gray_to_rgb, register_family
+from tomgs_recon.depth.base import BackendInfo, LocalWeights, ModelSpec, check_device, gray_to_rgb, register_family
 from tomgs_recon.errors import InputError, TomgsError
 
 CANONICAL_FOCAL = 1000.0          # focal length [px] of Metric3D's canonical camera (upstream value)
@@ -78,20 +78,20 @@ def metric3d_postprocess(pred, pad: tuple[int, int, int, int], height: int, widt
 class Metric3DBackend:
     """Metric3D via ``torch.hub`` ``source="local"``; needs the working camera's focal length."""
 
-    def __init__(self, spec: ModelSpec, weights=None, device: str = "cpu", code_dir=None,
+    def __init__(self, spec: ModelSpec, weights: LocalWeights, device: str = "cpu",
                  fx: float | None = None, **_ignored) -> None:
-        code, ckpt = resolve_metric3d(spec.name, weights, code_dir, spec.checkpoint)
+        code, ckpt = Path(weights.code), Path(weights.path)
         if fx is None or not fx > 0:
             raise InputError(f"{spec.name}: needs the working focal length fx (camera.json), got {fx}")
         self.device = check_device(device)
         self.fx = float(fx)
         self.input_size = tuple(spec.input_size or (616, 1064))
-        self.model = self._load(spec, code, ckpt)
+        self.model = self._load(spec, code, ckpt, weights.state or {})
         self.info = BackendInfo(model=spec.name, kind="depth", metric=True, model_id=spec.model_id,
-                                model_type="metric3d", weights=str(ckpt), weights_sha1=files_sha1([ckpt]),
+                                model_type="metric3d", weights=str(ckpt), weights_sha1=weights.sha1,
                                 input_size=self.input_size, extra={"code": str(code), "fx": self.fx})
 
-    def _load(self, spec: ModelSpec, code: Path, ckpt: Path):
+    def _load(self, spec: ModelSpec, code: Path, ckpt: Path, state: dict):
         import torch
 
         try:
@@ -103,13 +103,6 @@ class Metric3DBackend:
             first = str(e).strip().splitlines()[0] if str(e).strip() else ""
             raise TomgsError(f"{code}: cannot build {spec.model_id} from the local Metric3D code "
                              f"({type(e).__name__}: {first})") from e
-        try:  # tensors only: a checkpoint that needs more than that is refused, never executed
-            state = torch.load(str(ckpt), map_location="cpu", weights_only=True)
-        except Exception as e:
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-            raise InputError(f"{ckpt}: not loadable as plain tensors ({type(e).__name__}: {first[:160]}); "
-                             "tomgs loads weights with torch.load(weights_only=True) only "
-                             "(re-save the state dict alone)") from None
         sd = state.get("model_state_dict", state) if isinstance(state, dict) else state
         if not isinstance(sd, dict):
             raise InputError(f"{ckpt}: not a Metric3D checkpoint (no model_state_dict)")
@@ -133,7 +126,7 @@ class Metric3DBackend:
         return depth.cpu().numpy().astype(np.float32)
 
 
-def _build(spec: ModelSpec, weights=None, device: str = "cpu", **opts) -> Metric3DBackend:
+def _build(spec: ModelSpec, weights: LocalWeights, device: str = "cpu", **opts) -> Metric3DBackend:
     return Metric3DBackend(spec, weights=weights, device=device, **opts)
 
 

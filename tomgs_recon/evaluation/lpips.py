@@ -1,29 +1,16 @@
-"""LPIPS (AlexNet variant, v0.1) implemented here, loading *local* weights only.
+"""LPIPS (AlexNet variant, v0.1) implemented here, from local weights only.
 
-LPIPS needs two weight files that cannot be downloaded in an offline setting:
-
-* the AlexNet backbone, torchvision's ``alexnet-owt-7be5be79.pth`` (keys ``features.{0,3,6,8,10}.
-  {weight,bias}``), looked up in ``$TOMGS_LPIPS_DIR``, then ``$TORCH_HOME/hub/checkpoints``
-  (default ``~/.cache/torch/hub/checkpoints``);
-* the linear heads, the lpips package's ``weights/v0.1/alex.pth`` (keys ``lin{0..4}.model.1.weight``),
-  looked up in ``$TOMGS_LPIPS_DIR`` (as ``alex.pth``) or inside an installed ``lpips`` package
-  (found without importing it, since importing lpips needs torchvision).
-
-When either is missing, :func:`load_lpips` returns ``(None, reason)``: LPIPS is reported as
-unavailable with that reason, never computed with random weights.
+The two weight files (torchvision's AlexNet backbone and the lpips package's v0.1 linear heads)
+are found and read by :mod:`tomgs_formats.weights`; :func:`lpips_from_states` builds the model
+from their state dicts. When either file is missing, LPIPS is reported as unavailable with the
+reason (``tomgs eval``), never computed with random weights.
 """
 from __future__ import annotations
-
-import importlib.util
-import os
-from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 
-BACKBONE_FILE = "alexnet-owt-7be5be79.pth"
-LINEAR_FILE = "alex.pth"
 _CHANNELS = (64, 192, 384, 256, 256)
 # LPIPS ScalingLayer constants (inputs in [-1, 1])
 _SHIFT = (-0.030, -0.088, -0.188)
@@ -77,46 +64,12 @@ class AlexLPIPS(nn.Module):
         self.lins.load_state_dict(lin, strict=True)
 
 
-def _candidates_backbone() -> list[Path]:
-    out = []
-    if os.environ.get("TOMGS_LPIPS_DIR"):
-        out.append(Path(os.environ["TOMGS_LPIPS_DIR"]) / BACKBONE_FILE)
-    torch_home = Path(os.environ.get("TORCH_HOME", Path.home() / ".cache" / "torch"))
-    out.append(torch_home / "hub" / "checkpoints" / BACKBONE_FILE)
-    return out
-
-
-def _candidates_linear() -> list[Path]:
-    out = []
-    if os.environ.get("TOMGS_LPIPS_DIR"):
-        out.append(Path(os.environ["TOMGS_LPIPS_DIR"]) / LINEAR_FILE)
-    try:
-        spec = importlib.util.find_spec("lpips")
-    except (ImportError, ValueError):
-        spec = None
-    if spec is not None and spec.submodule_search_locations:
-        for loc in spec.submodule_search_locations:
-            out.append(Path(loc) / "weights" / "v0.1" / LINEAR_FILE)
-    return out
-
-
-def load_lpips(device: str = "cpu") -> tuple[AlexLPIPS | None, str]:
-    """(model, "") when both weight files are found locally, else (None, reason)."""
-    bb = next((p for p in _candidates_backbone() if p.is_file()), None)
-    ln = next((p for p in _candidates_linear() if p.is_file()), None)
-    if bb is None:
-        return None, (f"AlexNet backbone {BACKBONE_FILE} not found (looked in: "
-                      + ", ".join(str(p.parent) for p in _candidates_backbone()) + ")")
-    if ln is None:
-        return None, ("LPIPS v0.1 linear weights alex.pth not found (set TOMGS_LPIPS_DIR or install "
-                      "the lpips package's weights)")
-    try:
-        model = AlexLPIPS()
-        model.load_weights(torch.load(bb, map_location="cpu", weights_only=True),
-                           torch.load(ln, map_location="cpu", weights_only=True))
-    except Exception as e:  # corrupt / wrong files: report, never fall back to random weights
-        return None, f"LPIPS weights unusable ({type(e).__name__}: {e})"
-    return model.to(device).eval(), ""
+def lpips_from_states(backbone: dict, linear: dict, device: str = "cpu") -> AlexLPIPS:
+    """The LPIPS model from the two state dicts (see :mod:`tomgs_formats.weights` for the files);
+    raises ``KeyError``/``RuntimeError`` when they do not fit (never falls back to random weights)."""
+    model = AlexLPIPS()
+    model.load_weights(backbone, linear)
+    return model.to(device).eval()
 
 
 @torch.no_grad()

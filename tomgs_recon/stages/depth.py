@@ -30,10 +30,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from tomgs_formats.depthmaps import write_depth
 from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.manifest import StageResult, run_stage
-from tomgs_formats.priors import (EXTERNAL_META, find_hf_snapshot, list_prior_maps, read_external_meta,
-                                  read_prior_map, write_priors_meta)
+from tomgs_formats.priors import (EXTERNAL_META, files_sha1, find_hf_snapshot, hf_weight_files, list_prior_maps,
+                                  read_external_meta, read_hf_config, read_prior_map, resolve_hf_weights,
+                                  resolve_metric3d, write_priors_meta)
+from tomgs_formats.weights import read_state_dict
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
-from tomgs_recon.depth.base import build_backend, resolve_model
+from tomgs_recon.depth.base import LocalWeights, build_backend, resolve_model
 from tomgs_recon.depth.external import match_maps, prepare_map, resolve_kind, resolve_scale
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.stages.common import read_enhanced
@@ -70,6 +72,16 @@ def check_prior_size(path: Path, shape: tuple[int, int], cam, resize: bool) -> N
     if abs((w / h) / (cam.width / cam.height) - 1.0) > 0.01 and not resize:
         raise InputError(f"{path}: prior is {w}x{h}, another aspect ratio than the {cam.width}x{cam.height} "
                          "frames (another crop or camera?); pass --resize-priors to stretch it anyway")
+
+
+def _local_weights(spec, cfg: DepthConfig) -> LocalWeights:
+    """Find (and, for a checkpoint, read) the network's weights: never downloaded, never executed."""
+    if spec.family == "hf":
+        folder = resolve_hf_weights(spec.name, spec.model_id, cfg.weights)
+        present, _ = hf_weight_files(folder)
+        return LocalWeights(folder, files_sha1(present), config=read_hf_config(folder))
+    code, ckpt = resolve_metric3d(spec.name, cfg.weights, cfg.code_dir, spec.checkpoint)
+    return LocalWeights(ckpt, files_sha1([ckpt]), code=code, state=read_state_dict(ckpt, "Metric3D checkpoint"))
 
 
 def _load_frames(ws: Workspace):
@@ -217,8 +229,8 @@ def run(ws: Workspace, cfg: DepthConfig, force: bool = False) -> StageResult:
 
     def work_net() -> dict:
         t0 = time.perf_counter()
-        backend = build_backend(spec.name, weights=cfg.weights, device=cfg.device,
-                                input_size=cfg.input_size, code_dir=cfg.code_dir, fx=cam.fx)
+        backend = build_backend(spec.name, _local_weights(spec, cfg), device=cfg.device,
+                                input_size=cfg.input_size, fx=cam.fx)
         load_s = time.perf_counter() - t0
         with atomic_dir(ws.priors_dir) as out:
             figs = _run_network(ws, cfg, backend, frames, cam, out)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from tomgs_formats import trajectory as traj_io
+from tomgs_formats.weights import find_lpips_weights, read_state_dict
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.workspace import Workspace, atomic_dir
@@ -22,7 +23,7 @@ from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.evaluation import plots
 from tomgs_recon.evaluation.ate import ate
 from tomgs_recon.evaluation.image_metrics import psnr, ssim
-from tomgs_recon.evaluation.lpips import load_lpips, lpips_distance
+from tomgs_recon.evaluation.lpips import AlexLPIPS, lpips_distance, lpips_from_states
 from tomgs_recon.geometry.align import associate
 
 
@@ -72,6 +73,18 @@ def evaluate_trajectory(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
     figs["ate_align"] = cfg.align
     figs["gt_file"] = str(gt)
     return figs
+
+
+def load_lpips(device: str = "cpu") -> tuple[AlexLPIPS | None, str]:
+    """(model, "") when both LPIPS weight files are found locally and fit, else (None, reason)."""
+    bb, ln, reason = find_lpips_weights()
+    if reason:
+        return None, reason
+    try:
+        return lpips_from_states(read_state_dict(bb, "LPIPS backbone"), read_state_dict(ln, "LPIPS weights"),
+                                 device), ""
+    except Exception as e:  # corrupt / wrong files: report, never fall back to random weights
+        return None, f"LPIPS weights unusable ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"
 
 
 def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:

@@ -1,0 +1,62 @@
+"""The room table of docs/ARCHITECTURE.md, checked on the code's imports (module level and inside
+functions alike): cores never import formats, rich, typer, the CLI or the stage runners; the CLI
+never imports a core; formats imports only the few tomgs_recon modules the table allows."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CORES = ("enhance", "depth", "geometry", "tracking", "mapping", "evaluation", "mesh", "simulate")
+UI = ("rich", "typer")
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(), str(path))
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.add(node.module)
+            out.update(f"{node.module}.{a.name}" for a in node.names)
+    return out
+
+
+def _files(folder: str) -> list[Path]:
+    return sorted((ROOT / folder).rglob("*.py"))
+
+
+def _bad(imports: set[str], forbidden) -> list[str]:
+    return sorted(m for m in imports if any(m == f or m.startswith(f + ".") for f in forbidden))
+
+
+@pytest.mark.parametrize("core", CORES)
+def test_cores_import_no_files_ui_or_stages(core):
+    forbidden = ("tomgs_formats", "tomgs_cli", "tomgs_recon.stages") + UI
+    bad = {str(p.relative_to(ROOT)): _bad(_imports(p), forbidden) for p in _files(f"tomgs_recon/{core}")}
+    assert not {k: v for k, v in bad.items() if v}
+
+
+def test_cli_imports_no_core():
+    forbidden = tuple(f"tomgs_recon.{c}" for c in CORES)
+    bad = {str(p.relative_to(ROOT)): _bad(_imports(p), forbidden) for p in _files("cli")}
+    assert not {k: v for k, v in bad.items() if v}
+
+
+def test_formats_imports_only_the_allowed_parts_of_tomgs_recon():
+    allowed = {"tomgs_recon", "tomgs_recon.__version__", "tomgs_recon.errors", "tomgs_recon.geometry.camera"}
+    for p in _files("formats"):
+        ours = {m for m in _imports(p) if m.startswith("tomgs_recon") or m.startswith("tomgs_cli")}
+        extra = {m for m in ours if m not in allowed and not any(m.startswith(a + ".") for a in allowed - {"tomgs_recon"})}
+        assert not extra, f"{p.relative_to(ROOT)} imports {sorted(extra)}"
+        assert not _bad(_imports(p), UI), f"{p.relative_to(ROOT)} imports a UI library"
+
+
+def test_checker_sees_function_level_imports(tmp_path):
+    f = tmp_path / "m.py"
+    f.write_text("def g():\n    from tomgs_formats.images import read_image\n    import rich.progress\n")
+    assert _bad(_imports(f), ("tomgs_formats", "rich")) == ["rich.progress", "tomgs_formats.images",
+                                                             "tomgs_formats.images.read_image"]
