@@ -28,6 +28,7 @@ def command(
     depth_model: str = typer.Option("auto", "--depth", help="auto | none | external | depth-anything-v2 | zoedepth | metric3d"),
     depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="local weights for --depth"),
     operator: str = typer.Option("flow", "--operator", help="tracker update operator: flow | droid"),
+    track_method: str = typer.Option("auto", "--track-method", help="posing: auto | flow | sfm (see tomgs track --method)"),
     droid_weights: Optional[Path] = typer.Option(None, "--droid-weights", help="droid.pth for --operator droid"),
     backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
     iterations: Optional[int] = typer.Option(None, "--iterations", help="mapping iterations per keyframe"),
@@ -44,7 +45,7 @@ def command(
         "ingest": {"calib": str(calib) if calib else None, "topic": topic, "resize": resize, "fps": fps,
                    "frames": frames, "stride": stride, "fov_deg": fov_deg, "gt": str(gt) if gt else None},
         "enhance": {"method": enhance_method},
-        "track": {"operator": operator},
+        "track": {"operator": operator, "method": track_method},
         "map": {"mapper.backend": backend},
         "render": {"backend": backend},
     }

@@ -25,6 +25,12 @@ def command(
                                                     help="redundant-keyframe threshold (4.0)"),
     no_backend: bool = typer.Option(False, "--no-backend", help="skip the final global BA"),
     text: bool = typer.Option(False, "--text", help="write the COLMAP model as text"),
+    method: str = typer.Option("auto", "--method", help="auto (sfm for photo sets, flow for video, sfm when "
+                               "flow loses many frames) | flow | sfm (pycolmap SfM on the enhanced frames)"),
+    from_colmap: Optional[Path] = typer.Option(None, "--from-colmap", help="import poses from a COLMAP model "
+                                               "folder (images matched by name) instead of tracking"),
+    from_tum: Optional[Path] = typer.Option(None, "--from-tum", help="import poses from a TUM file "
+                                            "(matched by timestamp) instead of tracking"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
 ) -> None:
     """TIO odometry: factor graph + dense BA + DSO -> WS/tracking (trajectory.txt, sparse/0, depth/)."""
@@ -32,7 +38,9 @@ def command(
     from tomgs_recon.stages.track import TrackConfig, run
 
     cfg = TrackConfig(operator=operator, weights=str(weights) if weights else None, device=device,
-                      use_prior=not no_prior, text=text, tracking_image=tracking_image)
+                      use_prior=not no_prior, text=text, tracking_image=tracking_image, method=method,
+                      from_colmap=str(from_colmap) if from_colmap else None,
+                      from_tum=str(from_tum) if from_tum else None)
     if filter_thresh is not None:
         cfg.tracker.frontend.filter_thresh = filter_thresh
     if keyframe_thresh is not None:

@@ -258,6 +258,7 @@ def test_map_stage_support_views(tmp_path, monkeypatch):
     ws, kfs = _make_workspace(tmp_path / "ws")            # keyframes 1 3 4 7 9 of 10 frames
     cfg = _stage_cfg()
     cfg.support_gap = 1
+    cfg.holdout_every = 0  # support views only here (the held-out rule: tests/test_track_sfm.py)
     seen = {}
     real = stage.train_map
 

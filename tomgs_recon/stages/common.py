@@ -32,12 +32,33 @@ def load_splats(ws: Workspace, device: str = "cpu") -> dict[str, torch.Tensor]:
     }
 
 
+HELDOUT_EVERY = 5  # held-out protocol (MonoGS eval): every 5th frame is a test view, never a mapping view
+
+
+def is_heldout(index: int, every: int = HELDOUT_EVERY) -> bool:
+    """True for the frames the map never trains on and render/eval score (every ``every``-th; 0 = none)."""
+    return every > 0 and index % every == 0
+
+
 def load_trajectory(ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
-    """(timestamps [N], T_cw [N,4,4]) of every frame from ``WS/tracking/trajectory.txt``."""
+    """(timestamps [N], T_cw [N,4,4]) of every frame from ``WS/tracking/trajectory.txt``.
+
+    A trajectory that poses only some frames (SfM leaves unregistered frames out) is matched to
+    ``frames.json`` by timestamp (1 ms); the frames it lacks get NaN poses."""
     if not ws.trajectory_txt.exists():
         raise MissingArtifactError(f"{ws.trajectory_txt}: missing (run `tomgs track` first)")
     t, T_wc = traj_io.read_tum(ws.trajectory_txt)
-    return t, invert_pose(T_wc)
+    T_cw = invert_pose(T_wc)
+    if not ws.frames_json.exists():
+        return t, T_cw
+    ts = np.array([f.timestamp for f in read_frames(ws)])
+    if len(ts) == len(t) and np.allclose(ts, t, atol=1e-3):
+        return t, T_cw
+    j = np.abs(t[None, :] - ts[:, None]).argmin(axis=1)
+    out = np.full((len(ts), 4, 4), np.nan)
+    ok = np.abs(t[j] - ts) < 1e-3
+    out[ok] = T_cw[j[ok]]
+    return ts, out
 
 
 def keyframe_indices(ws: Workspace) -> list[int]:
@@ -60,11 +81,15 @@ def mapping_frame_indices(ws: Workspace) -> list[int]:
 def heldout_indices(ws: Workspace, every: int = 5) -> list[int]:
     """The paper's (MonoGS) protocol: every ``every``-th frame that is not a mapping frame.
 
-    Frozen (flat-field) frames are excluded: they repeat an earlier image; dropout (dead) frames too.
+    Frozen (flat-field) frames are excluded: they repeat an earlier image; dropout (dead) frames too,
+    and frames without a pose (not registered by SfM). The map stage never trains on these frames
+    (:func:`is_heldout`), so a held-out set remains whatever the keyframe rule.
     """
     frames = read_frames(ws)
     used = set(mapping_frame_indices(ws))
-    return [f.index for f in frames if f.index % every == 0 and f.index not in used and not f.no_info]
+    posed = np.isfinite(load_trajectory(ws)[1]).all(axis=(1, 2)) if ws.trajectory_txt.exists() else None
+    return [f.index for f in frames if f.index % every == 0 and f.index not in used and not f.no_info
+            and (posed is None or posed[f.index])]
 
 
 def read_raw(ws: Workspace, record) -> np.ndarray:

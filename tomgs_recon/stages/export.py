@@ -67,7 +67,8 @@ def export_colmap(ws: Workspace, cfg: ExportConfig) -> dict:
     if len(T_cw) != len(frames):
         raise InputError(f"{ws.trajectory_txt}: {len(T_cw)} poses for {len(frames)} frames")
     pts = _map_points(ws, cfg)
-    sel = [f for f in frames if not f.dropout and (cfg.include_frozen or not f.frozen)]
+    sel = [f for f in frames if not f.dropout and (cfg.include_frozen or not f.frozen)
+           and np.isfinite(T_cw[f.index]).all()]  # frames SfM did not register have no pose
     names = [f"{Path(f.name).stem}.png" for f in sel]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:

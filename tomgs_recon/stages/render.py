@@ -149,8 +149,9 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
                 prog.advance(task)
             if cfg.video:
                 _, T_all = load_trajectory(ws)
-                vg = [interpolate_grids(app.grids, app.frames, i) for i in range(len(T_all))] if app else None
-                vid = [g for g, _, _, _ in render_views(splats, T_all, cam, backend, cfg.bg, vg)]
+                posed = [i for i in range(len(T_all)) if np.isfinite(T_all[i]).all()]  # SfM may leave some out
+                vg = [interpolate_grids(app.grids, app.frames, i) for i in posed] if app else None
+                vid = [g for g, _, _, _ in render_views(splats, T_all[posed], cam, backend, cfg.bg, vg)]
                 _write_video(tmp / "flythrough.mp4", vid, cfg.video_fps)
         dt = time.perf_counter() - t0
         return {"views": len(stems), "gaussians": int(splats["means"].shape[0]), "appearance": grids is not None,

@@ -36,6 +36,7 @@ from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_tex
 from tomgs_recon.stages.common import read_enhanced, read_raw
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
+from tomgs_recon.tracking.sfm import MethodChoice, SfmConfig
 from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_images
 
 
@@ -54,6 +55,12 @@ class TrackConfig:
     local_image: TrackingImageConfig = field(default_factory=TrackingImageConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
+    method: str = "auto"              # auto (sfm for photo sets, else flow; sfm when flow loses many
+    #   frames) | flow | sfm (pycolmap on the enhanced frames); stages/posing.py
+    from_colmap: str | None = None    # import poses from this COLMAP model folder instead of tracking
+    from_tum: str | None = None       # import poses from this TUM file (matched by timestamp)
+    sfm: SfmConfig = field(default_factory=SfmConfig)
+    choice: MethodChoice = field(default_factory=MethodChoice)  # --method auto thresholds
 
 TRACKING_IMAGES = ("local", "enhanced")
 
@@ -141,10 +148,15 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
         inputs.append(ws.mask_png)
     outputs = [ws.trajectory_txt, ws.sparse_dir, ws.keyframes_json, ws.tracking_depth_dir]
 
-    def work() -> dict:
+    def work() -> dict:  # --method / --from-* dispatch; flow_work is the flow tracker
+        from tomgs_recon.stages.posing import track_with_method
+        return track_with_method(ws, cfg, flow_work)
+
+    def flow_work() -> dict:
         frames, camera, images, mask = _load(ws)
         prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.use_prior else None
         ts = np.array([f.timestamp for f in frames])
+    inputs += [p for p in (cfg.from_colmap, cfg.from_tum) if p]
         frozen = np.array([f.no_info for f in frames])  # frozen or dropout: interpolated only
         with Progress(TextColumn("track {task.fields[phase]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                       TimeElapsedColumn(), transient=True) as prog:

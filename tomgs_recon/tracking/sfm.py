@@ -125,47 +125,12 @@ def run_sfm(images, camera_model: str, params, refine: bool, cfg: SfmConfig | No
     if n < 2:
         raise InputError(f"sfm: need at least 2 frames, got {n}")
     pycolmap = _pycolmap()
-    pycolmap.set_random_seed(cfg.seed)
     t0 = time.perf_counter()
     feats = [feature_image(im, cfg.clahe_clip, cfg.clahe_tiles) for im in images]
-    h, w = feats[0].shape
+    names = [f"{i:06d}.png" for i in range(n)]
     with tempfile.TemporaryDirectory(prefix="tomgs-sfm-") as tmp:
         root = Path(tmp)
-        img_dir = root / "images"
-        img_dir.mkdir()
-        names = [f"{i:06d}.png" for i in range(n)]
-        for name, f in zip(names, feats):
-            if f.shape != (h, w):
-                raise InputError(f"sfm: frame {name} is {f.shape[1]}x{f.shape[0]}, the first is {w}x{h}")
-            cv2.imwrite(str(img_dir / name), f)
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = camera_model
-        reader.camera_params = _params_string(camera_model, params)
-        if mask is not None:
-            cv2.imwrite(str(root / "mask.png"), np.where(np.asarray(mask) > 0, 255, 0).astype(np.uint8))
-            reader.camera_mask_path = str(root / "mask.png")
-        ext = pycolmap.FeatureExtractionOptions()
-        ext.sift.max_num_features = cfg.max_features
-        ext.num_threads = cfg.threads
-        db = root / "database.db"
-        pycolmap.extract_features(db, img_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
-        t_feat = time.perf_counter()
-        match = pycolmap.FeatureMatchingOptions()
-        match.num_threads = cfg.threads
-        verify = pycolmap.TwoViewGeometryOptions()
-        verify.ransac.random_seed = cfg.seed
-        if n <= cfg.exhaustive_max:
-            pycolmap.match_exhaustive(db, matching_options=match, verification_options=verify,
-                                      device=pycolmap.Device.cpu)
-            matching = "exhaustive"
-        else:
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = cfg.sequential_overlap
-            pairing.quadratic_overlap = True
-            pycolmap.match_sequential(db, matching_options=match, pairing_options=pairing,
-                                      verification_options=verify, device=pycolmap.Device.cpu)
-            matching = f"sequential (overlap {cfg.sequential_overlap}, quadratic)"
+        db, img_dir, figures = _features_and_matches(root, feats, names, camera_model, params, cfg, mask)
         t_match = time.perf_counter()
         opts = pycolmap.IncrementalPipelineOptions()
         opts.num_threads = cfg.threads
@@ -184,15 +149,98 @@ def run_sfm(images, camera_model: str, params, refine: bool, cfg: SfmConfig | No
         out_dir.mkdir()
         recs = pycolmap.incremental_mapping(db, img_dir, out_dir, options=opts)
         t_map = time.perf_counter()
-    figures = {"frames": n, "matching": matching, "models": len(recs),
-               "features_s": round(t_feat - t0, 1), "matching_s": round(t_match - t_feat, 1),
-               "mapping_s": round(t_map - t_match, 1)}
+    figures = {**figures, "frames": n, "models": len(recs), "mapping_s": round(t_map - t_match, 1),
+               "total_s": round(t_map - t0, 1)}
     if not recs:
         nan = np.full((n, 4, 4), np.nan)
         return SfmResult(nan, np.zeros(n, bool), camera_model, np.asarray(params, np.float64),
                          np.zeros((0, 3)), np.zeros(0, np.uint8), [None] * n, figures=figures)
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
     return _result(rec, names, feats, camera_model, figures)
+
+
+def _features_and_matches(root: Path, feats, names, camera_model, params, cfg: SfmConfig, mask):
+    """SIFT features and verified matches of the feature images into ``root/database.db``."""
+    pycolmap = _pycolmap()
+    pycolmap.set_random_seed(cfg.seed)
+    t0 = time.perf_counter()
+    h, w = feats[0].shape
+    img_dir = root / "images"
+    img_dir.mkdir()
+    for name, f in zip(names, feats):
+        if f.shape != (h, w):
+            raise InputError(f"sfm: frame {name} is {f.shape[1]}x{f.shape[0]}, the first is {w}x{h}")
+        cv2.imwrite(str(img_dir / name), f)
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model
+    reader.camera_params = _params_string(camera_model, params)
+    if mask is not None:
+        cv2.imwrite(str(root / "mask.png"), np.where(np.asarray(mask) > 0, 255, 0).astype(np.uint8))
+        reader.camera_mask_path = str(root / "mask.png")
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.sift.max_num_features = cfg.max_features
+    ext.num_threads = cfg.threads
+    db = root / "database.db"
+    pycolmap.extract_features(db, img_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+    t_feat = time.perf_counter()
+    match = pycolmap.FeatureMatchingOptions()
+    match.num_threads = cfg.threads
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.ransac.random_seed = cfg.seed
+    if len(names) <= cfg.exhaustive_max:
+        pycolmap.match_exhaustive(db, matching_options=match, verification_options=verify,
+                                  device=pycolmap.Device.cpu)
+        matching = "exhaustive"
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = cfg.sequential_overlap
+        pairing.quadratic_overlap = True
+        pycolmap.match_sequential(db, matching_options=match, pairing_options=pairing,
+                                  verification_options=verify, device=pycolmap.Device.cpu)
+        matching = f"sequential (overlap {cfg.sequential_overlap}, quadratic)"
+    figs = {"matching": matching, "features_s": round(t_feat - t0, 1),
+            "matching_s": round(time.perf_counter() - t_feat, 1)}
+    return db, img_dir, figs
+
+
+def triangulate(images, pinhole, T_cw: np.ndarray, cfg: SfmConfig | None = None,
+                mask: np.ndarray | None = None) -> SfmResult:
+    """Points triangulated from feature matches of ``images`` with known poses ``T_cw`` [N,4,4] and a
+    fixed PINHOLE camera ``pinhole`` (fx, fy, cx, cy; OpenCV convention): COLMAP's point triangulator
+    (poses and intrinsics are not changed)."""
+    cfg = cfg or SfmConfig()
+    n = len(images)
+    if n < 2:
+        raise InputError(f"triangulate: need at least 2 posed frames, got {n}")
+    pycolmap = _pycolmap()
+    t0 = time.perf_counter()
+    feats = [feature_image(im, cfg.clahe_clip, cfg.clahe_tiles) for im in images]
+    names = [f"{i:06d}.png" for i in range(n)]
+    h, w = feats[0].shape
+    with tempfile.TemporaryDirectory(prefix="tomgs-tri-") as tmp:
+        root = Path(tmp)
+        db, img_dir, figures = _features_and_matches(root, feats, names, "PINHOLE", pinhole, cfg, mask)
+        with pycolmap.Database.open(db) as d:
+            db_images = d.read_all_images()
+        rec = pycolmap.Reconstruction()
+        p = _params_string("PINHOLE", pinhole).split(",")
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=1, model="PINHOLE", width=w, height=h,
+                                                        params=[float(v) for v in p]))
+        index = {nm: i for i, nm in enumerate(names)}
+        for im in db_images:
+            Ti = np.asarray(T_cw[index[im.name]], np.float64)
+            img = pycolmap.Image(name=im.name, keypoints=np.zeros((0, 2)), camera_id=1, image_id=im.image_id)
+            rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(np.ascontiguousarray(Ti[:3, :4])))
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = cfg.threads
+        opts.random_seed = cfg.seed
+        opts.extract_colors = False
+        out = root / "sparse"
+        out.mkdir()
+        rec = pycolmap.triangulate_points(rec, db, img_dir, out, options=opts, refine_intrinsics=False)
+    figures = {**figures, "frames": n, "total_s": round(time.perf_counter() - t0, 1)}
+    return _result(rec, names, feats, "PINHOLE", figures)
 
 
 def _result(rec, names, feats, camera_model, figures) -> SfmResult:
@@ -265,9 +313,16 @@ def sparse_depth(T_cw: np.ndarray, points_xyz: np.ndarray, uv: np.ndarray, ids: 
         interp = LinearNDInterpolator(uv, 1.0 / z, fill_value=0.0)
     except Exception:  # degenerate (collinear) point sets have no triangulation
         return depth, valid
-    gy, gx = np.mgrid[0:height, 0:width]
-    disp = interp(gx.ravel().astype(np.float64), gy.ravel().astype(np.float64)).reshape(height, width)
-    valid = (disp > 0) & (dist <= max_gap_px)
+    # the interpolant is evaluated at the centres of step x step blocks and resized, which puts each
+    # sample back at its own position (per-pixel evaluation took 0.7 s a frame at 320x256); inverse
+    # depth varies slowly between the sparse points
+    step = 4
+    gy, gx = np.mgrid[0:height:step, 0:width:step].astype(np.float64) + (step - 1) / 2.0
+    coarse = interp(gx.ravel(), gy.ravel()).reshape(gx.shape).astype(np.float32)
+    size = (gx.shape[1] * step, gx.shape[0] * step)
+    disp = cv2.resize(coarse, size, interpolation=cv2.INTER_LINEAR)[:height, :width]
+    zero = cv2.resize((coarse <= 0).astype(np.uint8), size, interpolation=cv2.INTER_NEAREST)[:height, :width] > 0
+    valid = (disp > 0) & ~zero & (dist <= max_gap_px)
     depth[valid] = (1.0 / disp[valid]).astype(np.float32)
     return depth, valid
 
