@@ -82,7 +82,7 @@ def test_observation_prune_only_newest_keyframes():
     st = AbsGSStrategy()
     n_obs = torch.tensor([0, 1, 5, 0, 2, 3])
     removed = st.prune_unobserved(m, None, n_obs, newest_kf_ids=[5, 6, 7])
-    assert removed == 2 and len(m) == 4                       # kf 7 with n_obs 0, 2 removed
+    assert removed.tolist() == [False, False, False, True, True, False] and len(m) == 4  # kf 7, n_obs 0 / 2
     assert m.kf_id.tolist() == [1, 1, 1, 7]
 
 

@@ -381,9 +381,8 @@ class Mapper:
             n_obs = torch.stack([self.vis[kk] for kk in self.window]).sum(0)
             newest = sorted(self.window)[-self.cfg.strategy.newest_keyframes:]
             keep_before = len(self.model)
-            recent = torch.isin(self.model.kf_id, torch.as_tensor(newest, dtype=torch.int64))
-            mask = recent & (n_obs < self.cfg.strategy.min_observations)
-            n = self.strategy.remove(self.model, self.opt, mask)
+            mask = self.strategy.prune_unobserved(self.model, self.opt, n_obs, newest)
+            n = int(mask.sum())
             if n:
                 for kk in self.vis:
                     if self.vis[kk].numel() == keep_before:

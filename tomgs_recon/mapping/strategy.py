@@ -238,13 +238,17 @@ class AbsGSStrategy:
                 "pruned_big": int((too_big_world | too_big_screen).sum()), "gaussians": len(model)}
 
     def prune_unobserved(self, model: GaussianModel, opt: torch.optim.Adam | None, n_obs: torch.Tensor,
-                         newest_kf_ids: list[int]) -> int:
-        """MonoGS observation-count prune: drop Gaussians made by ``newest_kf_ids`` seen by < 3 keyframes."""
+                         newest_kf_ids: list[int]) -> torch.Tensor:
+        """MonoGS observation-count prune: drop Gaussians made by ``newest_kf_ids`` seen by < 3 keyframes.
+
+        Returns the bool mask [N before] of the removed rows (callers re-index per-row state with it).
+        """
         if not newest_kf_ids or len(model) == 0:
-            return 0
+            return torch.zeros(len(model), dtype=torch.bool)
         recent = torch.isin(model.kf_id, torch.as_tensor(list(newest_kf_ids), dtype=torch.int64))
         mask = recent & (n_obs < self.cfg.min_observations)
-        return self.remove(model, opt, mask)
+        self.remove(model, opt, mask)
+        return mask
 
     # --- serialisation ------------------------------------------------------------------
     def state_dict(self) -> dict:
