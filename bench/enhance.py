@@ -4,7 +4,7 @@
 
 Frames: the real Fieldscale samples when present (resized for 320x256), else a synthetic scene
 with a hot object. OpenCV is limited to one thread; numpy here is single-threaded for these ops.
-Target (issue 3): Fieldscale <= 10 ms/frame at 640x512.
+Target: Fieldscale <= 10 ms/frame at 640x512.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ depth with a fraction ``--invalid`` of pixels marked high-error (random blobs), 
 (eq. 12–13) fills from the simulated disparity prior. Held-out protocol (MonoGS): every 5th frame not
 used as a mapping keyframe, rendered and compared with its enhanced frame (PSNR/SSIM in [0, 1]).
 
-Targets (issue 6): held-out PSNR >= 30 dB; mapping <= 10 min on 2 cores with the cpu backend.
+Targets: held-out PSNR >= 30 dB; mapping <= 10 min on 2 cores with the cpu backend.
 Timings on a shared machine are noisy.
 """
 from __future__ import annotations
@@ -108,7 +108,7 @@ def main() -> None:
                     help="add support views (photometric only) so that mapping views are at most this many "
                          "frames apart (`tomgs map --support-gap`; never on held-out candidates here)")
     ap.add_argument("--netd-mk", type=float, default=None,
-                    help="sensor temporal noise (NETD, mK) [default: SensorConfig's, 50 mK; 116 = session 1-6 bench]")
+                    help="sensor temporal noise (NETD, mK) [default: SensorConfig's, 50 mK; 116 = the earlier bench sensor]")
     ap.add_argument("--no-nuc", action="store_true", help="skip the scene-based NUC that `tomgs enhance` applies")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a MapConfig field (e.g. --set spawn_downsample=8, --set loss.lambda_ssim=0.1)")

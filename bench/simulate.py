@@ -3,7 +3,7 @@
 
     python bench/simulate.py [--frames 12] [--workers 0] [--scenes room,corridor,office]
 
-Target (issue 2 §5): 240 frames at 640x512 in a few minutes on 2 cores. Timings on a machine
+Target: 240 frames at 640x512 in a few minutes on 2 cores. Timings on a machine
 shared with other jobs are noisy; compare runs taken at the same time.
 """
 from __future__ import annotations

@@ -16,7 +16,7 @@ The tracker sees the locally normalised image of the NUC-corrected raw frames
 ``--tracking-image enhanced``, the enhanced frames; ``both`` runs each in the same process.
 ``--gain-jitter`` gives every 8-bit frame a random gain 0.8-1.2 and offset +-20 gray levels (8-bit
 AGC footage): the enhanced frames are jittered and the local image is made from them.
-Targets (issue 5): every frame posed, ATE <= 0.5 % (smooth) / 1 % (aggressive) of the path,
+Targets: every frame posed, ATE <= 0.5 % (smooth) / 1 % (aggressive) of the path,
 <= 0.2 s/frame on 2 cores, DSO lowering ATE or keyframe depth error.
 """
 from __future__ import annotations

@@ -5,7 +5,7 @@ Why: an 8-bit thermal frame is a *local*, per-frame tone mapping of the radiomet
 surface gets a different gray level in different frames, depending on what else is in the patch.
 A static map trained on such frames averages these changes and renders each view with smooth
 blotches of error. On the 240-frame bench, removing the smooth part of the held-out error
-(Gaussian sigma 16 px) raised PSNR from 25.9 to 28.0 dB (bench/RESULTS.md, session 6).
+(Gaussian sigma 16 px) raised PSNR from 25.9 to 28.0 dB (bench/RESULTS.md).
 
 Model (this project's addition; TOM-GS eq. (11) has no appearance term, MonoGS has a per-frame
 affine exposure ``exp(a) I + b``): keyframe ``k`` sees the map through

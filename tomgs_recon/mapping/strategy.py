@@ -9,7 +9,7 @@ AbsGS (TY424/AbsGS ``densify_and_prune``; docs/splatting.md §5.1):
 * **clone** Gaussians with mean signed grad ≥ 0.0002 whose largest scale ≤ percent_dense·extent;
 * **split** (into 2, samples from the Gaussian, scales / 1.6, parent removed) Gaussians with mean
   abs grad ≥ 0.0004 whose largest scale > percent_dense·extent;
-* **prune** opacity < 0.05 (issue value; AbsGS 0.005, MonoGS 0.7 at densify time) and oversized
+* **prune** opacity < 0.05 (the project's choice between AbsGS's 0.005 and MonoGS's 0.7 at densify time) and oversized
   Gaussians: screen radius > 20 px or world scale > 0.1·extent (AbsGS/MonoGS).
 
 MonoGS observation-count prune: Gaussians created by the newest keyframes of the window that fewer
@@ -35,7 +35,7 @@ class StrategyConfig:
     grad_threshold: float = 0.0002      # clone: mean signed 2-D grad (NDC) (AbsGS densify_grad_threshold)
     absgrad_threshold: float = 0.0004   # split: mean abs 2-D grad (NDC) (AbsGS densify_grad_abs_threshold)
     percent_dense: float = 0.01         # clone/split boundary × extent (3DGS/MonoGS 0.01; AbsGS 0.001)
-    min_opacity: float = 0.05           # prune below (issue 6)
+    min_opacity: float = 0.05           # prune below (project value; AbsGS 0.005, MonoGS 0.7)
     max_screen_radius: float = 20.0     # prune if max 2-D radius > 20 px (AbsGS/MonoGS size_threshold)
     max_world_scale: float = 0.1        # prune if max scale > 0.1 × extent (AbsGS/MonoGS)
     split_n: int = 2                    # AbsGS N=2
