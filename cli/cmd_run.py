@@ -39,7 +39,7 @@ def command(
     from rich.table import Table
 
     from tomgs_formats.workspace import Workspace
-    from tomgs_recon.stages.pipeline import PipelineConfig, run_pipeline, summary_rows
+    from tomgs_recon.stages.pipeline import PipelineConfig, headline, run_pipeline, summary_rows
 
     ov: dict[str, dict] = {
         "ingest": {"calib": str(calib) if calib else None, "topic": topic, "resize": resize, "fps": fps,
@@ -67,3 +67,5 @@ def command(
     console.print(table)
     total = sum(r.seconds for r in results if not r.skipped)
     console.print(f"total {total:.1f} s; workspace {ws}")
+    for line in headline(results):
+        console.print(line, highlight=False)

@@ -121,3 +121,28 @@ def summary_rows(results: list[StageResult]) -> list[tuple[str, str, str]]:
                          for k, v in r.figures.items() if not isinstance(v, (dict, list)))
         rows.append((r.name, "skipped" if r.skipped else f"{r.seconds:.1f} s", figs))
     return rows
+
+
+def headline(results: list[StageResult]) -> list[str]:
+    """The run's key lines: how the camera was calibrated, how many frames were posed (and how),
+    and the held-out image quality."""
+    figs = {r.name: r.figures for r in results}
+    out = []
+    ing = figs.get("ingest", {})
+    if "calibration" in ing:
+        out.append(f"camera: {ing['calibration']}")
+    tr = figs.get("track", {})
+    if tr:
+        n = tr.get("frames")
+        reg = tr.get("registered", (n - tr.get("failed_frames", 0)) if n else None)
+        how = tr.get("method", "flow") + (f" ({tr['method_reason']})" if tr.get("method_reason") else "")
+        if n:
+            out.append(f"posed: {reg}/{n} frames ({100 * reg / n:.0f} %) by {how}")
+    ev = figs.get("eval", {})
+    if isinstance(ev.get("psnr"), (int, float)):
+        out.append(f"held-out: PSNR {ev['psnr']:.2f} dB, SSIM {ev.get('ssim', float('nan')):.3f} on "
+                   f"{ev.get('n_renders', '?')} views never used for mapping")
+    elif "renders" in ev:
+        out.append(f"held-out: {ev['renders']}")
+    return out
+

@@ -171,7 +171,9 @@ def track_with_method(ws: Workspace, cfg, flow_work) -> dict:
         raise InputError("--from-colmap and --from-tum: give one of them")
     imported = cfg.from_colmap or cfg.from_tum
     if cfg.method == "flow" and not imported:
-        return {"method": "flow", **flow_work()}
+        figs = flow_work()
+        lost = figs.get("failed_frames", 0) / max(1, figs.get("frames", 1))
+        return {"method": "flow", "registered_fraction": round(1.0 - lost, 4), **figs}
     frames, camera, images, mask = _load(ws)
     usable = ~np.array([f.no_info for f in frames])
     if imported:
