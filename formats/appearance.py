@@ -40,7 +40,7 @@ def read_appearance(path: str | Path) -> AppearanceGrids:
     """Read and validate an appearance file; a malformed one raises InputError naming it."""
     path = Path(path)
     try:
-        with np.load(path) as z:
+        with np.load(path, allow_pickle=False) as z:
             g, f = z["grids"].astype(np.float32), z["frames"].astype(np.int64)
             cell, size = int(z["cell_px"]), z["image_size"].astype(np.int64)
     except (OSError, KeyError, ValueError) as e:

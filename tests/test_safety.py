@@ -223,6 +223,12 @@ def test_no_loader_runs_a_planted_pickle(tmp_path, monkeypatch):
     from tomgs_formats.depthmaps import read_depth
     with pytest.raises(InputError):
         read_depth(pri / "frame_0000.npy")
+    # appearance grids as a pickled object array
+    from tomgs_formats.appearance import read_appearance
+    app = tmp_path / "appearance.npz"
+    np.savez(app, grids=np.array([_Boom(str(marker))], dtype=object), frames=np.zeros(1, np.int64))
+    with pytest.raises(InputError):
+        read_appearance(app)
     assert not marker.exists()
 
 
