@@ -13,7 +13,10 @@ def command(
     ws: Path = typer.Argument(..., help="workspace folder"),
     kind: str = typer.Argument(..., help="colmap | ply | traj"),
     out: Path = typer.Argument(..., help="output folder (colmap) or file (ply, traj)"),
-    compact: bool = typer.Option(False, "--compact", help="ply: DC-only layout (17 floats)"),
+    layout: str = typer.Option("dc", "--layout", help="ply: dc (SH degree 0: viewers; graphdeco with sh_degree 0) "
+                               "| full (62-float graphdeco layout, zero higher SH bands and normals)"),
+    colormap: str = typer.Option("gray", "--colormap", help="ply: colour of the map's value: gray | inferno | "
+                                 "ironbow | magma | plasma | viridis | turbo"),
     fmt: str = typer.Option("tum", "--format", help="traj: tum | kitti"),
     include_frozen: bool = typer.Option(False, "--include-frozen", help="colmap: also export frozen (FFC) frames"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an OUT that tomgs did not write "
@@ -23,6 +26,6 @@ def command(
     from tomgs_formats.workspace import Workspace
     from tomgs_recon.stages.export import ExportConfig, run
 
-    cfg = ExportConfig(kind=kind, out=str(out), compact=compact, traj_format=fmt, include_frozen=include_frozen,
+    cfg = ExportConfig(kind=kind, out=str(out), layout=layout, colormap=colormap, traj_format=fmt, include_frozen=include_frozen,
                        overwrite=overwrite)
     print_result(run(Workspace(ws), cfg))

@@ -1,7 +1,8 @@
 """Independent readers used by several tests (written from the published layouts, not from
 the project's own writers): the classic COLMAP binary model (graphdeco's colmap_loader layout,
 docs/splatting.md §8) and a 3DGS PLY header check with the rules SuperSplat's parser applies
-(playcanvas ply.js: binary only, known type names only, no unknown header keywords)."""
+(playcanvas ply.js: binary only, known type names only, no unknown header keywords), and a
+loader with graphdeco 3DGS's property rules."""
 from __future__ import annotations
 
 import struct
@@ -90,3 +91,26 @@ def check_supersplat_header(path) -> dict:
     assert len(rest) in (0, 9, 24, 45), len(rest)
     size = {"float": 4, "double": 8}
     return {"n": n, "props": props, "header_bytes": end}
+
+
+def graphdeco_style_load(path, max_sh_degree: int) -> dict:
+    """Load a splat PLY by the rules graphdeco's 3DGS ``load_ply`` applies (docs/splatting.md §4):
+    positions, opacity and DC by exact name; ``f_rest_*``, ``scale_*`` and ``rot*`` collected by
+    name prefix (sorted by their index), the ``f_rest_*`` count asserted to be
+    3 * ((max_sh_degree + 1)^2 - 1); every other property is never looked at."""
+    import numpy as np
+    from plyfile import PlyData
+
+    el = PlyData.read(str(path)).elements[0]
+    names = [p.name for p in el.properties]
+    key = lambda s: int(s.split("_")[-1])  # noqa: E731
+    rest = sorted([n for n in names if n.startswith("f_rest_")], key=key)
+    assert len(rest) == 3 * (max_sh_degree + 1) ** 2 - 3, (len(rest), max_sh_degree)
+    scales = sorted([n for n in names if n.startswith("scale_")], key=key)
+    rots = sorted([n for n in names if n.startswith("rot")], key=key)
+    assert len(scales) == 3 and len(rots) == 4, (scales, rots)
+    col = lambda n: np.asarray(el[n], dtype=np.float32)  # noqa: E731
+    return {"xyz": np.stack([col("x"), col("y"), col("z")], 1), "opacity": col("opacity"),
+            "f_dc": np.stack([col(f"f_dc_{i}") for i in range(3)], 1),
+            "f_rest": np.stack([col(n) for n in rest], 1) if rest else np.zeros((el.count, 0), np.float32),
+            "scale": np.stack([col(n) for n in scales], 1), "rot": np.stack([col(n) for n in rots], 1)}

@@ -127,14 +127,18 @@ def test_export_colmap_loads_in_independent_reader(done_ws, tmp_path):
 
 
 def test_export_ply_passes_supersplat_rules(done_ws, tmp_path):
-    for compact, nprops in ((False, 62), (True, 14)):
-        p = tmp_path / f"s{int(compact)}.ply"
-        args = ["export", str(done_ws.root), "ply", str(p)] + (["--compact"] if compact else [])
+    from _independent_readers import graphdeco_style_load
+    from tomgs_formats.splat_ply import read_splat_ply
+
+    extra = sorted(read_splat_ply(done_ws.splats_ply)["extra"])
+    for layout, nprops, sh in (("full", 62, 3), ("dc", 14, 0)):
+        p = tmp_path / f"s_{layout}.ply"
+        args = ["export", str(done_ws.root), "ply", str(p), "--layout", layout, "--colormap", "inferno"]
         r = CliRunner().invoke(app, args)
         assert r.exit_code == 0, r.output
         info = check_supersplat_header(p)
-        assert len(info["props"]) == nprops
-        assert info["n"] == PlyData.read(str(p))["vertex"].count
+        assert len(info["props"]) == nprops + len(extra) and sorted(info["props"][nprops:]) == extra
+        assert info["n"] == PlyData.read(str(p))["vertex"].count == len(graphdeco_style_load(p, sh)["xyz"])
     r = CliRunner().invoke(app, ["export", str(done_ws.root), "traj", str(tmp_path / "t.kitti"), "--format", "kitti"])
     assert r.exit_code == 0 and np.loadtxt(tmp_path / "t.kitti").shape == (36, 12)
 

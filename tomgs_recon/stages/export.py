@@ -4,7 +4,10 @@
   ``OUT/images/<name>.png`` 3-channel 8-bit (their loaders break on 1-channel images) and
   ``OUT/sparse/0/`` (PINHOLE camera, one image per posed non-frozen frame, points3D from the map's
   Gaussians when a map exists, else from the tracker's sparse model).
-* ``ply OUT.ply``: the standard 62-float 3DGS PLY, or with ``compact`` the DC-only 17-float one.
+* ``ply OUT.ply``: the map's 3DGS PLY, SH degree 0 by default (``layout="full"``: the 62-float
+  graphdeco layout for loaders fixed at SH degree 3), its colour from one sequence-wide tone map of
+  the map's value (``colormap`` gray, inferno, ironbow, ...), the radiometric extra properties
+  (``counts``, ``kelvin``) and header comments kept.
 * ``traj OUT``: the trajectory as TUM (camera-to-world, with timestamps) or KITTI (N x 12).
 
 OUT is checked by :mod:`tomgs_formats.outputs` first: an export never replaces what tomgs did not
@@ -35,7 +38,8 @@ from tomgs_recon.stages.common import load_trajectory, read_enhanced
 class ExportConfig:
     kind: str                      # colmap | ply | traj
     out: str
-    compact: bool = False          # ply: DC-only layout
+    layout: str = "dc"             # ply: dc (SH degree 0, 14 floats + extras) | full (62-float graphdeco)
+    colormap: str = "gray"         # ply: colour of the map's value (gray | inferno | ironbow | magma | ...)
     traj_format: str = "tum"       # traj: tum | kitti
     max_points: int = 100_000      # colmap: cap on exported 3D points
     min_opacity: float = 0.5       # colmap: Gaussians below this opacity are not exported as points
@@ -88,11 +92,19 @@ def export_ply(ws: Workspace, cfg: ExportConfig) -> dict:
     if not ws.splats_ply.exists():
         raise MissingArtifactError(f"{ws.splats_ply}: missing (run `tomgs map` first)")
     check_output_file(cfg.out, cfg.overwrite)
+    from tomgs_recon.mapping.radiometry import COLORMAPS, colormap
+
+    if cfg.layout not in ("dc", "full"):
+        raise InputError(f"--layout {cfg.layout!r}: choose dc or full")
+    if cfg.colormap not in COLORMAPS:
+        raise InputError(f"--colormap {cfg.colormap!r}: choose from {', '.join(COLORMAPS)}")
     d = read_splat_ply(ws.splats_ply)
+    rgb = None if cfg.colormap == "gray" else colormap(d["gray"], cfg.colormap)
     write_splat_ply(cfg.out, d["means"], d["quats"], d["log_scales"], d["opacity_logits"], d["gray"],
-                    compact=cfg.compact)
-    return {"gaussians": int(len(d["means"])), "layout": "compact" if cfg.compact else "standard",
-            "out": cfg.out}
+                    layout=cfg.layout, rgb=rgb, extra=d["extra"],
+                    comments=d["comments"] + ([f"tomgs colormap: {cfg.colormap}"] if rgb is not None else []))
+    return {"gaussians": int(len(d["means"])), "layout": cfg.layout, "colormap": cfg.colormap,
+            "extra": sorted(d["extra"]), "out": cfg.out}
 
 
 def export_traj(ws: Workspace, cfg: ExportConfig) -> dict:
