@@ -34,7 +34,8 @@ class SelfCalibConfig:
     #   instead of DUNR's native 640 the focal came out 4 % high
     min_registered: float = 0.5       # SfM must register this share of the subset (and >= 5 frames)
     min_frame_std: float = 1.0        # counts: flatter frames (dead, lens cap) are left out of the subset
-    sfm: SfmConfig = field(default_factory=SfmConfig)
+    sfm: SfmConfig = field(default_factory=lambda: SfmConfig(max_features=2048))  # 2048 SIFT features:
+    #   matching ~4x cheaper than 4096; DUNR, 40 frames: focal 769.4 px (+0.3 %) vs 772.8 (+0.7 %)
 
 
 @dataclass
