@@ -109,6 +109,16 @@ class Workspace:
     def keyframes_json(self) -> Path:
         return self.tracking_dir / "keyframes.json"
 
+    def sparse_model_dir(self, component: int) -> Path:
+        """COLMAP model of tracking component ``component`` (0 = the main one, ``sparse_dir``)."""
+        return self.tracking_dir / "sparse" / str(int(component))
+
+    def component_trajectory(self, component: int) -> Path:
+        """TUM trajectory of tracking component ``component``; 0 is ``trajectory.txt`` itself."""
+        if int(component) == 0:
+            return self.trajectory_txt
+        return self.tracking_dir / "components" / str(int(component)) / "trajectory.txt"
+
     @property
     def tracking_depth_dir(self) -> Path:
         return self.tracking_dir / "depth"

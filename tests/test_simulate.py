@@ -17,7 +17,7 @@ from tomgs_recon.simulate.scene import SCENES
 from tomgs_recon.simulate.sensor import SensorConfig, fixed_pattern, sensor_frame, temperature_to_counts
 from tomgs_recon.simulate.sequence import radtan_distort, radtan_undistort
 from tomgs_recon.simulate.texture import fbm3
-from tomgs_recon.simulate.trajectory import MOTIONS, camera_path
+from tomgs_recon.simulate.trajectory import MOTIONS, camera_path, corridor_path_length
 
 W, H = 160, 128
 
@@ -82,8 +82,9 @@ def _reproject(s, i: int, j: int):
 
 @pytest.mark.parametrize("motion", MOTIONS)
 def test_geometric_consistency(motion):
-    s = simulate_sequence(small(frames=16, motion=motion, seed=5))
-    i, j = 0, (15 if motion == "smooth" else 8)
+    kw = dict(scene="corridor") if motion == "drive" else {}   # drive is a corridor motion
+    s = simulate_sequence(small(frames=16, motion=motion, seed=5, **kw))
+    i, j = 0, (15 if motion in ("smooth", "revisit") else 2 if motion == "drive" else 4 if motion == "pan" else 8)
     inside, z, zj, tj = _reproject(s, i, j)
     assert inside.mean() > 0.3
     vis = inside & (np.abs(zj - z) < 0.02 * z)
@@ -229,8 +230,10 @@ def test_textures_are_multiscale_smooth():
 def test_every_scene_and_motion_has_clearance(scene):
     t = np.arange(0, 8.0, 1 / 30)
     for motion in MOTIONS:
+        if motion == "drive" and scene != "corridor":
+            continue
         for seed in (0, 1, 7):
-            sc = build_scene(scene, seed, path_length=8.0 * 1.3)
+            sc = build_scene(scene, seed, path_length=corridor_path_length(motion, 8.0))
             T = camera_path(sc, motion, t, seed)
             assert sc.clearance(T[:, :3, 3]).min() > 0.3, (scene, motion, seed)
 

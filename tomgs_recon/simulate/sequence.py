@@ -15,7 +15,9 @@ import numpy as np
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera
 from tomgs_recon.simulate.layouts import build_scene
-from tomgs_recon.simulate.scene import SCENES, RayBundle, Scene, make_ray_bundle, ray_cast, surface_temperature
+from tomgs_recon.simulate.scene import (
+    SCENES, Box, Material, RayBundle, Scene, make_ray_bundle, ray_cast, surface_temperature,
+)
 from tomgs_recon.simulate.sensor import (
     FixedPattern, PriorConfig, SensorConfig, ffc_schedule, fixed_pattern, lowfreq_field, prior_affine,
     sensor_frame, simulate_prior,
@@ -32,7 +34,7 @@ class SimConfig:
     """What to simulate. Defaults: a 640x512 30 Hz room walk (Boson/A65-class sensor size)."""
 
     scene: str = "room"               # one of scene.SCENES
-    motion: str = "smooth"            # "smooth" | "aggressive"
+    motion: str = "smooth"            # one of trajectory.MOTIONS (smooth | aggressive | pan | drive | revisit)
     frames: int = 240
     width: int = 640
     height: int = 512
@@ -44,6 +46,9 @@ class SimConfig:
     t0: float = 0.0                   # timestamp of the first frame, seconds
     time_jitter: float = 0.0002       # s, uniform jitter of the frame times (strictly increasing)
     keep_temperature: bool = False    # also return the noise-free temperature images
+    moving_object: bool = False       # a warm box crossing the view on its own path (passing car)
+    blank: tuple[int, int] = (0, 0)   # (first frame, count): lens covered, a uniform 22 degC scene
+                                      # seen through the sensor (noise and fixed pattern remain)
     workers: int = 0                  # render threads (0 = min(2, CPUs)); output does not depend on it
     sensor: SensorConfig = field(default_factory=SensorConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
@@ -59,6 +64,10 @@ class SimConfig:
             raise InputError(f"--size must be at least 16x16, got {self.width}x{self.height}")
         if self.fps <= 0:
             raise InputError(f"fps must be positive, got {self.fps}")
+        if self.motion == "drive" and self.scene != "corridor":
+            raise InputError(f"motion 'drive' needs --scene corridor (got {self.scene!r})")
+        if self.blank[1] < 0 or self.blank[0] < 0:
+            raise InputError(f"blank range must be non-negative, got {self.blank}")
 
 
 @dataclass
@@ -149,6 +158,58 @@ def render_frame(scene: Scene, T_wc: np.ndarray, rays: RayBundle) -> tuple[np.nd
     return rays.to_image(temp), rays.to_image(t)
 
 
+MOVER_HALF = (0.45, 0.25, 0.3)      # m: half sizes of the moving object (a cart/car-like box)
+MOVER_FROM = (-1.2, 0.15, 2.2)       # its centre in the camera frame when it enters (m) ...
+MOVER_TO = (1.2, 0.15, 2.0)          # ... and when it leaves: it crosses the view left to right
+MOVER_WINDOW = (0.25, 0.75)          # fraction of the sequence during which it is in front
+
+
+def mover_poses(T_wc: np.ndarray) -> np.ndarray:
+    """World poses (N, 4, 4) of the moving object: during MOVER_WINDOW its centre slides from
+    MOVER_FROM to MOVER_TO in the frame of the camera at that time, spinning slowly about the
+    vertical, so it moves in the world unlike anything static; outside the window it is parked
+    far away (1e3 m, never in front of the scene)."""
+    n = len(T_wc)
+    a = np.clip((np.arange(n) / max(n - 1, 1) - MOVER_WINDOW[0]) / (MOVER_WINDOW[1] - MOVER_WINDOW[0]), 0, 1)
+    inside = (np.arange(n) / max(n - 1, 1) >= MOVER_WINDOW[0]) & (np.arange(n) / max(n - 1, 1) <= MOVER_WINDOW[1])
+    c_cam = np.asarray(MOVER_FROM)[None] * (1 - a[:, None]) + np.asarray(MOVER_TO)[None] * a[:, None]
+    c_w = np.einsum("nij,nj->ni", T_wc[:, :3, :3], c_cam) + T_wc[:, :3, 3]
+    out = np.tile(np.eye(4), (n, 1, 1))
+    yaw = 0.8 * a
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    out[:, :3, 3] = np.where(inside[:, None], c_w, 1e3)
+    return out
+
+
+def mover_scene(seed: int) -> Scene:
+    """A scene holding only the moving object (its walls far outside anything rendered)."""
+    mat = Material("mover", 38.0, noise_amp=1.5, noise_freq=3.0, grad=-2.0, lines=(0.3, 0.0, 0.12),
+                   line_width=0.03, line_dk=-3.0)
+    big = 1e4
+    return Scene("mover", np.full(3, -big), np.full(3, big), (0, 0, 0, 0, 0, 0),
+                 [Box((0.0, 0.0, 0.0), MOVER_HALF, 0.0, 1)],
+                 [], [Material("void", 20.0, noise_amp=0.0), mat], seed=int(seed))
+
+
+def render_with_mover(scene: Scene, T_wc: np.ndarray, rays: RayBundle, mover: Scene,
+                      T_wo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`render_frame` of ``scene`` with the object of ``mover`` at world pose ``T_wo``
+    (z-buffer composite; the object is ray cast in its own frame)."""
+    temp, z = render_frame(scene, T_wc, rays)
+    T_oc = np.linalg.inv(T_wo) @ T_wc
+    t, sid, local = ray_cast(mover, T_oc, rays)
+    hit = rays.to_image(((sid >= 6) & (t > 0)).astype(np.float32)) > 0.5
+    t_img = rays.to_image(t)
+    front = hit & (t_img < z)
+    if front.any():
+        o = T_oc[:3, 3].astype(np.float32)
+        world = o[None, :] + t[:, None] * (T_oc[:3, :3].astype(np.float32) @ rays.dirs).T
+        tm = rays.to_image(surface_temperature(mover, sid, local, world))
+        temp = np.where(front, tm, temp)
+        z = np.where(front, t_img, z)
+    return temp, z
+
+
 def _rng(seed: int, *key: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *key]))
 
@@ -196,8 +257,17 @@ def simulate_sequence(cfg: SimConfig, progress: Callable[[int], None] | None = N
             last = float(times[i])
         since_ffc[i] = float(times[i]) - last
 
+    mover = mover_scene(cfg.seed) if cfg.moving_object else None
+    T_wo = mover_poses(T_wc) if cfg.moving_object else None
+    b0, nb = cfg.blank
+
     def one(i: int) -> None:
-        temp, z = render_frame(scene, T_wc[i], rays)
+        if mover is not None:
+            temp, z = render_with_mover(scene, T_wc[i], rays, mover, T_wo[i])
+        else:
+            temp, z = render_frame(scene, T_wc[i], rays)
+        if b0 <= i < b0 + nb:          # lens covered: the sensor sees the cap, not the scene
+            temp = np.full_like(temp, 22.0)
         depth[i] = z
         if temps is not None:
             temps[i] = temp
@@ -241,6 +311,7 @@ def simulate_sequence(cfg: SimConfig, progress: Callable[[int], None] | None = N
         "path_m": round(float(step.sum()), 3),
         "depth_min_m": round(float(depth.min()), 3), "depth_median_m": round(float(np.median(depth[::4, ::4, ::4])), 3),
         "min_clearance_m": round(float(clear.min()), 3),
+        "moving_object": bool(cfg.moving_object), "blank": list(cfg.blank),
     }
     return SimSequence(raw=raw, depth=depth, T_wc=T_wc, timestamps=times, camera=camera, prior_disp=prior,
                        frozen=frozen, distortion=tuple(float(x) for x in dist), temperature=temps,

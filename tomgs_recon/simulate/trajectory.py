@@ -1,6 +1,12 @@
-"""Camera paths for the synthetic sequences: smooth (hand-held walk) and aggressive (fast pans,
-shake), as camera-to-world poses ``T_wc`` in the conventions of ``tomgs_recon.geometry.camera``
-(camera x right, y down, z forward; world z up).
+"""Camera paths for the synthetic sequences, as camera-to-world poses ``T_wc`` in the conventions
+of ``tomgs_recon.geometry.camera`` (camera x right, y down, z forward; world z up):
+
+* ``smooth`` (hand-held walk), ``aggressive`` (fast pans, shake);
+* ``pan``: a sustained yaw of ~100 deg/s with bursts peaking near 300 deg/s (a fast sweep of a
+  room, the case where dense flow loses its confidence), on the smooth walk's positions;
+* ``drive``: forward at vehicle speed (6 m/s) along the corridor (corridor scene only);
+* ``revisit``: the smooth walk out and back along the same path (the second half sees again
+  what the first half saw, in reverse order).
 
 Paths are sums of sinusoids with seed-dependent phases, so they are C-infinity smooth, bounded
 (they stay inside the free space of the scene) and deterministic per seed.
@@ -14,7 +20,7 @@ import numpy as np
 from tomgs_recon.errors import InputError
 from tomgs_recon.simulate.scene import Scene
 
-MOTIONS = ("smooth", "aggressive")
+MOTIONS = ("smooth", "aggressive", "pan", "drive", "revisit")
 
 
 @dataclass(frozen=True)
@@ -32,7 +38,13 @@ class MotionProfile:
 PROFILES = {
     "smooth": MotionProfile(1.0, 0.8, 0.35, 0.0, 0.0, 0.6),
     "aggressive": MotionProfile(2.2, 1.2, 1.1, 1.2, 0.006, 1.3),
+    "pan": MotionProfile(1.0, 0.0, 0.0, 0.3, 0.002, 0.6),
+    "drive": MotionProfile(1.0, 0.25, 0.5, 0.15, 0.004, 6.0),
+    "revisit": MotionProfile(1.0, 0.8, 0.35, 0.0, 0.0, 0.6),
 }
+PAN_BASE_DEG_S = 100.0       # sustained yaw rate of ``pan``
+PAN_PEAK_DEG_S = 300.0       # yaw rate at the top of each burst
+PAN_BURST_PERIOD_S = 1.6     # one burst per period (raised-cosine^8 shape, ~0.35 s wide)
 
 
 def profile(motion: str) -> MotionProfile:
@@ -44,6 +56,16 @@ def profile(motion: str) -> MotionProfile:
 def corridor_path_length(motion: str, duration: float) -> float:
     """Metres travelled along the corridor in ``duration`` seconds."""
     return profile(motion).corridor_speed * duration
+
+
+def pan_yaw(t: np.ndarray, phase: float = 0.0) -> np.ndarray:
+    """Yaw angle (rad) of the ``pan`` motion at times ``t`` (s from the start): the integral of a
+    rate of PAN_BASE_DEG_S plus bursts of raised-cosine^8 shape up to PAN_PEAK_DEG_S."""
+    grid = np.linspace(0.0, max(float(np.max(t)), 1e-3), 4001)
+    burst = np.cos(np.pi * (grid / PAN_BURST_PERIOD_S - phase)) ** 16      # = ((1 + cos) / 2)^8 shape
+    rate = np.deg2rad(PAN_BASE_DEG_S + (PAN_PEAK_DEG_S - PAN_BASE_DEG_S) * burst)
+    yaw = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(grid))])
+    return np.interp(t, grid, yaw)
 
 
 def look_rotation(forward: np.ndarray, roll: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -86,6 +108,10 @@ def camera_path(scene: Scene, motion: str, timestamps: np.ndarray, seed: int = 0
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 23]))
     t = np.asarray(timestamps, float) - float(timestamps[0])
     ph = rng.uniform(0, 2 * np.pi, 8)
+    if motion == "drive" and scene.name != "corridor":
+        raise InputError(f"motion 'drive' needs the corridor scene (got {scene.name!r})")
+    if motion == "revisit":      # out and back: the path reverses at half time
+        t = np.minimum(t, float(t[-1]) - t) if len(t) > 1 else t
     W, D, H = scene.hi - scene.lo
     if scene.name == "corridor":
         v = prof.corridor_speed
@@ -93,6 +119,8 @@ def camera_path(scene: Scene, motion: str, timestamps: np.ndarray, seed: int = 0
         y = 1.6 + v * t
         z = 1.45 + 0.06 * np.sin(0.9 * prof.speed_scale * t + ph[1])
         yaw = np.pi / 2 + 0.35 * prof.yaw_amp * np.sin(prof.yaw_freq * 1.2 * t + ph[2])
+        if motion == "pan":
+            yaw = np.pi / 2 + pan_yaw(t, ph[2] / (2 * np.pi))
         pitch = -0.06 + 0.06 * np.sin(0.5 * prof.yaw_freq * t + ph[3])
     else:
         s = prof.speed_scale
@@ -100,6 +128,8 @@ def camera_path(scene: Scene, motion: str, timestamps: np.ndarray, seed: int = 0
         y = D / 2 + 0.13 * D * np.sin(0.37 * s * t + ph[1])
         z = 1.35 + 0.12 * np.sin(0.6 * s * t + ph[2])
         yaw = ph[3] + prof.yaw_amp * np.sin(prof.yaw_freq * t + ph[4]) + 0.15 * prof.yaw_freq * t
+        if motion == "pan":
+            yaw = ph[3] + pan_yaw(t, ph[4] / (2 * np.pi))
         pitch = -0.12 + 0.1 * np.sin(0.5 * prof.yaw_freq * t + ph[5])
     roll = 0.03 * np.sin(0.7 * t + ph[6])
     fwd = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], axis=1)

@@ -9,11 +9,19 @@ tracks on the 8-bit enhanced frames instead. The enhanced frames give the points
 Reads ``WS/raw/``, ``WS/enhanced/``, ``WS/frames.json`` (timestamps, frozen flags),
 ``WS/camera.json``, the optional ``WS/priors/`` (DSO layer) and ``WS/mask.png``. Writes, atomically:
 
-* ``trajectory.txt`` -- TUM, camera-to-world, every frame, the input timestamps;
-* ``sparse/0/`` -- COLMAP model (PINHOLE working camera, one image per frame named like its
-  enhanced file, points3D from subsampled multi-view-consistent keyframe depths, gray colours);
-* ``keyframes.json`` -- ``{"keyframes": [{"index", "name", "timestamp", "consistent_fraction"}],
-  "failures": [...], "restarts": [frame, ...]}`` (frames where a new segment started);
+* ``trajectory.txt`` -- TUM, camera-to-world, the input timestamps: every frame of the main
+  component (all frames unless tracking split, see below);
+* ``sparse/0/`` -- COLMAP model (PINHOLE working camera, one image per frame of the main component
+  named like its enhanced file, points3D from subsampled multi-view-consistent keyframe depths);
+* ``keyframes.json`` -- ``{"keyframes": [{"index", "name", "timestamp", "component",
+  "consistent_fraction"}] (main component), "failures": [...], "restarts": [frame, ...]`` (frames
+  where a new segment started), ``"links": [{"frame", "to_frame", "inliers", "scale", "rms"}]``
+  (restarted segments relocalised against an earlier keyframe), ``"components": [{"id", "frames",
+  "first", "last", "keyframes", "trajectory", "model"}]``, ``"frame_component"`` (one per frame,
+  -1 = not posed), ``"other_keyframes"`` and ``"unregistered"`` (frames outside the main component:
+  map, render and eval leave them out)}``;
+* when segments could not be linked, ``components/N/trajectory.txt`` and ``sparse/N/`` for each
+  component N >= 1, ordered by size, each with its own origin and scale (as COLMAP's several models);
 * ``depth/NNNNNN.npy`` keyframe z-depth at working resolution (+ preview) and
   ``NNNNNN_valid.png`` its multi-view-consistency mask (255 = consistent).
 """
@@ -113,11 +121,14 @@ def _load_prior(ws: Workspace, n: int, shape) -> np.ndarray | None:
     return to_disparity(maps, meta["kind"])
 
 
-def keyframe_points(result: TrackResult, camera, images: np.ndarray, stride: int):
-    """World points + gray values from subsampled consistent keyframe depths."""
+def keyframe_points(result: TrackResult, camera, images: np.ndarray, stride: int, select=None):
+    """World points + gray values from subsampled consistent keyframe depths (of the keyframes
+    where ``select`` (K,) is True, default all)."""
     T_wc = camera_to_world(result.T_cw[result.keyframes])
     pts, gray = [], []
     for k, f in enumerate(result.keyframes):
+        if select is not None and not select[k]:
+            continue
         d = result.kf_depth[k][::stride, ::stride]
         v = result.kf_valid[k][::stride, ::stride] & (d > 0)
         if not v.any():
@@ -146,6 +157,7 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
         inputs.append(ws.priors_dir)
     if ws.mask_png.exists():
         inputs.append(ws.mask_png)
+    inputs += [p for p in (cfg.from_colmap, cfg.from_tum) if p]
     outputs = [ws.trajectory_txt, ws.sparse_dir, ws.keyframes_json, ws.tracking_depth_dir]
 
     def work() -> dict:  # --method / --from-* dispatch; flow_work is the flow tracker
@@ -156,7 +168,6 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
         frames, camera, images, mask = _load(ws)
         prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.use_prior else None
         ts = np.array([f.timestamp for f in frames])
-    inputs += [p for p in (cfg.from_colmap, cfg.from_tum) if p]
         frozen = np.array([f.no_info for f in frames])  # frozen or dropout: interpolated only
         with Progress(TextColumn("track {task.fields[phase]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                       TimeElapsedColumn(), transient=True) as prog:
@@ -166,22 +177,45 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
             res = track_sequence(seen, camera, ts, frozen, prior, mask, tcfg,
                                  progress=lambda ph, i, n: prog.update(task, completed=i, phase=ph))
         names = [f"{frame_stem(f.index)}.png" for f in frames]
-        xyz, gray = keyframe_points(res, camera, images, max(1, cfg.point_stride))
+        n = len(frames)
+        fcomp = np.zeros(n, np.int64) if res.frame_component is None else res.frame_component
+        kcomp = np.zeros(len(res.keyframes), np.int64) if res.kf_component is None else res.kf_component
+        n_comp = int(kcomp.max()) + 1 if len(kcomp) else 1
+        xyz, gray = keyframe_points(res, camera, images, max(1, cfg.point_stride), kcomp == 0)
+        comps = []
         with atomic_dir(ws.tracking_dir) as tmp:
-            write_tum(tmp / ws.trajectory_txt.name, ts, camera_to_world(res.T_cw))
-            write_colmap_model(tmp / "sparse" / "0", camera, names, res.T_cw, xyz, gray, text=cfg.text)
+            # one trajectory + COLMAP model per component (own origin and scale, as COLMAP's
+            # sparse/N); trajectory.txt and sparse/0 hold the main one
+            for c in range(n_comp):
+                sel = np.flatnonzero(fcomp == c)
+                traj = tmp / ws.component_trajectory(c).relative_to(ws.tracking_dir)
+                traj.parent.mkdir(parents=True, exist_ok=True)
+                write_tum(traj, ts[sel], camera_to_world(res.T_cw[sel]))
+                pts = (xyz, gray) if c == 0 else keyframe_points(res, camera, images, max(1, cfg.point_stride),
+                                                                 kcomp == c)
+                write_colmap_model(tmp / ws.sparse_model_dir(c).relative_to(ws.tracking_dir), camera,
+                                   [names[i] for i in sel], res.T_cw[sel], *pts, text=cfg.text)
+                comps.append({"id": c, "frames": int(len(sel)), "first": int(sel[0]), "last": int(sel[-1]),
+                              "keyframes": [int(f) for f in res.keyframes[kcomp == c]],
+                              "trajectory": ws.component_trajectory(c).relative_to(ws.tracking_dir).as_posix(),
+                              "model": ws.sparse_model_dir(c).relative_to(ws.tracking_dir).as_posix()})
             ddir = tmp / ws.tracking_depth_dir.name
             ddir.mkdir()
-            kfs = []
+            kfs, others = [], []
             for k, f in enumerate(res.keyframes.tolist()):
                 stem = frame_stem(f)
                 write_depth(ddir / f"{stem}.npy", res.kf_depth[k])
                 write_png(ddir / f"{stem}_valid.png", (res.kf_valid[k] * 255).astype(np.uint8))
-                kfs.append({"index": int(f), "name": names[f], "timestamp": float(ts[f]),
-                            "consistent_fraction": round(float(res.kf_valid[k].mean()), 4)})
+                (kfs if kcomp[k] == 0 else others).append(
+                    {"index": int(f), "name": names[f], "timestamp": float(ts[f]), "component": int(kcomp[k]),
+                     "consistent_fraction": round(float(res.kf_valid[k].mean()), 4)})
             doc = {"keyframes": kfs, "failures": [{"first": a, "last": b, "reason": r}
                                                   for a, b, r in res.failures],
                    "restarts": list(res.figures.get("restarts", [])),
+                   "links": list(res.figures.get("links", [])),
+                   "components": comps, "frame_component": [int(c) for c in fcomp],
+                   "other_keyframes": others,
+                   "unregistered": [int(i) for i in np.flatnonzero(fcomp != 0)],
                    "working_camera": camera.to_dict()}
             write_text_atomic(tmp / ws.keyframes_json.name, json.dumps(doc, indent=1))
         figs = dict(res.figures)
@@ -192,11 +226,18 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
             for a, b, r in res.failures:
                 console.print(f"[yellow]track: tracking failure in frames {a}-{b}: {r} "
                               "(poses there are interpolated)[/yellow]", highlight=False)
-            for t in res.figures.get("restarts", []):
-                console.print(f"[yellow]track: tracking restarted at frame {t} in a new segment: "
-                              "poses after it are consistent among themselves, but their offset "
-                              "and scale relative to the earlier frames come from the motion "
-                              "model only[/yellow]", highlight=False)
+            for ln in res.figures.get("links", []):
+                console.print(f"[yellow]track: the segment restarted before frame {ln['frame']} was "
+                              f"relocalised against keyframe {ln['to_frame']} ({ln['inliers']} PnP inliers) "
+                              "and optimised with the earlier frames[/yellow]", highlight=False)
+        if n_comp > 1:
+            from rich.console import Console
+            Console(stderr=True).print(
+                f"[yellow]track: the sequence splits into {n_comp} components that could not be "
+                f"linked; trajectory.txt and sparse/0 hold the main one ({comps[0]['frames']} of {n} "
+                "frames), the others are in " + ", ".join(c["trajectory"] for c in comps[1:])
+                + " (each with its own origin and scale); "
+                f"{int((fcomp < 0).sum())} frames between them are not posed[/yellow]", highlight=False)
         return figs
 
     return run_stage(ws, "track", asdict(cfg), inputs=inputs, outputs=outputs, work=work, force=force)

@@ -6,6 +6,10 @@ from temporal edges (|i - j| <= radius) and proximity edges (frame distance < ``
 increasing distance with non-maximum suppression of radius ``nms``, at most ``max_factor_mult * K``
 edges), and ``steps1`` then ``steps2`` updates run with the backend damping (lm 1e-5, ep 1e-2),
 alternating DBA and the DSO step when priors exist.
+
+With ``components`` (one id per keyframe position: segments the frontend could not relocalise
+against each other) proximity edges stay inside a component: keyframes of unlinked components
+are in unrelated gauges, and an edge chosen by their frame distance would glue them by chance.
 """
 from __future__ import annotations
 
@@ -47,10 +51,13 @@ def rescale_mean_disparity(graph: FactorGraph) -> float:
     return s
 
 
-def proximity_pairs(graph: FactorGraph, cfg: BackendConfig) -> list[tuple[int, int]]:
-    """Temporal + proximity edge pairs (positions, i < j) for the global graph."""
+def proximity_pairs(graph: FactorGraph, cfg: BackendConfig,
+                    components: list[int] | None = None) -> list[tuple[int, int]]:
+    """Temporal + proximity edge pairs (positions, i < j) for the global graph, none between
+    keyframes of different ``components`` (when given)."""
     K = graph.K
-    pairs = [(i, j) for i in range(K) for j in range(i + 1, min(K, i + cfg.radius + 1))]
+    comp = np.zeros(K, np.int64) if components is None else np.asarray(components, np.int64)
+    pairs = [(i, j) for i in range(K) for j in range(i + 1, min(K, i + cfg.radius + 1)) if comp[i] == comp[j]]
     if K <= cfg.radius + 1:
         return pairs
     ii, jj = torch.triu_indices(K, K, offset=cfg.radius + 1)
@@ -66,19 +73,20 @@ def proximity_pairs(graph: FactorGraph, cfg: BackendConfig) -> list[tuple[int, i
         if float(d[o]) >= thresh or len(pairs) >= limit:
             break
         i, j = int(ii[o]), int(jj[o])
-        if sup[i, j]:
+        if sup[i, j] or comp[i] != comp[j]:
             continue
         pairs.append((i, j))
         sup[max(0, i - cfg.nms):i + cfg.nms + 1, max(0, j - cfg.nms):j + cfg.nms + 1] = True
     return pairs
 
 
-def global_ba(graph: FactorGraph, cfg: BackendConfig, progress=None) -> dict:
+def global_ba(graph: FactorGraph, cfg: BackendConfig, progress=None,
+              components: list[int] | None = None) -> dict:
     """Run the backend on ``graph`` in place; returns figures."""
     if not cfg.enabled or graph.K < 3:
         return {"backend_edges": 0}
     rescale_mean_disparity(graph)
-    pairs = proximity_pairs(graph, cfg)
+    pairs = proximity_pairs(graph, cfg, components)
     old = set(graph.edges) | set(graph.inactive)
     graph.inactive = {}
     graph.edges = []

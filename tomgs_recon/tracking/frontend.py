@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
+from tomgs_recon.tracking import features as ft
 from tomgs_recon.tracking.ba import motion_only_ba
 from tomgs_recon.tracking.graph import BAOptions, FactorGraph
 from tomgs_recon.tracking.projective import frame_distance, projective_transform
@@ -66,6 +67,21 @@ class FrontendConfig:
     ba: BAOptions = field(default_factory=BAOptions)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)  # essential-matrix start of
                                    # each segment's second keyframe (project addition, two_view.py)
+    features: ft.FeatureConfig = field(default_factory=ft.FeatureConfig)  # sparse-feature pose
+                                   # seeds and relocalisation (features.py, project addition)
+    feature_seed: bool = True      # a failed motion-model guess is retried from the feature pose
+    link_keyframes: int = 6        # a new segment tries to relocalise its first this many keyframes
+                                   # against the earlier ones (0 = never: segments stay apart)
+    link_candidates: int = 30      # earlier keyframes matched per try (the last 10 before the loss
+                                   # plus evenly spread others)
+    link_iters: int = 4            # updates of the new segment against the linked keyframe
+    verify_ratio: float = 0.1      # a new keyframe needs this fraction of the recent keyframes'
+                                   # median count of descriptor matches with their predecessor
+                                   # (and verify_min_matches): dense flow accepted frames of a
+                                   # covered lens (sensor noise, 4-10 matches against 70-160 for
+                                   # the scene at 160x128; a box crossing 40 % of the view: 12-22;
+                                   # project measurement). 0 = no check
+    verify_min_matches: int = 10
 
 
 @dataclass
@@ -89,6 +105,8 @@ class FrontendResult:
     frames_skipped_motion: int = 0
     restarts: list = field(default_factory=list)   # frames where a new segment was started
     two_view: list = field(default_factory=list)   # second keyframes started from the essential matrix
+    feature_seeds: list = field(default_factory=list)  # keyframes whose accepted start was the feature pose
+    links: list = field(default_factory=list)      # relocalisations: dict(frame, to_frame, inliers, scale)
 
 
 def texture_score(image: np.ndarray, grad_ref: float = 3.0, sigma: float = 2.0) -> float:
@@ -113,6 +131,14 @@ class Frontend:
         self.failed_in_row = 0          # consecutive failed keyframe candidates
         self.pending = None             # (frame, image, prior, pose) of a restart anchor
         self.kf_texture: list[float] = []  # texture_score of accepted keyframes (reference)
+        self.images: dict[int, np.ndarray] = {}   # slot -> tracking image (features on demand)
+        self._feats: dict[int, ft.Features] = {}
+        self.segment_of: dict[int, int] = {}      # slot -> segment id
+        self.segment_id = 0
+        self.parent: dict[int, int] = {}          # segment -> segment it was linked to
+        self.K_px = ft.grid_to_pixel_intrinsics(graph.intr.tolist())
+        self.match_counts: list[int] = []         # matches of accepted keyframes with their predecessor
+        self._cand_feats: tuple[int, ft.Features] | None = None   # (frame, features) of the candidate
         self.result = FrontendResult()
         self.s = graph.w / cfg.reference_grid_width if cfg.reference_grid_width else 1.0
 
@@ -164,6 +190,7 @@ class Frontend:
         if g.K == 0:
             disp = torch.ones(g.h, g.w, dtype=torch.float64)
             g.add_keyframe(t, image, torch.eye(4, dtype=torch.float64), disp, prior)
+            self._register(g.slots[-1], image)
             self.kf_texture.append(texture_score(image))
             return True
         res = self._candidate(t, image, prior)
@@ -171,6 +198,8 @@ class Frontend:
             if res == "ok":
                 self.failed_in_row, self.pending = 0, None
                 self.kf_texture.append(texture_score(image))
+                self._register(g.slots[-1], image)
+                self._maybe_link()
             return res == "ok"
         self.failed_in_row += 1
         if not self.fail.restart_after or self.failed_in_row < self.fail.restart_after:
@@ -182,6 +211,7 @@ class Frontend:
             return False
         if self.pending is not None and self._restart(t, image, prior):
             self.kf_texture.append(tex)
+            self._maybe_link()
             return True
         self.pending = (t, image, prior, self._motion_model())
         return False
@@ -197,6 +227,8 @@ class Frontend:
         n_fail = len(self.result.failures)
         ok = self._candidate(t, image, prior, force=True) == "ok"
         del self.result.failures[n_fail:]
+        if ok:
+            self._register(g.slots[-1], image)
         return ok
 
     def _candidate(self, t: int, image: np.ndarray, prior, force: bool = False) -> str:
@@ -210,16 +242,24 @@ class Frontend:
         if motion < cfg.filter_thresh * self.s and not force and not long_gap:
             self.result.frames_skipped_motion += 1
             return "skip"
+        n_match, reason = self._verify(t, image)
+        if reason is not None:      # the image itself does not match: no start can help
+            self.result.failures.append((int(g.frames[-1]), int(t), reason))
+            return "fail"
         saved = self._snapshot()
         motion_pose = self._motion_model()
         if g.K - self.segment_start == 1 and self._two_view_start(t, image, prior, saved):
+            self._count(n_match)
             return "ok"
+        # the feature pose follows the motion model: when dense flow from the constant-velocity
+        # guess collapsed (fast pan, gap, moving object), descriptor matches do not need a guess
         guesses = [lambda: motion_pose,
+                   lambda: self._feature_pose(t, image, motion_pose) if cfg.feature_seed else None,
                    lambda: self._flow_pose(motion_pose) if cfg.flow_init else None,
                    lambda: g.poses[-1].clone()]
         reason = None
         tries = 0
-        for guess in guesses:
+        for n, guess in enumerate(guesses):
             pose = guess()      # evaluated lazily, after the state of a failed try is restored
             if pose is None:
                 continue
@@ -228,6 +268,9 @@ class Frontend:
             reason = self._process_new(extra_iters=cfg.init_iters if tries else 0)
             tries += 1
             if reason is None:
+                if n == 1:
+                    self.result.feature_seeds.append(int(t))
+                self._count(n_match)
                 return "ok"
             self._restore(saved)
         self.result.failures.append((int(g.frames[-1]), int(t), reason))
@@ -247,10 +290,14 @@ class Frontend:
         saved = self._snapshot()
         ta, img_a, prior_a, pose_a = self.pending
         g.add_keyframe(ta, img_a, pose_a, self._init_disp(), prior_a)
+        self.images[g.slots[-1]] = img_a        # verification of t matches against the anchor
         self.segment_start, self.initialized = g.K - 1, False
         if self._candidate(t, image, prior, force=True) == "ok":
             self.result.restarts.append(int(ta))
             self.failed_in_row, self.pending = 0, None
+            self.segment_id += 1
+            self._register(g.slots[-2], img_a)
+            self._register(g.slots[-1], image)
             return True
         self._restore(saved)
         self.result.failures.pop()      # t's failure against the lost map is already recorded
@@ -283,6 +330,142 @@ class Frontend:
             return True
         self._restore(saved)
         return False
+
+    # --- sparse features: pose seeds and relocalisation ------------------------------------
+    def _register(self, slot: int, image: np.ndarray) -> None:
+        self.images[slot] = image
+        self.segment_of[slot] = self.segment_id
+        if self._cand_feats is not None and self._cand_feats[1] is not None and slot not in self._feats \
+                and self.g.frames[self.g.slots.index(slot)] == self._cand_feats[0]:
+            self._feats[slot] = self._cand_feats[1]
+
+    def _features(self, slot: int) -> ft.Features:
+        if slot not in self._feats:
+            self._feats[slot] = ft.detect(self.images[slot], self.cfg.features, self.g.mask)
+        return self._feats[slot]
+
+    def _frame_features(self, t: int, image: np.ndarray) -> ft.Features:
+        if self._cand_feats is None or self._cand_feats[0] != t:
+            self._cand_feats = (t, ft.detect(image, self.cfg.features, self.g.mask))
+        return self._cand_feats[1]
+
+    def _count(self, n: int | None) -> None:
+        """Keep an accepted keyframe's match count as reference unless it is weak itself (below
+        half the reference): weak keyframes would lower the bar for the next ones."""
+        if n is not None and (not self.match_counts or n >= 0.5 * float(np.median(self.match_counts[-20:]))):
+            self.match_counts.append(n)
+
+    def _verify(self, t: int, image: np.ndarray) -> tuple[int | None, str | None]:
+        """``(matches, reason)``: descriptor matches of candidate ``t`` with the newest keyframe,
+        and the divergence reason when they are too few (see ``verify_ratio``), else None."""
+        g = self.g
+        fcfg = self.cfg.features
+        if not self.cfg.verify_ratio or not fcfg.enabled or g.slots[-1] not in self.images:
+            return None, None
+        fa, fb = self._features(g.slots[-1]), self._frame_features(t, image)
+        ia, ib = ft.match(fa, fb, fcfg, fcfg.count_ratio)
+        n = ft.count_consistent(fa.pts[ia], fb.pts[ib], self.K_px, fcfg, few=3 * self.cfg.verify_min_matches)
+        recent = self.match_counts[-20:]
+        floor = self.cfg.verify_min_matches
+        need = max(floor, self.cfg.verify_ratio * float(np.median(recent))) if recent else floor
+        if n < need:
+            return n, f"no verified feature matches ({n} < {need:.0f})"
+        return n, None
+
+    def root(self, segment: int) -> int:
+        """The segment that ``segment`` was (transitively) linked to; itself when unlinked."""
+        while segment in self.parent:
+            segment = self.parent[segment]
+        return segment
+
+    def components(self) -> list[int]:
+        """Component id (root segment) of every keyframe position."""
+        return [self.root(self.segment_of.get(sl, 0)) for sl in self.g.slots]
+
+    def _feature_pose(self, t: int, image: np.ndarray, motion_pose: torch.Tensor) -> torch.Tensor | None:
+        """Pose of the candidate from feature matches with the newest keyframe
+        (:func:`features.relative_pose`: rotation first, the keyframe's depths give the
+        translation's length, the motion model's step length when they cannot); None when
+        the matches do not verify."""
+        g = self.g
+        fcfg = self.cfg.features
+        if not fcfg.enabled or g.slots[-1] not in self.images:
+            return None
+        rel = (motion_pose @ se3_inv(g.poses[-1])).numpy()
+        est = ft.relative_pose(self._features(g.slots[-1]), self._frame_features(t, image),
+                               g.disps[-1].numpy(), self.K_px, fcfg, speed=float(np.linalg.norm(rel[:3, 3])))
+        if est is None:
+            return None
+        return torch.from_numpy(est[0]) @ g.poses[-1]
+
+    def _maybe_link(self) -> None:
+        """While the current segment is young and unlinked, try to relocalise its newest keyframe."""
+        g = self.g
+        seg = self.segment_id
+        if (seg == 0 or seg in self.parent or not self.cfg.link_keyframes or not self.cfg.features.enabled
+                or g.K - self.segment_start > self.cfg.link_keyframes):
+            return
+        self._link(g.K - 1)
+
+    def _link(self, k: int) -> bool:
+        """Relocalise keyframe position ``k`` of the current segment against the earlier
+        keyframes: feature matches lifted to 3-D with the earlier keyframe's depths, PnP RANSAC,
+        the similarity between the two segments (:func:`features.sim3_between`). On success the
+        whole segment is moved into the earlier world and gauge, an edge pair joins ``k`` and the
+        matched keyframe, ``link_iters`` updates refine the segment against it, and the segment
+        joins that component; a diverging refinement undoes everything."""
+        g = self.g
+        fcfg = self.cfg.features
+        lo = self.segment_start
+        if lo == 0 or g.slots[k] not in self.images:
+            return False
+        last = list(range(max(0, lo - 10), lo))
+        rest = [p for p in range(0, max(0, lo - 10))]
+        n_more = max(0, self.cfg.link_candidates - len(last))
+        if len(rest) > n_more:
+            rest = [rest[int(i)] for i in np.linspace(0, len(rest) - 1, n_more)] if n_more else []
+        fb = self._features(g.slots[k])
+        if len(fb) < fcfg.min_inliers:
+            return False
+        best = None
+        for p in reversed(rest + last):
+            if g.slots[p] not in self.images:
+                continue
+            fa = self._features(g.slots[p])
+            X, ok = ft.lift(fa.pts, g.disps[p].numpy(), self.K_px)
+            T_wc_p = se3_inv(g.poses[p]).numpy()
+            Xw = X @ T_wc_p[:3, :3].T + T_wc_p[:3, 3]
+            r = ft.locate(fa, Xw, ok, fb, self.K_px, fcfg)
+            if r is not None and (best is None or r[3].sum() > best[1][3].sum()):
+                best = (p, r, Xw)
+        if best is None:
+            return False
+        p, (T_old, ia, ib, inl), Xw = best
+        Xn, okn = ft.lift(fb.pts[ib[inl]], g.disps[k].numpy(), self.K_px)
+        T_wc_k = se3_inv(g.poses[k]).numpy()
+        Xn_w = Xn @ T_wc_k[:3, :3].T + T_wc_k[:3, 3]
+        sim = ft.sim3_between(Xw[ia[inl]][okn], Xn_w[okn], T_old, g.poses[k].numpy(), fcfg)
+        if sim is None:
+            return False
+        s, R, t = sim
+        saved = self._snapshot()
+        seg = slice(lo, g.K)
+        g.poses = g.poses.clone()
+        g.poses[seg] = torch.from_numpy(ft.apply_sim3(g.poses[seg].numpy(), s, R, t))
+        g.disps = g.disps.clone()
+        g.disps[seg] = g.disps[seg] / s
+        g.theta, g.gamma = g.theta.clone(), g.gamma.clone()
+        g.theta[seg], g.gamma[seg] = g.theta[seg] / s, g.gamma[seg] / s
+        g.add_edges([(k, p), (p, k)])
+        info = g.update(self.cfg.link_iters, lo, g.K, self.cfg.ba)   # the anchor may move too
+        if info is None or not np.isfinite(info.rms_after) or info.rms_after > self.fail.max_rms:
+            self._restore(saved)
+            return False
+        self.parent[self.segment_id] = self.root(self.segment_of[g.slots[p]])
+        self.result.links.append({"frame": int(g.frames[k]), "to_frame": int(g.frames[p]),
+                                  "inliers": int(inl.sum()), "scale": round(float(s), 4),
+                                  "rms": round(float(info.rms_after), 4)})
+        return True
 
     def _flow_pose(self, guess: torch.Tensor) -> torch.Tensor | None:
         """Pose of the candidate frame fitted (motion-only eq. 2 against the last keyframe, its

@@ -61,6 +61,10 @@ class TrackResult:
     figures: dict
     failures: list = field(default_factory=list)  # [(first_frame, last_frame, reason)]
     kf_disp_grid: np.ndarray | None = None        # (K, h, w) 1/8-grid disparity
+    # connected components (see :func:`frame_components`): 0 is the one with the most frames;
+    # frames of -1 are not posed (lost between two components that could not be linked)
+    kf_component: np.ndarray | None = None        # (K,) component of each keyframe
+    frame_component: np.ndarray | None = None     # (N,) component of each frame, -1 = not posed
 
 
 def make_operator(cfg: TrackerConfig) -> UpdateOperator:
@@ -112,6 +116,36 @@ def _ranges(frames: list[int]) -> list[tuple[int, int]]:
         else:
             out.append([f, f])
     return [(a, b) for a, b in out]
+
+
+def frame_components(kf_frames: np.ndarray, kf_comp: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(kf_component, frame_component)`` relabelled so that 0 has the most frames.
+
+    A frame between two keyframes of one component belongs to it (interpolated or refined
+    there); a frame before the first / after the last keyframe to the nearest keyframe's; a
+    frame between keyframes of different components to neither (-1): no pose of it is in a
+    gauge that either side can vouch for."""
+    kf_frames = np.asarray(kf_frames, np.int64)
+    kf_comp = np.asarray(kf_comp, np.int64)
+    order = np.argsort(kf_frames)
+    kf_frames, comp_sorted = kf_frames[order], kf_comp[order]
+    fc = np.full(n, -1, np.int64)
+    j = np.searchsorted(kf_frames, np.arange(n), side="right")    # first keyframe after t
+    for t in range(n):
+        before = comp_sorted[j[t] - 1] if j[t] > 0 else None
+        after = comp_sorted[j[t]] if j[t] < len(kf_frames) else None
+        if j[t] > 0 and kf_frames[j[t] - 1] == t:
+            fc[t] = before
+        elif before is None or after is None:
+            fc[t] = after if before is None else before
+        elif before == after:
+            fc[t] = before
+    ids, counts = np.unique(fc[fc >= 0], return_counts=True)
+    rank = {int(c): r for r, c in enumerate(ids[np.lexsort((ids, -counts))])}
+    relabel = np.vectorize(lambda c: rank.get(int(c), -1), otypes=[np.int64])
+    out_kf = np.empty(len(kf_comp), np.int64)
+    out_kf[order] = relabel(comp_sorted)
+    return out_kf, relabel(fc) if n else fc
 
 
 def track_sequence(images_u8: np.ndarray, camera: PinholeCamera, timestamps, frozen=None,
@@ -180,11 +214,13 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
     if graph.K < 2:
         raise TrackingFailure(f"track: no camera motion could be measured in frames 0-{N - 1} "
                               f"({graph.K} keyframe); the sequence has too little texture or motion")
-    back = global_ba(graph, cfg.backend) if graph.K >= 3 else {"backend_edges": 0}
+    comps = fe.components()
+    back = global_ba(graph, cfg.backend, components=comps) if graph.K >= 3 else {"backend_edges": 0}
     t_back = time.perf_counter()
     T_cw, fill = fill_trajectory(graph, images, ts, no_info, cfg.filler)
     t_fill = time.perf_counter()
 
+    kf_comp, frame_comp = frame_components(np.asarray(graph.frames), np.asarray(comps), N)
     failures = list(fe.result.failures)
     failed_frames = sorted({f for a, b, _ in failures for f in range(a + 1, b + 1)})
     if not torch.isfinite(T_cw).all():
@@ -217,6 +253,11 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         "failure_ranges": [[a, b] for a, b in _ranges(failed_frames)],
         "restarts": list(fe.result.restarts),
         "two_view_starts": list(fe.result.two_view),
+        "feature_seeds": list(fe.result.feature_seeds),
+        "links": list(fe.result.links),
+        "components": int(kf_comp.max() + 1) if len(kf_comp) else 0,
+        "main_component_frames": int((frame_comp == 0).sum()),
+        "unposed_frames": int((frame_comp < 0).sum()),
         "no_info_frames": int(no_info.sum()),
         "filler_refined": fill["refined"],
         "filler_fallback": fill["fallback"],
@@ -230,7 +271,8 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         figures["flow_calls"] = int(op.flow_calls)
     return TrackResult(T_cw=T_cw.numpy(), keyframes=np.asarray(graph.frames, dtype=np.int64),
                        kf_depth=kf_depth, kf_valid=kf_valid, figures=figures, failures=failures,
-                       kf_disp_grid=disp.astype(np.float32))
+                       kf_disp_grid=disp.astype(np.float32), kf_component=kf_comp,
+                       frame_component=frame_comp)
 
 
 def camera_to_world(T_cw: np.ndarray) -> np.ndarray:

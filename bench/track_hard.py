@@ -1,0 +1,100 @@
+"""Benchmark: tracking cases that find failures, the sparse-feature layer on and off.
+
+    python bench/track_hard.py [--size 320x256] [--frames 120] [--seeds 0 1 2] [--cases pan ...]
+
+Cases (:data:`HARD_CASES`, simulated with ``tomgs_recon.simulate``): fast pans (yaw ~100 deg/s
+with bursts to 300 deg/s at 30 fps), forward driving at 6 m/s along the corridor with a moving
+object crossing the view, a moving object in the room, an out-and-back revisit of the office, and
+a covered lens (frames 40-65 of 120 see a uniform scene through the sensor). Each seed is tracked
+with the default tracker and with its sparse-feature layer off (no feature pose seeds, no keyframe
+verification, no relocalisation; ``no_feature_layer``) in the same process, on the locally
+normalised NUC-corrected raw frames (what ``tomgs track`` sees). Reports per case the mean and the
+worst ATE of the main component after Sim(3) alignment in % of the whole path, the fraction of
+frames in the main component (mean and worst), the most components and the slowest time per frame.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
+from tomgs_recon.errors import TrackingFailure
+from tomgs_recon.evaluation.ate import ate
+from tomgs_recon.simulate import SimConfig, simulate_sequence
+from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
+from tomgs_recon.tracking.tracking_image import tracking_images
+
+HARD_CASES = {   # name: SimConfig overrides (blank given for 120 frames, scaled to --frames)
+    "pan": dict(scene="room", motion="pan"),
+    "drive+object": dict(scene="corridor", motion="drive", moving_object=True),
+    "room+object": dict(scene="room", motion="smooth", moving_object=True),
+    "revisit": dict(scene="office", motion="revisit"),
+    "covered lens": dict(scene="office", motion="smooth", blank=(40, 26)),
+}
+
+
+def no_feature_layer() -> TrackerConfig:
+    """The tracker without its sparse-feature layer."""
+    cfg = TrackerConfig()
+    cfg.frontend.feature_seed = False
+    cfg.frontend.link_keyframes = 0
+    cfg.frontend.verify_ratio = 0.0
+    return cfg
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="320x256")
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--cases", nargs="+", default=list(HARD_CASES), choices=list(HARD_CASES))
+    args = ap.parse_args(argv)
+    W, H = (int(v) for v in args.size.lower().split("x"))
+    rows = []
+    for name in args.cases:
+        over = HARD_CASES[name]
+        for seed in args.seeds:
+            kw = dict(frames=args.frames, width=W, height=H, seed=seed, **over)
+            if "blank" in over:
+                kw["blank"] = tuple(int(v * args.frames / 120) for v in over["blank"])
+            seq = simulate_sequence(SimConfig(**kw))
+            raw = list(seq.raw)
+            pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
+            local = tracking_images([apply_fixed_pattern(r, pattern) for r in raw])
+            full = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
+            for variant, cfg in (("features", TrackerConfig()), ("no features", no_feature_layer())):
+                t = time.perf_counter()
+                try:
+                    res = track_sequence(local, seq.camera, seq.timestamps, seq.frozen, None, None, cfg)
+                except TrackingFailure as e:
+                    print(f"{name:13s} seed {seed} {variant:11s} tracking failed: {e}", flush=True)
+                    rows.append((name, variant, seed, float("nan"), 0.0, 0, (time.perf_counter() - t) / len(local)))
+                    continue
+                dt = (time.perf_counter() - t) / len(local)
+                main_c = res.frame_component == 0
+                a = ate(camera_to_world(res.T_cw)[main_c, :3, 3], seq.T_wc[main_c, :3, 3])
+                pct = 100 * a.rmse / full
+                rows.append((name, variant, seed, pct, float(main_c.mean()), res.figures["components"], dt))
+                print(f"{name:13s} seed {seed} {variant:11s} ATE {pct:.2f} % of {full:.2f} m, main component "
+                      f"{100 * main_c.mean():.0f} % of frames, {res.figures['components']} comp., restarts "
+                      f"{res.figures['restarts']}, links {len(res.figures['links'])}, {dt:.3f} s/frame", flush=True)
+    lines = [f"### Hard cases ({W}x{H}, {args.frames} frames, seeds {' '.join(map(str, args.seeds))})", "",
+             "| case | tracker | ATE % of path: mean | worst | main component: mean | worst | components (max) | s/frame (max) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name in args.cases:
+        for variant in ("features", "no features"):
+            r = [x for x in rows if x[0] == name and x[1] == variant]
+            pct = np.array([x[3] for x in r])
+            worst = "failed" if np.isnan(pct).any() else f"{pct.max():.2f} %"
+            mean = f"{np.nanmean(pct):.2f} %" if np.isfinite(pct).any() else "-"
+            lines.append(f"| {name} | {variant} | {mean} | {worst} | {100 * np.mean([x[4] for x in r]):.0f} % | "
+                         f"{100 * min(x[4] for x in r):.0f} % | {max(x[5] for x in r)} | {max(x[6] for x in r):.3f} |")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
