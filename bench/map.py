@@ -36,6 +36,9 @@ from tomgs_recon.mapping.appearance import apply_appearance, interpolate_grids
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.proxy_depth import proxy_depth
+from tomgs_recon.mapping.radiometry import fit_gain_offset, fit_normalisation
+from tomgs_recon.enhance.pipeline import enhance_replaced
+from tomgs_recon.stages.map import radiometric_mapper_config
 from tomgs_recon.mapping.raster import rasterize
 from tomgs_recon.simulate.sensor import SensorConfig
 from tomgs_recon.stages.map import MapStageConfig
@@ -110,6 +113,9 @@ def main() -> None:
     ap.add_argument("--netd-mk", type=float, default=None,
                     help="sensor temporal noise (NETD, mK) [default: SensorConfig's, 50 mK; 116 = the earlier bench sensor]")
     ap.add_argument("--no-nuc", action="store_true", help="skip the scene-based NUC that `tomgs enhance` applies")
+    ap.add_argument("--target", default="radiometric", choices=["radiometric", "enhanced"],
+                    help="radiometric: the map fits the NUC-corrected counts (one sequence-wide normalisation, "
+                         "as `tomgs map` for 14/16-bit input); enhanced: the 8-bit Fieldscale frames")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a MapConfig field (e.g. --set spawn_downsample=8, --set loss.lambda_ssim=0.1)")
     ap.add_argument("--out", type=Path, default=None, help="write results.json, train_log.json, splats.ply, appearance.npz, loss_curve.png and heldout_sheet.png here")
@@ -120,7 +126,7 @@ def main() -> None:
     t0 = time.perf_counter()
     sensor = SensorConfig() if a.netd_mk is None else SensorConfig().with_netd(a.netd_mk)
     seq = simulate_sequence(SimConfig(scene=a.scene, frames=a.frames, width=w, height=h, seed=0,
-                                      keep_temperature=a.images == "clean", sensor=sensor))
+                                      keep_temperature=True, sensor=sensor))
     if a.images == "clean":
         tmp = seq.temperature.astype(np.float64)
         lo, hi = np.percentile(tmp, 0.5), np.percentile(tmp, 99.5)
@@ -131,7 +137,7 @@ def main() -> None:
         from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
         raw = list(seq.raw)
         if not a.no_nuc:   # as `tomgs enhance` does by default
-            pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
+            pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen & (np.arange(a.frames) % 5 != 0))
             raw = [apply_fixed_pattern(r, pattern) for r in raw]
         enh = np.stack(enhance_sequence(raw, "fieldscale")).astype(np.float32) / 255.0
         # the same sequence from a sensor without temporal noise (same scene, pattern, drift):
@@ -140,7 +146,7 @@ def main() -> None:
                                             sensor=SensorConfig(temporal_sigma=0.0, row_noise_sigma=0.0)))
         raw_q = list(quiet.raw)
         if not a.no_nuc:
-            pattern_q, _ = estimate_fixed_pattern(raw_q, NUCConfig(), usable=~quiet.frozen)
+            pattern_q, _ = estimate_fixed_pattern(raw_q, NUCConfig(), usable=~quiet.frozen & (np.arange(a.frames) % 5 != 0))
             raw_q = [apply_fixed_pattern(r, pattern_q) for r in raw_q]
         enh_quiet = np.stack(enhance_sequence(raw_q, "fieldscale")).astype(np.float32) / 255.0
         noise_psnr = float(np.mean([psnr(enh_quiet[i], enh[i]) for i in range(0, a.frames, 5)]))
@@ -167,6 +173,14 @@ def main() -> None:
             errs.append(np.median(np.abs(r.depth[fill] - seq.depth[k][fill]) / seq.depth[k][fill]))
     filled_err = float(np.median(errs)) if errs else float("nan")
     cfg = MapConfig(backend=a.backend)
+    radiometric = a.target == "radiometric" and a.images != "clean"
+    rad = None
+    if radiometric:   # as `tomgs map` on 14/16-bit input
+        rad = fit_normalisation([raw[k] for k in kfs])
+        images = np.stack([rad.normalise(r) for r in raw])
+        cfg = radiometric_mapper_config(cfg)
+    else:
+        images = enh
     if a.iterations is not None:
         cfg.iters_per_keyframe = a.iterations
     if a.init_iterations is not None:
@@ -183,36 +197,60 @@ def main() -> None:
               f"refinement {st['final_iter']}/{n_final}, {st['model']['means'].shape[0]} Gaussians",
               flush=True)
 
-    model, log = train_map(enh[kfs], T_cw[kfs], np.stack(prox), np.stack(val), seq.camera, cfg,
+    model, log = train_map(images[kfs], T_cw[kfs], np.stack(prox), np.stack(val), seq.camera, cfg,
                            progress=False, checkpoint_cb=_report, support=is_sup)
     t_map = time.perf_counter() - t1
 
     used = {kfs[i] for i in log["keyframes_used"]}
     held = [i for i in range(n) if i % 5 == 0 and i not in used]
     app = log.pop("appearance")
+    field = log.pop("sensor_field")
     app_frames = [kfs[i] for i in log["keyframes_used"]]
     ps, ss, tr, pq, pc = [], [], [], [], []
     m = model
 
     def render_view(i: int) -> tuple[np.ndarray, np.ndarray]:
-        """(with the appearance interpolated from the keyframes around frame i, canonical)."""
+        """(with the sensor field and the appearance interpolated from the keyframes around frame i,
+        canonical: the map alone, as the PLY holds it)."""
         with torch.no_grad():
             out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, T_cw[i], seq.camera.K, w, h,
                             backend=a.backend)
             canon = out.gray.clamp(0, 1).numpy()
-            if app is None:
-                return canon, canon
-            grid = interpolate_grids(app[log["keyframes_used"]], app_frames, i)
-            return apply_appearance(out.gray, torch.as_tensor(grid)).clamp(0, 1).numpy(), canon
+            g = out.gray if field is None else apply_appearance(out.gray, torch.as_tensor(field))
+            if app is not None:
+                grid = interpolate_grids(app[log["keyframes_used"]], app_frames, i)
+                g = apply_appearance(g, torch.as_tensor(grid))
+            return (g.numpy() if radiometric else g.clamp(0, 1).numpy()), canon
 
+    rendered = {i: render_view(i) for i in held}
+    if radiometric:   # the paper's protocol: the enhancement applied to the rendered counts
+        counts = {i: rad.to_counts(rendered[i][0]) for i in held}
+        enh_r = enhance_replaced(raw, {i: np.clip(np.rint(c), 0, 65535).astype(np.uint16) for i, c in counts.items()})
+        eight = {i: enh_r[i].astype(np.float32) / 255.0 for i in held}
+    else:
+        eight = {i: rendered[i][0] for i in held}
+    p_ply, mae_c, t_raw, t_gt, t_gt_rmse = [], [], [], [], []
+    k_per_count = 1.0 / sensor.counts_per_kelvin   # the simulator's linear calibration at 20 degC
+    k_off = 293.15 - sensor.offset_counts * k_per_count
     for i in held:
-        g, canon = render_view(i)
+        g, canon = eight[i], rendered[i][1]
         ps.append(psnr(g, enh[i]))
         pq.append(psnr(g, enh_quiet[i]))
         ss.append(ssim(g, enh[i]))
         pc.append(psnr(canon, enh[i]))
+        target = rad.normalise(raw[i]) if radiometric else enh[i]
+        gain, off = fit_gain_offset(canon, target)
+        p_ply.append(psnr(np.clip(gain * canon + off, 0, 1), np.clip(target, 0, 1)))
+        if radiometric:
+            c = counts[i]
+            mae_c.append(float(np.abs(c - raw[i].astype(np.float64)).mean()))
+            t_raw.append(mae_c[-1] * k_per_count)
+            err = k_per_count * c + k_off - (seq.temperature[i].astype(np.float64) + 273.15)
+            t_gt.append(float(np.abs(err).mean()))
+            t_gt_rmse.append(float(np.sqrt((err ** 2).mean())))
     for k in sorted(used)[:10]:
-        tr.append(psnr(render_view(k)[0], enh[k]))
+        g = render_view(k)[0]
+        tr.append(psnr(np.clip(g, 0, 1), images[k]))
     # rasterizer throughput on the final map (forward + backward, one view)
     p = {k: getattr(m, k).detach().clone().requires_grad_(True) for k in ("means", "quats", "log_scales", "opacity_logits", "gray")}
     ts = []
@@ -230,7 +268,13 @@ def main() -> None:
         "psnr_heldout": float(np.mean(ps)), "ssim_heldout": float(np.mean(ss)), "psnr_train": float(np.mean(tr)),
         "psnr_heldout_min": float(np.min(ps)), "pairwise_consistency_psnr": ceiling,
         "psnr_heldout_vs_noise_free": float(np.mean(pq)), "psnr_heldout_canonical": float(np.mean(pc)),
-        "appearance": app is not None,
+        "appearance": app is not None, "target": a.target if radiometric else "enhanced",
+        "psnr_ply": float(np.mean(p_ply)), "psnr_ply_min": float(np.min(p_ply)),
+        "radiometric_mae_counts": float(np.mean(mae_c)) if mae_c else None,
+        "temperature_mae_k_vs_raw": float(np.mean(t_raw)) if t_raw else None,
+        "temperature_mae_k_vs_gt": float(np.mean(t_gt)) if t_gt else None,
+        "temperature_rmse_k_vs_gt": float(np.mean(t_gt_rmse)) if t_gt else None,
+        "radiometry": rad.to_dict() if rad else None,
         "psnr_heldout_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, ps)}, "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map,
         "sim_enhance_seconds": t_sim, "iterations": len(log["iter"]), "renders": log["renders"],
         "render_ms_mean_training": log["render_ms"], "fwd_bwd_ms_final_map": 1000 * fb,
@@ -245,6 +289,12 @@ def main() -> None:
     if app is not None:
         print(f"  (with keyframe appearance interpolated in time; canonical map without it: "
               f"{results['psnr_heldout_canonical']:.2f} dB)")
+    print(f"  psnr_ply (the map alone vs the held-out frame in the sequence-wide tone map, global gain/offset fit): "
+          f"{results['psnr_ply']:.2f} dB (min {results['psnr_ply_min']:.2f})   [target >= 30 dB]")
+    if radiometric:
+        print(f"  radiometric MAE {results['radiometric_mae_counts']:.2f} counts; temperature MAE vs the raw frame "
+              f"{results['temperature_mae_k_vs_raw']:.3f} K, vs ground truth {results['temperature_mae_k_vs_gt']:.3f} K "
+              f"(RMSE {results['temperature_rmse_k_vs_gt']:.3f} K; linear calibration {k_per_count:.4f} K/count)")
     print(f"  Gaussians {len(model)}; mapping {t_map:.1f} s [target <= 600 s], {len(log['iter'])} iterations, "
           f"{log['renders']} renders")
     print(f"  rasterizer: {log['render_ms']:.1f} ms per training render (fwd+bwd share), "
@@ -264,7 +314,7 @@ def main() -> None:
         write_splat_ply(a.out / "splats.ply", **model.to_ply_arrays())
         if app is not None:
             write_appearance(a.out / "appearance.npz", AppearanceGrids(app[log["keyframes_used"]], np.asarray(app_frames),
-                                                                   cfg.appearance.cell_px, w, h))
+                                                                   log["appearance_cell_px"], w, h, field))
         # the two worst held-out views and the best: render | enhanced frame | |error| x4
         order = np.argsort(ps)
         picked = list(order[:2]) + list(order[-1:])
@@ -272,7 +322,7 @@ def main() -> None:
         rows = []
         for j in picked:
             i = held[j]
-            g = render_view(i)[0]
+            g = eight[i]
             rows.append([u8(g), u8(enh[i]), u8(4 * np.abs(g - enh[i]))])
         write_png(a.out / "heldout_sheet.png", contact_sheet(rows, ["render", "enhanced", "|error| x4"]))
         print("  heldout_sheet.png rows: " + ", ".join(f"frame {held[j]} {ps[j]:.2f} dB" for j in picked))

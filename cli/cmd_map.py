@@ -9,6 +9,17 @@ import typer
 from tomgs_cli.common import cli_errors, print_result
 
 
+def _two_point(text: str | None) -> tuple[float, float, float, float] | None:
+    """``COUNTS_A:KELVIN_A,COUNTS_B:KELVIN_B`` -> (counts_a, kelvin_a, counts_b, kelvin_b)."""
+    if text is None:
+        return None
+    try:
+        (ca, ka), (cb, kb) = [tuple(float(x) for x in part.split(":")) for part in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--two-point {text!r}: expected COUNTS_A:KELVIN_A,COUNTS_B:KELVIN_B") from None
+    return ca, ka, cb, kb
+
+
 @cli_errors
 def command(
     ws: Path = typer.Argument(..., help="workspace folder"),
@@ -25,6 +36,18 @@ def command(
     support_gap: Optional[int] = typer.Option(None, "--support-gap",
                                               help="add tracked non-keyframes as photometric-only views so that mapping "
                                                    "views are at most N frames apart (0 = tracker keyframes only)"),
+    target: str = typer.Option("auto", "--target", help="what the map fits: auto (radiometric for 14/16-bit raw "
+                               "frames, enhanced for 8-bit) | radiometric (NUC-corrected counts) | enhanced (8-bit frames)"),
+    appearance_model: str = typer.Option("global", "--appearance", help="per-frame terms: global (one gain and "
+                                         "offset per frame) | grid (16-px gain/bias fields per frame: best 8-bit "
+                                         "renders, but the map alone matches no frame)"),
+    sensor_field: Optional[int] = typer.Option(None, "--sensor-field", help="radiometric: cells (px) of the "
+                                               "camera-fixed gain/offset field shared by all frames (default 32; 0 = none)"),
+    kelvin_per_count: Optional[float] = typer.Option(None, "--kelvin-per-count", help="linear temperature "
+                                                     "calibration, K per count (e.g. FLIR TLinear 0.01)"),
+    kelvin_offset: float = typer.Option(0.0, "--kelvin-offset", help="kelvin at 0 counts (with --kelvin-per-count)"),
+    two_point: Optional[str] = typer.Option(None, "--two-point", help="calibration from two known temperatures: "
+                                            "COUNTS_A:KELVIN_A,COUNTS_B:KELVIN_B"),
     seed: int = typer.Option(0, "--seed", help="random seed"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date (discards a checkpoint)"),
 ) -> None:
@@ -45,9 +68,17 @@ def command(
             raise ValueError(f"--coarse {coarse}: must be >= 1")
         mc.coarse_factor = coarse
     mc.appearance.enabled = not no_appearance
+    if appearance_model not in ("global", "grid"):
+        raise ValueError(f"--appearance {appearance_model!r}: choose global or grid")
+    mc.appearance.model = appearance_model
     if max_gaussians is not None:
         mc.strategy.max_gaussians = max_gaussians
-    cfg = MapStageConfig(use_prior=not no_prior, mapper=mc)
+    cfg = MapStageConfig(use_prior=not no_prior, mapper=mc, target=target, kelvin_per_count=kelvin_per_count,
+                         kelvin_offset=kelvin_offset, two_point=_two_point(two_point))
+    if sensor_field is not None:
+        if sensor_field < 0:
+            raise ValueError(f"--sensor-field {sensor_field}: must be >= 0")
+        cfg.sensor_field_px = sensor_field
     if support_gap is not None:
         if support_gap < 0:
             raise ValueError(f"--support-gap {support_gap}: must be >= 0")

@@ -20,6 +20,8 @@ def command(
     appearance: bool = typer.Option(True, "--appearance/--no-appearance",
                                     help="held-out renders with the keyframe appearance interpolated in time "
                                          "(canonical renders go to WS/renders/canonical/)"),
+    colormap: str = typer.Option("inferno", "--colormap", help="radiometric previews: gray | inferno | ironbow | "
+                                 "magma | plasma | viridis | turbo"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
     overwrite: bool = typer.Option(False, "--overwrite", help="--out: replace a folder tomgs did not write "
                                    "(a workspace is never replaced)"),
@@ -29,5 +31,6 @@ def command(
     from tomgs_recon.stages.render import RenderConfig, run
 
     cfg = RenderConfig(every=every, poses=str(poses) if poses else None, out=str(out) if out else None,
-                       video=video, backend=backend, appearance=appearance, overwrite=overwrite)
+                       video=video, backend=backend, appearance=appearance, overwrite=overwrite,
+                       colormap=colormap)
     print_result(run(Workspace(ws), cfg, force=force))

@@ -39,6 +39,8 @@ def command(
     prior_format: str = typer.Option("npy", "--prior-format", help="npy (float32) | png16 (uint16, value = png / scale)"),
     depth_every: int = typer.Option(1, "--depth-every", help="write GT depth for every k-th frame only"),
     depth_preview: bool = typer.Option(False, "--depth-preview", help="colour PNG preview beside each depth map"),
+    temperature: bool = typer.Option(False, "--temperature", help="also write per-pixel ground-truth temperature "
+                                     "(temperature/NNNNNN.npy, kelvin)"),
     force: bool = typer.Option(False, "--force", help="redo even if OUT holds a simulation with the same settings"),
 ) -> None:
     """Render a synthetic raw thermal sequence (14-bit frames, GT poses and depth, calibration, prior)."""
@@ -59,5 +61,5 @@ def command(
     argv = sys.argv[1:]
     cmdline = "tomgs " + " ".join(shlex.quote(a) for a in argv) if argv[:1] == ["simulate"] else ""
     cfg = SimulateConfig(sim=sim, prior_format=prior_format, depth_every=depth_every,
-                         depth_preview=depth_preview, command=cmdline)
+                         depth_preview=depth_preview, temperature=temperature, command=cmdline)
     print_result(run(out, cfg, force=force))

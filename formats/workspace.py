@@ -146,6 +146,20 @@ class Workspace:
         return self.map_dir / "appearance.npz"
 
     @property
+    def radiometry_json(self) -> Path:
+        """The map's radiometric normalisation and calibration (``tomgs_formats.radiometry``)."""
+        return self.map_dir / "radiometry.json"
+
+    @property
+    def nuc_pattern_npy(self) -> Path:
+        """The fixed-pattern estimate the radiometric map was trained with (float32 counts)."""
+        return self.map_dir / "nuc_pattern.npy"
+
+    @property
+    def renders_radiometric_dir(self) -> Path:
+        return self.renders_dir / "radiometric"
+
+    @property
     def map_frames_json(self) -> Path:
         """The frames the mapper trained on (``tomgs_formats.mapdocs``)."""
         return self.map_dir / "frames.json"

@@ -80,7 +80,7 @@ def test_mapper_learns_per_frame_tone_and_held_out_views_get_it():
         cfg = MapConfig(backend=_backend(), init_iterations=40, iters_per_keyframe=6, final_iterations=60,
                         views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
                         spawn_downsample_first=4, spawn_downsample=8, coarse_factor=1,
-                        appearance=AppearanceConfig(enabled=on, cell_px=16, lr=5e-3))
+                        appearance=AppearanceConfig(enabled=on, model="grid", cell_px=16, lr=5e-3))
         model, log = train_map(toned[kf], T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg,
                                progress=False)
         ps = []

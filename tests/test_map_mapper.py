@@ -200,7 +200,7 @@ def test_map_stage_artifacts_ply_and_resume(tmp_path, monkeypatch):
     raw = ws.splats_ply.read_bytes()
     end = raw.index(b"end_header\n") + len(b"end_header\n")
     n = res.figures["gaussians"]
-    names = splat_property_names(False)
+    names = splat_property_names("dc")   # SH degree 0: the map has no view-dependent terms; 8-bit map: no extras
     expect = ("ply\nformat binary_little_endian 1.0\n" + f"element vertex {n}\n"
               + "".join(f"property float {k}\n" for k in names) + "end_header\n").encode()
     assert raw[:end] == expect and len(raw) - end == n * 4 * len(names)

@@ -126,3 +126,37 @@ def enhance_sequence(frames_u16_list: Sequence[np.ndarray], method: str = "field
     if bad:
         raise ValueError(f"enhance: unknown option(s) {', '.join(sorted(bad))}")
     return list(iter_enhance(frames_u16_list, method, EnhanceOptions(**opts)))
+
+
+class _Replaced:
+    """``frames`` with the frames at the keys of ``replace`` swapped for its images."""
+
+    def __init__(self, frames: Sequence[np.ndarray], replace: dict[int, np.ndarray]):
+        self.frames, self.replace = frames, replace
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.replace[i] if i in self.replace else self.frames[i]
+
+
+def enhance_replaced(frames: Sequence[np.ndarray], replace: dict[int, np.ndarray], method: str = "fieldscale",
+                     opts: EnhanceOptions | None = None, skip: Sequence[bool] | None = None) -> dict[int, np.ndarray]:
+    """The 8-bit conversion of the images in ``replace`` (frame index -> raw-like image, e.g. a
+    rendered radiometric image in counts) as if they stood in the sequence in place of those frames.
+
+    The method's temporal statistics (Fieldscale's field EMA, Shin's windows, a sequence range) then
+    come from the other frames and the replacements, never from the replaced frames themselves: the
+    enhancement of a held-out view's render sees no pixel of the held-out frame."""
+    replace = {int(k): np.asarray(v) for k, v in replace.items()}
+    out: dict[int, np.ndarray] = {}
+    if not replace:
+        return out
+    last = max(replace)
+    for i, img in enumerate(iter_enhance(_Replaced(frames, replace), method, opts, skip)):
+        if i in replace:
+            out[i] = img
+        if i >= last:
+            break
+    return out

@@ -97,3 +97,26 @@ def contact_sheet(rows: list[list[np.ndarray]], labels: list[str] | None = None,
             x = pad + c * (w + pad)
             sheet[y:y + h, x:x + w] = t[:h, :w]
     return sheet
+
+
+def false_colour_preview(image: np.ndarray, vmin: float, vmax: float, cmap: str = "inferno",
+                         label: str = "counts", title: str = "") -> np.ndarray:
+    """A radiometric image (counts or kelvin) in a false-colour map with a colour bar legend
+    (matplotlib colormaps; ``ironbow`` is this project's palette from mapping/radiometry)."""
+    from matplotlib.colors import ListedColormap
+
+    from tomgs_recon.mapping.radiometry import colormap
+
+    plt = _plt()
+    h, w = image.shape
+    cm = ListedColormap(colormap(np.linspace(0, 1, 256), cmap)) if cmap in ("ironbow", "gray") else cmap
+    fig, ax = plt.subplots(figsize=(max(w / 100, 2.0) + 1.2, max(h / 100, 1.5)), dpi=100)
+    im = ax.imshow(image, cmap=cm, vmin=vmin, vmax=vmax, interpolation="nearest")
+    ax.set_axis_off()
+    if title:
+        ax.set_title(title, fontsize=8)
+    bar = fig.colorbar(im, ax=ax, fraction=0.05, pad=0.02)
+    bar.set_label(label, fontsize=8)
+    bar.ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    return _fig_to_bgr(fig)

@@ -1,31 +1,33 @@
-"""Per-keyframe appearance fields: a smooth gain and bias that absorb each frame's own tone mapping.
+"""Per-frame appearance terms: a gain and a bias per mapping view, global or as smooth fields.
 
-Why: an 8-bit thermal frame is a *local*, per-frame tone mapping of the radiometric image
-(Fieldscale's min/max fields over an 8x8 grid, its EMA, gamma and CLAHE; AGC in general). The same
-surface gets a different gray level in different frames, depending on what else is in the patch.
-A static map trained on such frames averages these changes and renders each view with smooth
-blotches of error. On the 240-frame bench, removing the smooth part of the held-out error
-(Gaussian sigma 16 px) raised PSNR from 25.9 to 28.0 dB (bench/RESULTS.md).
-
-Model (this project's addition; TOM-GS eq. (11) has no appearance term, MonoGS has a per-frame
-affine exposure ``exp(a) I + b``): keyframe ``k`` sees the map through
+Keyframe ``k`` sees the map through
 
     gray'_k(u) = (1 + a_k(u)) * gray(u) + b_k(u),
 
-with ``a_k``, ``b_k`` bilinear interpolations (OpenCV/torch half-pixel centres) of a coarse grid of
-``cell_px``-pixel cells (16 px: a 16x20 grid at 320x256). The grids are optimised with the map and pulled towards identity by
-:func:`appearance_penalty`. The mapper centres them (each channel's mean over the keyframes and
-cells is zero): a uniform change of all keyframes' gain or bias is exactly a change of the map's
-gray. The map itself keeps the canonical appearance (the PLY has no appearance term): a
-tone-neutral scene that matches no single frame's tone exactly. Rendered alone it scores lower
-against the frames than a map trained without appearance (240-frame bench: 22.4 vs 26 dB), which
-fits each frame's local tone as far as a static map can; centring per cell instead of globally
-did not change that (22.1 dB), a stronger identity prior does (weight 20: 25.8 dB) at the cost of
-the held-out views (27.0 instead of 28.3 dB).
+with ``a_k``, ``b_k`` bilinear interpolations (OpenCV/torch half-pixel centres) of a grid per
+keyframe, optimised with the map and pulled towards identity by :func:`appearance_penalty`. The
+mapper centres them (each channel's mean over the keyframes and cells is zero): a uniform change of
+all keyframes' gain or bias is exactly a change of the map's gray, so the map carries the overall
+level and contrast.
 
-A frame that is not a keyframe (a held-out view) gets the appearance interpolated in time from the
-two mapping keyframes around it (:func:`interpolate_grids`): tone mapping changes smoothly
-(Fieldscale's EMA), and no pixel of the held-out frame is used.
+Two models (:attr:`AppearanceConfig.model`):
+
+* ``global`` (default): a 1 x 1 grid, i.e. one gain and one offset per frame, as MonoGS's exposure
+  terms. For radiometric mapping (raw counts after NUC, the same radiance from every view) this is
+  all the frames need: sensor drift and flat-field steps are global. For 8-bit frames it leaves the
+  frames' local tone mapping to the map, which averages it.
+* ``grid``: ``cell_px``-pixel cells (16 px: a 16x20 grid at 320x256). An 8-bit thermal frame is a
+  *local*, per-frame tone mapping of the radiometric image (Fieldscale's min/max fields over an 8x8
+  grid, its EMA, gamma and CLAHE; AGC in general): the same surface gets a different gray level in
+  different frames, depending on what else is in the patch. The grids absorb that, so renders with
+  them score best against enhanced frames (240-frame bench 31.7 dB, bench/RESULTS.md), but the map
+  itself becomes tone-neutral: rendered alone (the PLY) it matches no frame (22.5 dB, below the
+  27.4 dB of a static map); a stronger identity prior trades one for the other (weight 20 with
+  32-px cells: 27.0 / 25.8 dB).
+
+A frame that is not a keyframe (a held-out view) gets its terms interpolated in time from the two
+mapping keyframes around it (:func:`interpolate_grids`): drift and tone mapping change smoothly,
+and no pixel of the held-out frame is used.
 """
 from __future__ import annotations
 
@@ -39,17 +41,42 @@ import torch.nn.functional as F
 
 @dataclass
 class AppearanceConfig:
-    """Per-keyframe appearance fields (see module docstring)."""
+    """Per-keyframe appearance terms (see module docstring)."""
 
     enabled: bool = True
-    cell_px: int = 16        # grid cell at full resolution. Fieldscale's fields and CLAHE tiles are
+    model: str = "global"    # global: one gain and one offset per frame (sensor drift, flat-field
+    #   steps; MonoGS-style exposure terms), the map alone stays a faithful image of every frame.
+    #   grid: smooth per-frame fields of cell_px cells that also absorb an 8-bit frame's local tone
+    #   mapping: best held-out renders from enhanced frames (bench: 31.7 dB), but the map alone
+    #   (the PLY) matches no frame (22.5 dB, below a static map's 27.4 dB)
+    cell_px: int = 16        # grid model: cell at full resolution. Fieldscale's fields and CLAHE tiles are
     #   bilinear over H/8 x W/8 patches (32x40 px at 320x256): cells of half that size can follow
     #   them; finer cells would fit image content rather than tone. bench/map.py 240 frames:
     #   32 px 28.29-28.39 dB held-out, 16 px 28.73 dB
     lr: float = 2e-3         # Adam learning rate of the grid values
+    global_lr: float = 1e-2  # Adam learning rate of the global model's two values per frame (each is
+    #   updated only when its frame is rendered; a drift step of 0.1 needs ~10 updates)
     weight: float = 1.0      # weight of the identity prior (mean of a^2 + b^2) in the loss.
     #   bench/map.py 240 frames, 32-px cells: 1 -> held-out 28.3 dB, the map alone 22.7 dB;
     #   20 -> 27.0 / 25.8 dB (no appearance: 25.9-26.2 dB)
+    sensor_field_px: int = 0  # >0: one camera-fixed gain/offset field of these cells shared by every
+    #   frame (residual flat-field shading and housing offset that the high-pass NUC leaves), for
+    #   radiometric targets; 0 = none
+
+    def __post_init__(self) -> None:
+        if self.model not in APPEARANCE_MODELS:
+            raise ValueError(f"appearance model {self.model!r}: choose {' or '.join(APPEARANCE_MODELS)}")
+
+    def learning_rate(self) -> float:
+        return self.global_lr if self.model == "global" else self.lr
+
+
+APPEARANCE_MODELS = ("global", "grid")
+
+
+def appearance_grid_shape(height: int, width: int, cfg: AppearanceConfig) -> tuple[int, int]:
+    """Grid of one frame's terms: 1 x 1 (a constant gain and offset) for the global model."""
+    return (1, 1) if cfg.model == "global" else grid_shape(height, width, cfg.cell_px)
 
 
 def grid_shape(height: int, width: int, cell_px: int) -> tuple[int, int]:

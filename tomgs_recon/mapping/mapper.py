@@ -38,7 +38,8 @@ import numpy as np
 import torch
 
 from tomgs_recon.geometry.camera import PinholeCamera
-from tomgs_recon.mapping.appearance import AppearanceConfig, appearance_penalty, apply_appearance, grid_shape
+from tomgs_recon.mapping.appearance import (AppearanceConfig, appearance_grid_shape, appearance_penalty,
+                                             apply_appearance, grid_shape)
 from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
 from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, update_window
 from tomgs_recon.mapping.losses import LossWeights, isotropic_loss, mapping_loss
@@ -154,9 +155,13 @@ class Mapper:
         self.model = GaussianModel.empty().to(self.device)
         self.strategy = AbsGSStrategy(cfg.strategy)
         self.opt = make_optimizer(self.model, self._lrs(0))
-        gh, gw = grid_shape(h, w, cfg.appearance.cell_px)
+        gh, gw = appearance_grid_shape(h, w, cfg.appearance)
         self.app = torch.zeros(n, 2, gh, gw, device=self.device, requires_grad=True)
-        self.opt_app = torch.optim.Adam([self.app], lr=cfg.appearance.lr)
+        self.opt_app = torch.optim.Adam([self.app], lr=cfg.appearance.learning_rate())
+        # camera-fixed gain/offset field shared by every frame (residual flat-field shading)
+        fh, fw = grid_shape(h, w, cfg.appearance.sensor_field_px) if cfg.appearance.sensor_field_px > 0 else (0, 0)
+        self.field = torch.zeros(2, fh, fw, device=self.device, requires_grad=True)
+        self.opt_field = torch.optim.Adam([self.field], lr=cfg.appearance.lr)
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.next_cand = 0            # next tracker keyframe to consider
@@ -247,9 +252,11 @@ class Mapper:
                               (self.img, self.proxy, self.valid, self.pixel_mask))
         use_app = self.cfg.appearance.enabled
         grids = self.appearance_grids(views) if use_app else None
+        fld = self.sensor_field() if self.field.numel() else None
         for j, k in enumerate(views):
             out = self.render(k, cam=cam)
-            gray = apply_appearance(out.gray, grids[j]) if use_app else out.gray
+            gray = out.gray if fld is None else apply_appearance(out.gray, fld)
+            gray = apply_appearance(gray, grids[j]) if use_app else gray
             loss, p = mapping_loss(gray, out.depth, img[k], prox[k], val[k], self.cfg.loss, pixel_mask=pm)
             total = total + loss
             outs.append(out)
@@ -262,8 +269,12 @@ class Mapper:
                 total = total + self.cfg.loss.lambda_iso * isotropic_loss(self.model.log_scales[vis.to(self.device)])
         if use_app and self.cfg.appearance.weight > 0:
             total = total + self.cfg.appearance.weight * appearance_penalty(grids)
+        if fld is not None and self.cfg.appearance.weight > 0:
+            total = total + self.cfg.appearance.weight * appearance_penalty(fld)
         if use_app:
             self.opt_app.zero_grad(set_to_none=True)
+        if fld is not None:
+            self.opt_field.zero_grad(set_to_none=True)
         t0 = time.perf_counter()
         total.backward()
         self.render_seconds += time.perf_counter() - t0
@@ -272,6 +283,8 @@ class Mapper:
         self.opt.step()
         if use_app:
             self.opt_app.step()
+        if fld is not None:
+            self.opt_field.step()
         with torch.no_grad():
             self.model.gray.clamp_(0.0, 1.0)
         it = self.global_iter + self.final_iter
@@ -294,6 +307,11 @@ class Mapper:
         mean = self.app[kept].mean(dim=(0, 2, 3), keepdim=True)[0]
         sel = self.app[views if views is not None else kept]
         return sel - mean
+
+    def sensor_field(self) -> torch.Tensor:
+        """The camera-fixed field [2, fh, fw], centred (zero mean per channel: the per-frame terms
+        and the map carry the overall level)."""
+        return self.field - self.field.mean(dim=(1, 2), keepdim=True)
 
     def _views(self) -> list[int]:
         c = self.cfg
@@ -448,6 +466,7 @@ class Mapper:
             "final_iter": self.final_iter, "phase": self.phase, "log": self.log,
             "render_seconds": self.render_seconds, "renders": self.renders, "cfg": asdict(self.cfg),
             "app": self.app.detach().clone(), "opt_app": self.opt_app.state_dict(),
+            "field": self.field.detach().clone(), "opt_field": self.opt_field.state_dict(),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -463,8 +482,12 @@ class Mapper:
         self.vis = {int(k): v for k, v in d["vis"].items()}
         if "app" in d and d["app"].shape == self.app.shape:
             self.app = d["app"].clone().to(self.device).requires_grad_(True)
-            self.opt_app = torch.optim.Adam([self.app], lr=self.cfg.appearance.lr)
+            self.opt_app = torch.optim.Adam([self.app], lr=self.cfg.appearance.learning_rate())
             self.opt_app.load_state_dict(d["opt_app"])
+        if "field" in d and d["field"].shape == self.field.shape:
+            self.field = d["field"].clone().to(self.device).requires_grad_(True)
+            self.opt_field = torch.optim.Adam([self.field], lr=self.cfg.appearance.lr)
+            self.opt_field.load_state_dict(d["opt_field"])
 
     def iterations_done(self) -> int:
         """Progress units completed (for a resumed progress bar)."""
@@ -548,6 +571,8 @@ def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_s
         # per-keyframe appearance grids [K, 2, gh, gw] (rows of unkept keyframes are zero; a numpy
         # array, not JSON: callers write it with tomgs_formats.appearance)
         "appearance": _all_grids(mapper) if cfg.appearance.enabled else None,
-        "appearance_cell_px": int(cfg.appearance.cell_px),
+        "appearance_cell_px": int(cfg.appearance.cell_px) if cfg.appearance.model == "grid" else 0,
+        # camera-fixed gain/offset field [2, fh, fw] (numpy) or None
+        "sensor_field": mapper.sensor_field().detach().cpu().numpy() if mapper.field.numel() else None,
     })
     return mapper.model.detached(), log

@@ -5,6 +5,16 @@ style), ``per_frame.csv`` (PSNR/SSIM/LPIPS per held-out render; ``psnr_canonical
 ``ssim_canonical`` for the renders without the keyframe appearance when ``WS/renders/canonical/``
 exists), ``ate_per_frame.csv``, and the
 plots ``trajectory_top.png``, ``ate_over_time.png``, ``contact_sheet.png``.
+
+Side by side per held-out view: ``psnr`` (the paper's protocol: the 8-bit render against the
+enhanced frame), ``psnr_ply`` (the map alone, as the PLY holds it, against the held-out frame in
+the same sequence-wide tone map as the map — the radiometric normalisation of its NUC-corrected
+counts, or the enhanced frame for an 8-bit map — after only a global gain/offset least-squares fit
+per frame), and for radiometric maps ``radiometric_mae_counts`` (the 16-bit render against the
+NUC-corrected raw frame) and, when calibrated, ``temperature_mae_k`` / ``temperature_rmse_k``
+against the raw frame in the same calibration and, with ``gt_temperature`` (a folder of
+per-frame kelvin ``.npy`` files named like the input frames, as ``tomgs simulate --temperature``
+writes), ``temperature_mae_gt_k`` / ``temperature_rmse_gt_k`` against ground truth.
 """
 from __future__ import annotations
 
@@ -35,6 +45,7 @@ class EvalConfig:
     max_time_diff: float = 0.02      # s, association tolerance of estimate and ground truth
     lpips: bool = True               # compute LPIPS when its weights are present locally
     sheet_frames: int = 6            # rows of the contact sheet
+    gt_temperature: str | None = None  # folder of ground-truth temperature images (kelvin .npy per frame)
 
 
 def _gt_path(ws: Workspace, cfg: EvalConfig) -> Path | None:
@@ -87,6 +98,65 @@ def load_lpips(device: str = "cpu") -> tuple[AlexLPIPS | None, str]:
         return None, f"LPIPS weights unusable ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"
 
 
+class _Radiometric:
+    """The held-out frames' references of a radiometric map (NUC-corrected counts, kelvin)."""
+
+    def __init__(self, ws: Workspace, cfg: EvalConfig):
+        from tomgs_formats.frames import read_frames
+        from tomgs_formats.radiometry import read_float_image, read_radiometry
+        from tomgs_recon.mapping.radiometry import Radiometry
+
+        target, doc = read_radiometry(ws.radiometry_json)
+        self.ws, self.cfg = ws, cfg
+        self.rad = Radiometry(**doc) if target == "radiometric" else None
+        self.pattern = read_float_image(ws.nuc_pattern_npy) if self.rad and ws.nuc_pattern_npy.exists() else None
+        self.records = {f"{f.index:06d}": f for f in read_frames(ws)} if self.rad else {}
+        self.gt_dir = Path(cfg.gt_temperature) if cfg.gt_temperature else None
+        if self.gt_dir is not None and not self.gt_dir.is_dir():
+            raise InputError(f"{self.gt_dir}: ground-truth temperature folder not found")
+
+    def counts(self, stem: str) -> np.ndarray:
+        from tomgs_recon.enhance.nuc import apply_fixed_pattern
+        from tomgs_recon.stages.common import read_raw
+
+        return apply_fixed_pattern(read_raw(self.ws, self.records[stem]), self.pattern).astype(np.float64)
+
+    def figures(self, stem: str, canon: np.ndarray | None, shape) -> dict:
+        """Per-frame radiometric figures (empty for an 8-bit map)."""
+        import cv2
+        from tomgs_formats.radiometry import read_float_image
+        from tomgs_recon.mapping.radiometry import fit_gain_offset
+
+        if self.rad is None:
+            return {}
+        ref = self.counts(stem)
+        rp = self.ws.renders_radiometric_dir / f"{stem}.png"
+        if not rp.exists():
+            raise MissingArtifactError(f"{rp}: radiometric render missing (rerun `tomgs render`)")
+        c = read_image(rp).astype(np.float64)
+        target = self.rad.normalise(ref)
+        alone = canon if canon is not None else self.rad.normalise(c)
+        g, o = fit_gain_offset(alone, target)
+        row = {"psnr_ply": psnr(np.clip(g * alone + o, 0, 1), np.clip(target, 0, 1)),
+               "radiometric_mae_counts": float(np.abs(c - ref).mean())}
+        kp = self.ws.renders_radiometric_dir / f"{stem}_kelvin.npy"
+        if self.rad.calibrated and kp.exists():
+            k = read_float_image(kp).astype(np.float64)
+            e = k - self.rad.to_kelvin(ref)
+            row["temperature_mae_k"], row["temperature_rmse_k"] = float(np.abs(e).mean()), float(np.sqrt((e ** 2).mean()))
+            if self.gt_dir is not None:
+                gp = self.gt_dir / f"{Path(self.records[stem].name).stem}.npy"
+                if not gp.exists():
+                    raise InputError(f"{gp}: no ground-truth temperature for frame {stem}")
+                gt = read_float_image(gp).astype(np.float64)
+                if gt.shape != k.shape:
+                    gt = cv2.resize(gt, (k.shape[1], k.shape[0]), interpolation=cv2.INTER_AREA)
+                e = k - gt
+                row["temperature_mae_gt_k"] = float(np.abs(e).mean())
+                row["temperature_rmse_gt_k"] = float(np.sqrt((e ** 2).mean()))
+        return row
+
+
 def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
     renders = sorted(p for p in ws.renders_dir.glob("*.png")) if ws.renders_dir.is_dir() else []
     if not renders:
@@ -95,6 +165,7 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
     rows, sheet = [], []
     n_sheet = min(cfg.sheet_frames, len(renders))   # evenly spread over the held-out views
     on_sheet = set(np.linspace(0, len(renders) - 1, n_sheet).round().astype(int).tolist()) if n_sheet else set()
+    radio = _Radiometric(ws, cfg)
     for i, p in enumerate(renders):
         ref_p = ws.enhanced_dir / p.name
         if not ref_p.exists():
@@ -105,9 +176,19 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
             raise InputError(f"{p}: render size {a.shape} differs from enhanced frame {b.shape}")
         row = {"frame": p.stem, "psnr": psnr(a, b), "ssim": ssim(a, b)}
         canon_p = ws.renders_dir / "canonical" / p.name
+        c = None
         if canon_p.exists():   # the map alone, without the keyframe appearance (see `tomgs render`)
             c = read_image(canon_p).astype(np.float64) / 255.0
-            row["psnr_canonical"], row["ssim_canonical"] = psnr(c, b), ssim(c, b)
+            if radio.rad is None:
+                row["psnr_canonical"], row["ssim_canonical"] = psnr(c, b), ssim(c, b)
+        if radio.rad is not None:
+            row.update(radio.figures(p.stem, c, a.shape))
+        else:   # the map alone against the enhanced frame after a global gain/offset fit
+            from tomgs_recon.mapping.radiometry import fit_gain_offset
+
+            alone = c if c is not None else a
+            g, o = fit_gain_offset(alone, b)
+            row["psnr_ply"] = psnr(np.clip(g * alone + o, 0, 1), b)
         if model is not None:
             row["lpips"] = lpips_distance(model, a, b)
         rows.append(row)
@@ -117,12 +198,21 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
     keys = ["psnr", "ssim"] + (["lpips"] if model is not None else [])
     if all("psnr_canonical" in r for r in rows):
         keys += ["psnr_canonical", "ssim_canonical"]
+    for k in ("psnr_ply", "radiometric_mae_counts", "temperature_mae_k", "temperature_rmse_k",
+              "temperature_mae_gt_k", "temperature_rmse_gt_k"):
+        if rows and all(k in r for r in rows):
+            keys.append(k)
     lines = [",".join(["frame"] + keys)] + [",".join([r["frame"]] + [f"{r[k]:.6f}" for k in keys]) for r in rows]
     (out / "per_frame.csv").write_text("\n".join(lines) + "\n")
     write_png(out / "contact_sheet.png", plots.contact_sheet(sheet, ["render", "held-out frame", "|error| x4"]))
     figs = {"n_renders": len(rows)}
     for k in keys:
         figs[k] = float(np.mean([r[k] for r in rows]))
+    for k in ("psnr", "psnr_ply"):   # worst view beside the mean
+        if k in keys:
+            figs[f"{k}_min"] = float(np.min([r[k] for r in rows]))
+    if radio.rad is not None:
+        figs["map_target"] = "radiometric"
     if model is None:
         figs["lpips"] = f"unavailable: {reason}"
     return figs
@@ -133,10 +223,12 @@ def markdown_table(figs: dict) -> str:
         v = figs.get(k)
         return format(v, fmt) if isinstance(v, (int, float)) else "n/a"
 
-    head = "| ATE RMSE | ATE % path | PSNR [dB] ↑ | SSIM ↑ | LPIPS ↓ | renders |"
-    sep = "|---|---|---|---|---|---|"
+    head = ("| ATE RMSE | ATE % path | PSNR [dB] ↑ | PSNR PLY [dB] ↑ | SSIM ↑ | LPIPS ↓ | MAE [counts] ↓ "
+            "| T MAE [K] ↓ | renders |")
+    sep = "|---|---|---|---|---|---|---|---|---|"
     row = (f"| {f('ate_rmse', '.4f')} | {f('ate_rmse_percent_path', '.2f')} | {f('psnr', '.2f')} | "
-           f"{f('ssim', '.3f')} | {f('lpips', '.3f')} | {figs.get('n_renders', 0)} |")
+           f"{f('psnr_ply', '.2f')} | {f('ssim', '.3f')} | {f('lpips', '.3f')} | "
+           f"{f('radiometric_mae_counts', '.2f')} | {f('temperature_mae_k', '.3f')} | {figs.get('n_renders', 0)} |")
     notes = [f"- {k}: {v}" for k, v in figs.items() if isinstance(v, str) and v.startswith("unavailable")]
     if isinstance(figs.get("psnr_canonical"), float):
         notes.insert(0, f"- PSNR/SSIM with each held-out view's appearance interpolated from the keyframes around it; "
@@ -147,6 +239,10 @@ def markdown_table(figs: dict) -> str:
 def run(ws: Workspace, cfg: EvalConfig, force: bool = False) -> StageResult:
     gt = cfg.gt or (str(ws.gt_trajectory) if ws.gt_trajectory.exists() else None)
     inputs = [ws.trajectory_txt, ws.renders_dir, ws.enhanced_dir] + ([Path(gt)] if gt else [])
+    if ws.radiometry_json.exists():
+        inputs += [ws.radiometry_json, ws.raw_dir]
+    if cfg.gt_temperature:
+        inputs.append(Path(cfg.gt_temperature))
 
     def work() -> dict:
         with atomic_dir(ws.eval_dir) as out:

@@ -41,6 +41,7 @@ from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.mapdocs import MapFrames, write_map_frames, write_train_log
 from tomgs_formats.manifest import StageResult, fingerprint_path, run_stage, stage_fingerprint
+from tomgs_formats.radiometry import write_float_image, write_radiometry
 from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem
 from tomgs_recon.errors import InputError, MissingArtifactError
@@ -49,7 +50,9 @@ from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
-from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout
+from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
+from tomgs_recon.mapping.radiometry import Radiometry, fit_normalisation, two_point_calibration
+from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout, read_raw
 from tomgs_recon.stages.progress import progress_bar
 
 CHECKPOINT_VERSION = 2  # npz + JSON layout (tomgs_formats.checkpoint)
@@ -65,9 +68,65 @@ class MapStageConfig:
     #   are at most this many frames apart (photometric only; mapping/keyframes.support_frames; 0 = off)
     holdout_every: int = HELDOUT_EVERY  # every N-th frame never trains the map: the held-out views that
     #   render/eval score (stages/common.is_heldout; 0 = train on every keyframe)
+    target: str = "auto"          # what the map fits: radiometric (the NUC-corrected counts, one
+    #   sequence-wide normalisation; default for 14/16-bit raw frames) | enhanced (the 8-bit frames;
+    #   default for 8-bit input) | auto
+    sensor_field_px: int = 32     # radiometric: cells of one camera-fixed gain/offset field shared by all
+    #   frames (housing offset and shading the high-pass NUC leaves; 0 = none)
+    nuc: bool = True              # radiometric: remove the fixed pattern (as `tomgs enhance`), estimated
+    #   without the held-out frames
+    kelvin_per_count: float | None = None  # linear temperature calibration (e.g. FLIR TLinear 0.01 K/count)
+    kelvin_offset: float = 0.0    # ... kelvin at 0 counts
+    two_point: tuple[float, float, float, float] | None = None  # (counts_a, kelvin_a, counts_b, kelvin_b):
+    #   calibration from two surfaces of known temperature (replaces kelvin_per_count / offset)
     progress: bool = True
     mapper: MapConfig = field(default_factory=MapConfig)
     proxy: ProxyDepthConfig = field(default_factory=ProxyDepthConfig)
+
+
+def radiometric_mapper_config(mc: MapConfig, sensor_field_px: int = 32) -> MapConfig:
+    """The mapper configuration for a radiometric target: per-frame global gain/offset (not a spatial
+    grid per frame) and, unless one was set, the camera-fixed sensor field."""
+    import copy
+
+    mc = copy.deepcopy(mc)
+    mc.appearance.model = "global"
+    if mc.appearance.sensor_field_px == 0:
+        mc.appearance.sensor_field_px = int(sensor_field_px)
+    return mc
+
+
+class _RawFrames:
+    """Lazy indexable view of the workspace's raw frames."""
+
+    def __init__(self, ws: Workspace, frames):
+        self.ws, self.frames = ws, frames
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return read_raw(self.ws, self.frames[i])
+
+
+def calibration(cfg: "MapStageConfig") -> tuple[float | None, float]:
+    """(kelvin_per_count, kelvin_offset) from the stage options (two-point first)."""
+    if cfg.two_point is not None:
+        try:
+            return two_point_calibration(*cfg.two_point)
+        except ValueError as e:
+            raise InputError(f"--two-point {cfg.two_point}: {e}") from e
+    if cfg.kelvin_per_count is not None and not (np.isfinite(cfg.kelvin_per_count) and cfg.kelvin_per_count > 0):
+        raise InputError(f"--kelvin-per-count {cfg.kelvin_per_count}: must be a finite value > 0")
+    return cfg.kelvin_per_count, float(cfg.kelvin_offset)
+
+
+def radiometric_frames(ws: Workspace, frames, cfg: "MapStageConfig", usable: np.ndarray):
+    """(NUC-corrected raw frames as an indexable, pattern or None, figures): the pattern is
+    estimated from ``usable`` frames only (never the held-out ones)."""
+    raw = _RawFrames(ws, frames)
+    pattern, figs = estimate_fixed_pattern(raw, NUCConfig(enabled=cfg.nuc), usable=usable)
+    return CorrectedFrames(raw, pattern), pattern, figs
 
 
 def _read_valid(path: Path, shape: tuple[int, int]) -> np.ndarray:
@@ -161,10 +220,10 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
     cfg = cfg or MapStageConfig()
     params = asdict(cfg)
     params.pop("progress")
-    inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir, ws.tracking_dir, ws.mask_png]
+    inputs = [ws.frames_json, ws.camera_json, ws.raw_dir, ws.enhanced_dir, ws.tracking_dir, ws.mask_png]
     if cfg.use_prior and ws.priors_dir.exists():
         inputs.append(ws.priors_dir)
-    outputs = [ws.splats_ply, ws.proxy_depth_dir, ws.train_log_json, ws.map_frames_json]
+    outputs = [ws.splats_ply, ws.proxy_depth_dir, ws.train_log_json, ws.map_frames_json, ws.radiometry_json]
 
     def work() -> dict:
         t_start = time.perf_counter()
@@ -187,10 +246,33 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         if unposed:
             raise InputError(f"{ws.trajectory_txt}: no pose for mapping frame {unposed[0]}")
         kind = _prior_kind(ws) if cfg.use_prior else None
+        # --- what the map fits: NUC-corrected counts (14/16-bit input) or the enhanced frames ------
+        if cfg.target not in ("auto", "radiometric", "enhanced"):
+            raise InputError(f"--target {cfg.target!r}: choose auto, radiometric or enhanced")
+        first = next((f for f in frames if not f.no_info), frames[0])
+        deep = ws.raw_dir.is_dir() and read_raw(ws, first).dtype == np.uint16
+        target = ("radiometric" if deep else "enhanced") if cfg.target == "auto" else cfg.target
+        if target == "radiometric" and not deep:
+            raise InputError(f"{ws.raw_dir}: 8-bit raw frames have no radiometry (use --target enhanced)")
+        mapper_cfg = radiometric_mapper_config(cfg.mapper, cfg.sensor_field_px) if target == "radiometric" \
+            else cfg.mapper
+        rad = pattern = None
+        nuc_figs: dict = {}
+        if target == "radiometric":
+            usable = np.array([not f.no_info and not is_heldout(i, cfg.holdout_every) and i not in lost
+                               for i, f in enumerate(frames)])
+            corrected, pattern, nuc_figs = radiometric_frames(ws, frames, cfg, usable)
+            pm = (read_image(ws.mask_png) > 0) if ws.mask_png.exists() else None
+            rad = fit_normalisation([corrected[k] for k in sorted(kfs + support)],
+                                    mask=pm if pm is not None and pm.shape == (cam.height, cam.width) else None)
+            rad = rad.with_calibration(*calibration(cfg))
+            load_view = lambda k: rad.normalise(corrected[k])  # noqa: E731
+        else:
+            load_view = lambda k: _read_enhanced(ws, k, cam)  # noqa: E731
         # --- proxy depth per keyframe (eq. 12-13) -------------------------------------------
         imgs, proxies, valids, fits = [], [], [], []
         for k in kfs:
-            img = _read_enhanced(ws, k, cam)
+            img = load_view(k)
             dp = ws.tracking_depth_dir / f"{frame_stem(k)}.npy"
             if not dp.exists():
                 raise MissingArtifactError(f"{dp}: missing keyframe depth (run `tomgs track` first)")
@@ -243,27 +325,43 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         views = sorted(kfs + support)
         pos = {k: i for i, k in enumerate(kfs)}
         blank_d, blank_v = np.zeros((cam.height, cam.width), np.float32), np.zeros((cam.height, cam.width), bool)
-        v_img = [imgs[pos[k]] if k in pos else _read_enhanced(ws, k, cam) for k in views]
+        v_img = [imgs[pos[k]] if k in pos else load_view(k) for k in views]
         v_prox = [proxies[pos[k]] if k in pos else blank_d for k in views]
         v_val = [valids[pos[k]] if k in pos else blank_v for k in views]
         with progress_bar("map", cfg.progress) as bar:
             model, log = train_map(np.stack(v_img), T_all[views], np.stack(v_prox), np.stack(v_val), cam,
-                                   cfg.mapper, progress=bar, resume_state=resume, checkpoint_cb=save_ck,
+                                   mapper_cfg, progress=bar, resume_state=resume, checkpoint_cb=save_ck,
                                    pixel_mask=pixel_mask, support=np.array([k not in pos for k in views]))
         used = [views[i] for i in log["keyframes_used"]]
         dropped = [views[i] for i in log["keyframes_dropped"]]
         support_used = [views[i] for i in log["support_used"]]
-        write_splat_ply(ws.splats_ply, **model.to_ply_arrays())
+        arrays = model.to_ply_arrays()
+        extra, comments = {}, []
+        if rad is not None:   # the radiometric value travels beside the colour (ignored by viewers)
+            extra["counts"] = rad.to_counts(arrays["gray"])
+            comments.append(f"tomgs radiometry: gray is (counts - {rad.lo:.3f}) / {rad.span:.3f}")
+            if rad.calibrated:
+                extra["kelvin"] = rad.to_kelvin(extra["counts"])
+                comments.append(f"tomgs kelvin = {rad.kelvin_per_count:.6g} * counts + {rad.kelvin_offset:.6g}")
+        write_splat_ply(ws.splats_ply, **arrays, extra=extra, comments=comments)
+        write_radiometry(ws.radiometry_json, target, rad.to_dict() if rad is not None else None)
+        if pattern is not None:
+            write_float_image(ws.nuc_pattern_npy, pattern)
+        elif ws.nuc_pattern_npy.exists():
+            ws.nuc_pattern_npy.unlink()
         app = log.pop("appearance")
+        field_grid = log.pop("sensor_field", None)
         if app is not None:
             write_appearance(ws.appearance_npz, AppearanceGrids(app[log["keyframes_used"]], np.asarray(used),
-                                                                log["appearance_cell_px"], cam.width, cam.height))
+                                                                log["appearance_cell_px"], cam.width, cam.height,
+                                                                field_grid))
         elif ws.appearance_npz.exists():
             ws.appearance_npz.unlink()
         log_out = dict(log)
         log_out.update({"frames_used": used, "frames_dropped": dropped, "tracker_keyframes": kfs,
                         "support_frames": support_used,
-                        "proxy_depth": fits, "config": asdict(cfg.mapper)})
+                        "proxy_depth": fits, "config": asdict(mapper_cfg), "target": target,
+                        "radiometry": rad.to_dict() if rad is not None else None, "nuc": nuc_figs})
         write_train_log(ws, log_out)
         _loss_curve_png(ws.loss_curve_png, log)
         write_map_frames(ws, MapFrames(used, dropped, support_used))
@@ -277,7 +375,10 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             "render_ms": round(log["render_ms"], 2), "map_seconds": round(log["seconds"], 1),
             "prior": kind or "none", "prior_fit_residual": float(np.median(res)) if res else None,
             "resumed": bool(log["resumed"]), "seconds": round(time.perf_counter() - t_start, 1),
+            "target": target,
         }
+        if rad is not None:
+            figs["counts_range"] = [round(rad.lo, 1), round(rad.hi, 1)]
         if log["messages"]:
             figs["warning"] = log["messages"][0]
         return figs

@@ -10,6 +10,15 @@ the flythrough takes each frame's interpolated appearance too. Custom poses have
 render the map alone. With ``poses`` (a TUM file or a COLMAP model folder)
 the renders go to ``out`` instead (default ``WS/renders_custom/``). ``video`` adds an MP4
 flythrough along the whole trajectory.
+
+Radiometric maps (``WS/map/radiometry.json`` target ``radiometric``): each held-out render is a
+radiometric image (the map's value through the camera-fixed sensor field and the frame's global
+gain/offset interpolated in time) written as 16-bit counts to ``WS/renders/radiometric/NNNNNN.png``
+(+ ``NNNNNN_kelvin.npy`` float32 when calibrated, + a false-colour preview with a legend in
+``radiometric/preview/``). The 8-bit ``WS/renders/NNNNNN.png`` of the paper's protocol is the
+enhancement (the method and options ``tomgs enhance`` ran with) applied to those counts standing in
+the sequence in place of the held-out frames: its tone statistics come from the other frames and
+the renders, never from a held-out frame.
 """
 from __future__ import annotations
 
@@ -29,6 +38,7 @@ from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.images import write_png
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.outputs import check_output_dir, write_marker
+from tomgs_formats.radiometry import read_radiometry
 from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, frame_stem
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
@@ -51,6 +61,7 @@ class RenderConfig:
     backend: str = "auto"          # rasterizer backend: auto | cpu | torch | gsplat
     bg: float = 0.0                # background gray
     appearance: bool = True        # held-out renders with the keyframe appearance interpolated in time
+    colormap: str = "inferno"      # radiometric previews: gray | inferno | ironbow | magma | plasma | viridis | turbo
 
 
 def _u8(gray: torch.Tensor) -> np.ndarray:
@@ -72,6 +83,77 @@ def render_views(splats: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: st
             gray = _u8(apply_appearance(out.gray, torch.as_tensor(grids[i], device=dev))) if grids is not None else canon
             yield (gray, out.depth.cpu().numpy().astype(np.float32), out.alpha.cpu().numpy().astype(np.float32),
                    canon if grids is not None else None)
+
+
+def _enhance_options(ws: Workspace):
+    """(method, EnhanceOptions, NUC on) that `tomgs enhance` ran with (defaults when unrecorded)."""
+    from tomgs_formats.manifest import Manifest
+    from tomgs_recon.stages.enhance import EnhanceConfig
+
+    rec = Manifest(ws).stage("enhance") or {}
+    params = {k: v for k, v in (rec.get("params") or {}).items() if k in EnhanceConfig.__dataclass_fields__}
+    ec = EnhanceConfig(**params)
+    return ec.method, ec.options()
+
+
+def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.ndarray, cam: PinholeCamera,
+                        backend: str, bg: float, app, rad, pattern, colormap: str, tmp: Path) -> None:
+    """Write the radiometric renders of held-out frames ``idx`` and their enhanced 8-bit versions."""
+    from tomgs_formats.radiometry import write_float_image
+    from tomgs_recon.enhance.nuc import CorrectedFrames
+    from tomgs_recon.enhance.pipeline import enhance_replaced
+    from tomgs_recon.evaluation.plots import false_colour_preview
+    from tomgs_recon.stages.common import read_raw
+
+    dev = splats["means"].device
+    K = torch.as_tensor(cam.K, dtype=torch.float32, device=dev)
+    rdir = tmp / "radiometric"
+    (rdir / "preview").mkdir(parents=True)
+    if app is not None:
+        (tmp / "canonical").mkdir(exist_ok=True)
+    counts: dict[int, np.ndarray] = {}
+    with torch.no_grad():
+        for i, T in zip(idx, T_cw):
+            out = rasterize(splats["means"], splats["quats"], splats["scales"], splats["opacities"],
+                            splats["gray"], torch.as_tensor(T, dtype=torch.float32, device=dev), K,
+                            cam.width, cam.height, backend=backend, bg=bg)
+            v = out.gray
+            if app is not None and app.field is not None:
+                v = apply_appearance(v, torch.as_tensor(app.field, device=dev))
+            if app is not None:
+                v = apply_appearance(v, torch.as_tensor(interpolate_grids(app.grids, app.frames, i), device=dev))
+                write_png(tmp / "canonical" / f"{frame_stem(i)}.png", _u8(out.gray))
+            c = rad.to_counts(v.cpu().numpy())
+            counts[i] = np.clip(np.rint(c), 0, 65535).astype(np.uint16)
+            stem = frame_stem(i)
+            write_png(rdir / f"{stem}.png", counts[i])
+            lab, shown = "counts (NUC-corrected)", c
+            if rad.calibrated:
+                shown = rad.to_kelvin(c)
+                write_float_image(rdir / f"{stem}_kelvin.npy", shown)
+                lab = "temperature [K]"
+            lo, hi = (rad.to_kelvin([rad.lo, rad.hi]) if rad.calibrated else (rad.lo, rad.hi))
+            write_png(rdir / "preview" / f"{stem}.png",
+                      false_colour_preview(shown, float(lo), float(hi), colormap, lab, f"frame {i}"))
+            write_depth(tmp / "depth" / f"{stem}.npy",
+                        np.where(out.alpha.cpu().numpy() > 0.5, out.depth.cpu().numpy(), 0.0).astype(np.float32))
+    frames = read_frames(ws)
+    raw = CorrectedFrames(_RawSeq(ws, frames, read_raw), pattern)
+    method, opts = _enhance_options(ws)
+    enh = enhance_replaced(raw, counts, method, opts, skip=[f.dropout for f in frames])
+    for i, img in enh.items():
+        write_png(tmp / f"{frame_stem(i)}.png", img)
+
+
+class _RawSeq:
+    def __init__(self, ws, frames, reader):
+        self.ws, self.frames, self.reader = ws, frames, reader
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.reader(self.ws, self.frames[i])
 
 
 def _custom_poses(ws: Workspace, path: Path) -> tuple[list[str], np.ndarray]:
@@ -115,6 +197,8 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
     inputs = [ws.splats_ply, ws.trajectory_txt, ws.camera_json] + ([custom] if custom else [ws.keyframes_json])
     if cfg.appearance and not custom and ws.appearance_npz.exists():
         inputs.append(ws.appearance_npz)
+    if not custom and ws.radiometry_json.exists():
+        inputs += [ws.radiometry_json, ws.raw_dir] + ([ws.nuc_pattern_npy] if ws.nuc_pattern_npy.exists() else [])
 
     def work() -> dict:
         cam = read_camera(ws)
@@ -133,7 +217,27 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
                 raise InputError(f"{ws.appearance_npz}: made for {app.width}x{app.height}, camera is "
                                  f"{cam.width}x{cam.height} (rerun `tomgs map`)")
             grids = [interpolate_grids(app.grids, app.frames, i) for i in idx]
+        target, rad_doc = read_radiometry(ws.radiometry_json)
         t0 = time.perf_counter()
+        if target == "radiometric" and not custom:
+            from tomgs_formats.radiometry import read_float_image
+            from tomgs_recon.mapping.radiometry import Radiometry
+
+            rad = Radiometry(**rad_doc)
+            pattern = read_float_image(ws.nuc_pattern_npy) if ws.nuc_pattern_npy.exists() else None
+            with atomic_dir(out_dir) as tmp:
+                (tmp / "depth").mkdir()
+                radiometric_heldout(ws, splats, idx, T_cw, cam, backend, cfg.bg, app if cfg.appearance else None,
+                                    rad, pattern, cfg.colormap, tmp)
+                if cfg.video:
+                    _, T_all = load_trajectory(ws)
+                    posed = [i for i in range(len(T_all)) if np.isfinite(T_all[i]).all()]
+                    vid = [g for g, _, _, _ in render_views(splats, T_all[posed], cam, backend, cfg.bg, None)]
+                    _write_video(tmp / "flythrough.mp4", vid, cfg.video_fps)
+            dt = time.perf_counter() - t0
+            return {"views": len(stems), "gaussians": int(splats["means"].shape[0]), "target": target,
+                    "appearance": app is not None and cfg.appearance, "calibrated": rad.calibrated,
+                    "ms_per_view": 1000.0 * dt / max(1, len(stems)), "out": str(out_dir)}
         with atomic_dir(out_dir) as tmp, Progress(transient=True) as prog:
             task = prog.add_task("render", total=len(stems))
             (tmp / "depth").mkdir()

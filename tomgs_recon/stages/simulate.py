@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +27,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from tomgs_formats.calibration import Calibration, write_calibration
 from tomgs_formats.depthmaps import write_depth
 from tomgs_formats.images import write_png
+from tomgs_formats.radiometry import write_float_image
 from tomgs_formats.manifest import StageResult
 from tomgs_formats.trajectory import write_tum
 from tomgs_formats.outputs import check_output_dir
@@ -48,6 +49,7 @@ class SimulateConfig:
     prior_format: str = "npy"        # "npy" float32 or "png16" (value = png / scale, see meta.json)
     depth_every: int = 1             # write GT depth for every k-th frame (1 = all); keeps samples small
     depth_preview: bool = False      # colour PNG beside each depth .npy
+    temperature: bool = False        # write per-pixel ground-truth temperature (kelvin, float32 .npy)
     command: str = ""                # the command line, recorded in README.md
 
 
@@ -96,7 +98,8 @@ def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = Fals
     t0 = time.perf_counter()
     with _progress() as prog:
         task = prog.add_task("simulate: render", total=cfg.sim.frames)
-        seq = simulate_sequence(cfg.sim, progress=lambda i: prog.update(task, completed=i + 1))
+        sim = replace(cfg.sim, keep_temperature=True) if cfg.temperature else cfg.sim
+        seq = simulate_sequence(sim, progress=lambda i: prog.update(task, completed=i + 1))
     t_render = time.perf_counter() - t0
     with atomic_dir(out) as tmp:
         write_sequence(tmp, seq, cfg)
@@ -104,6 +107,10 @@ def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = Fals
         figures["render_s"] = round(t_render, 2)
         figures["ms_per_frame"] = round(1000 * t_render / cfg.sim.frames, 1)
         figures["total_s"] = round(time.perf_counter() - t0, 2)
+        if cfg.temperature:   # the sensor's linear response at 20 degC (its Planck curve, linearised)
+            kpc = 1.0 / cfg.sim.sensor.counts_per_kelvin
+            figures["kelvin_per_count"] = round(kpc, 6)
+            figures["kelvin_offset"] = round(293.15 - cfg.sim.sensor.offset_counts * kpc, 4)
         write_text_atomic(tmp / SIM_MARKER, json.dumps({"params": params, "figures": figures}, indent=1) + "\n")
     return StageResult("simulate", figures, skipped=False, seconds=time.perf_counter() - t0)
 
@@ -125,6 +132,8 @@ def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
         for i in range(n):
             stem = frame_stem(i)
             write_png(root / "thermal" / f"{stem}.png", seq.raw[i])
+            if cfg.temperature and seq.temperature is not None:   # ground truth in kelvin
+                write_float_image(root / "temperature" / f"{stem}.npy", seq.temperature[i] + 273.15)
             if i % cfg.depth_every == 0:
                 write_depth(root / "depth" / f"{stem}.npy", seq.depth[i], preview=cfg.depth_preview)
             if scale is None:   # float32 .npy (the depth-map writer; values are disparity here)
