@@ -1,6 +1,7 @@
 """Benchmark: tracking cases that find failures, the sparse-feature layer on and off.
 
     python bench/track_hard.py [--size 320x256] [--frames 120] [--seeds 0 1 2] [--cases pan ...]
+    python bench/track_hard.py --cases "room smooth" "room aggressive"    # the usual sequences
 
 Cases (:data:`HARD_CASES`, simulated with ``tomgs_recon.simulate``): fast pans (yaw ~100 deg/s
 with bursts to 300 deg/s at 30 fps), forward driving at 6 m/s along the corridor with a moving
@@ -34,6 +35,11 @@ HARD_CASES = {   # name: SimConfig overrides (blank given for 120 frames, scaled
     "revisit": dict(scene="office", motion="revisit"),
     "covered lens": dict(scene="office", motion="smooth", blank=(40, 26)),
 }
+BASE_CASES = {   # the usual bench sequences, for the time per frame and for regressions
+    "room smooth": dict(scene="room", motion="smooth"),
+    "room aggressive": dict(scene="room", motion="aggressive"),
+}
+CASES = {**HARD_CASES, **BASE_CASES}
 
 
 def no_feature_layer() -> TrackerConfig:
@@ -50,12 +56,13 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="320x256")
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--cases", nargs="+", default=list(HARD_CASES), choices=list(HARD_CASES))
+    ap.add_argument("--cases", nargs="+", default=list(HARD_CASES), choices=list(CASES),
+                    help="default: the hard cases; 'room smooth' and 'room aggressive' are the usual bench")
     args = ap.parse_args(argv)
     W, H = (int(v) for v in args.size.lower().split("x"))
     rows = []
     for name in args.cases:
-        over = HARD_CASES[name]
+        over = CASES[name]
         for seed in args.seeds:
             kw = dict(frames=args.frames, width=W, height=H, seed=seed, **over)
             if "blank" in over:

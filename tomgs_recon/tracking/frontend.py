@@ -6,10 +6,14 @@ model and the previous keyframe's median disparity, linked both ways to its ``ra
 previous keyframes. Edges leaving the window go to the inactive store. After ``iters1`` updates the
 redundancy test removes keyframe t1-2 when it is closer than ``keyframe_thresh`` to t1-3 (2021
 rule), otherwise ``iters2`` more updates run. Divergence is detected after every keyframe and
-handled by local re-initialisation: the candidate is retried from a pose fitted to the motion
-filter's own flow, then from the previous pose. After ``restart_after`` consecutive failed
+handled by local re-initialisation: the candidate is retried from the sparse-feature pose
+(:mod:`.features`), from a pose fitted to the motion filter's own flow, then from the previous
+pose. A candidate that shares too few descriptor matches with the newest keyframe is refused
+outright (a covered lens, a frame of noise). After ``restart_after`` consecutive failed
 candidates the map may restart in a new segment (:meth:`Frontend._restart`; see
-:class:`FailureConfig`). Every lost range is reported.
+:class:`FailureConfig`); the new segment's first keyframes try to relocalise against the earlier
+ones (:meth:`Frontend._link`), and a segment that never links stays a component of its own.
+Every lost range is reported.
 """
 from __future__ import annotations
 
@@ -284,8 +288,9 @@ class Frontend:
         The anchor becomes a keyframe without edges to the lost map, held fixed (like the first
         keyframe) at the motion-model pose with the last keyframe's median disparity, and ``t``
         its first neighbour; if that fails, ``t`` becomes the new pending anchor. Poses in a new
-        segment are consistent among themselves; the jump across the lost range is only as good
-        as the motion model (reported as a failure range and in ``result.restarts``)."""
+        segment are consistent among themselves; until :meth:`_link` relocalises it against the
+        earlier keyframes, its offset and scale are only the motion model's, so it is a component
+        of its own (reported as a failure range and in ``result.restarts``)."""
         g = self.g
         saved = self._snapshot()
         ta, img_a, prior_a, pose_a = self.pending
