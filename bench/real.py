@@ -10,6 +10,7 @@ method: frames posed (registered fraction), held-out views and PSNR/SSIM (every 
 trained on), mapping keyframes/Gaussians and the seconds of each stage plus the total (ingest and
 enhance counted once, in every total). ``auto`` records the method it chose and why; when that is a
 method already run, its row repeats that run (the work is identical) and says so.
+A rerun with the same ``--out`` reuses the stages that are up to date (their recorded seconds).
 ``--no-calib`` copies ``thermal/`` and ``times.txt`` without the calibration file, so ingest
 self-calibrates; the estimated focal length is printed against the file's when DATA has one.
 Timings on a shared machine are noisy.
@@ -25,14 +26,19 @@ import time
 from pathlib import Path
 
 from tomgs_formats.calibration import find_calibration, read_calibration
+from tomgs_formats.manifest import Manifest
 from tomgs_formats.workspace import Workspace
 from tomgs_recon.errors import TomgsError
 from tomgs_recon.stages.pipeline import make_config, stage_module
 
 
 def _run(ws: Workspace, name: str, **over):
+    """(figures, seconds) of a stage; a stage already up to date (a rerun with the same --out) is
+    not redone and reports the seconds its manifest recorded."""
     t0 = time.perf_counter()
     res = stage_module(name).run(ws, make_config(name, **over))
+    if res.skipped:
+        return res.figures, float((Manifest(ws).stage(name) or {}).get("seconds") or 0.0)
     return res.figures, time.perf_counter() - t0
 
 
@@ -80,9 +86,8 @@ def main(argv=None) -> int:
     rows, done = [], {}
     for m in methods:
         ws = Workspace(root / f"ws_{m}")
-        if ws.root.exists():
-            shutil.rmtree(ws.root)
-        shutil.copytree(base.root, ws.root)
+        if not ws.root.exists():
+            shutil.copytree(base.root, ws.root)
         row = {"method": m, "ingest_s": t_ing + t_enh}
         try:
             tr, row["track_s"] = _run(ws, "track", method=m)
