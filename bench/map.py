@@ -32,7 +32,7 @@ from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_recon.evaluation.image_metrics import psnr, ssim
 from tomgs_recon.evaluation.plots import contact_sheet, loss_curve
 from tomgs_recon.geometry.camera import invert_pose
-from tomgs_recon.mapping.appearance import apply_appearance, interpolate_grids
+from tomgs_recon.mapping.appearance import apply_appearance, apply_sensor_field, interpolate_grids
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.proxy_depth import proxy_depth
@@ -204,7 +204,7 @@ def main() -> None:
     used = {kfs[i] for i in log["keyframes_used"]}
     held = [i for i in range(n) if i % 5 == 0 and i not in used]
     app = log.pop("appearance")
-    field = log.pop("sensor_field")
+    field, drift = log.pop("sensor_field"), log.pop("sensor_drift")
     app_frames = [kfs[i] for i in log["keyframes_used"]]
     ps, ss, tr, pq, pc = [], [], [], [], []
     m = model
@@ -216,7 +216,8 @@ def main() -> None:
             out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, T_cw[i], seq.camera.K, w, h,
                             backend=a.backend)
             canon = out.gray.clamp(0, 1).numpy()
-            g = out.gray if field is None else apply_appearance(out.gray, torch.as_tensor(field))
+            g = out.gray if field is None else apply_sensor_field(
+                out.gray, torch.as_tensor(field), float(interpolate_grids(drift[log["keyframes_used"]], app_frames, i)))
             if app is not None:
                 grid = interpolate_grids(app[log["keyframes_used"]], app_frames, i)
                 g = apply_appearance(g, torch.as_tensor(grid))
@@ -230,8 +231,12 @@ def main() -> None:
     else:
         eight = {i: rendered[i][0] for i in held}
     p_ply, mae_c, t_raw, t_gt, t_gt_rmse = [], [], [], [], []
-    k_per_count = 1.0 / sensor.counts_per_kelvin   # the simulator's linear calibration at 20 degC
-    k_off = 293.15 - sensor.offset_counts * k_per_count
+    # linear calibration from reference temperatures in the mapping views only (as a calibration
+    # from known surfaces would be): least squares of ground-truth kelvin on NUC-corrected counts
+    sub = np.s_[::4, ::4]
+    k_per_count, k_off = fit_gain_offset(np.stack([raw[k][sub] for k in kfs]).astype(np.float64),
+                                         np.stack([seq.temperature[k][sub] for k in kfs]).astype(np.float64)
+                                         + 273.15) if radiometric else (None, None)
     for i in held:
         g, canon = eight[i], rendered[i][1]
         ps.append(psnr(g, enh[i]))
@@ -274,7 +279,7 @@ def main() -> None:
         "temperature_mae_k_vs_raw": float(np.mean(t_raw)) if t_raw else None,
         "temperature_mae_k_vs_gt": float(np.mean(t_gt)) if t_gt else None,
         "temperature_rmse_k_vs_gt": float(np.mean(t_gt_rmse)) if t_gt else None,
-        "radiometry": rad.to_dict() if rad else None,
+        "radiometry": rad.to_dict() if rad else None, "kelvin_per_count": k_per_count, "kelvin_offset": k_off,
         "psnr_heldout_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, ps)}, "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map,
         "sim_enhance_seconds": t_sim, "iterations": len(log["iter"]), "renders": log["renders"],
         "render_ms_mean_training": log["render_ms"], "fwd_bwd_ms_final_map": 1000 * fb,
@@ -294,7 +299,8 @@ def main() -> None:
     if radiometric:
         print(f"  radiometric MAE {results['radiometric_mae_counts']:.2f} counts; temperature MAE vs the raw frame "
               f"{results['temperature_mae_k_vs_raw']:.3f} K, vs ground truth {results['temperature_mae_k_vs_gt']:.3f} K "
-              f"(RMSE {results['temperature_rmse_k_vs_gt']:.3f} K; linear calibration {k_per_count:.4f} K/count)")
+              f"(RMSE {results['temperature_rmse_k_vs_gt']:.3f} K; linear calibration {k_per_count:.4f} K/count "
+              f"+ {k_off:.2f} K fitted on the mapping views)")
     print(f"  Gaussians {len(model)}; mapping {t_map:.1f} s [target <= 600 s], {len(log['iter'])} iterations, "
           f"{log['renders']} renders")
     print(f"  rasterizer: {log['render_ms']:.1f} ms per training render (fwd+bwd share), "
@@ -314,7 +320,8 @@ def main() -> None:
         write_splat_ply(a.out / "splats.ply", **model.to_ply_arrays())
         if app is not None:
             write_appearance(a.out / "appearance.npz", AppearanceGrids(app[log["keyframes_used"]], np.asarray(app_frames),
-                                                                   log["appearance_cell_px"], w, h, field))
+                                                                   log["appearance_cell_px"], w, h, field,
+                                                                   None if drift is None else drift[log["keyframes_used"]]))
         # the two worst held-out views and the best: render | enhanced frame | |error| x4
         order = np.argsort(ps)
         picked = list(order[:2]) + list(order[-1:])

@@ -121,10 +121,12 @@ def test_global_drift_terms_recover_known_gain_offset():
     toned = np.stack([(1 + a[j]) * img[i] + b[j] for j, i in enumerate(kf)]).astype(np.float32)
     cfg = MapConfig(backend=_backend(), init_iterations=60, iters_per_keyframe=10, final_iterations=150,
                     views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
-                    spawn_downsample_first=4, spawn_downsample=8, coarse_factor=1,
-                    appearance=AppearanceConfig(model="global", weight=0.01))
+                    spawn_downsample_first=4, spawn_downsample=8, coarse_factor=1, covis_filter=False,
+                    # a short schedule: larger steps than the default's
+                    appearance=AppearanceConfig(model="global", weight=0.01, global_lr=5e-3))
     _, log = train_map(toned, T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg, progress=False)
     used = log["keyframes_used"]
+    assert len(used) == len(kf)
     app = log["appearance"]
     assert app.shape[1:] == (2, 1, 1)
     ga, gb = app[used, 0, 0, 0], app[used, 1, 0, 0]

@@ -54,14 +54,21 @@ class AppearanceConfig:
     #   them; finer cells would fit image content rather than tone. bench/map.py 240 frames:
     #   32 px 28.29-28.39 dB held-out, 16 px 28.73 dB
     lr: float = 2e-3         # Adam learning rate of the grid values
-    global_lr: float = 1e-2  # Adam learning rate of the global model's two values per frame (each is
-    #   updated only when its frame is rendered; a drift step of 0.1 needs ~10 updates)
+    global_lr: float = 1e-3  # Adam learning rate of the global model's values per frame. Adam's steps
+    #   are ~lr whatever the gradient, so lr sets their jitter: 1e-2 left held-out offsets wrong by up
+    #   to 16 counts (0.05) on bench/map.py --frames 40; new keyframes start from the previous one's
+    #   values, so slow drift needs no large steps
     weight: float = 1.0      # weight of the identity prior (mean of a^2 + b^2) in the loss.
     #   bench/map.py 240 frames, 32-px cells: 1 -> held-out 28.3 dB, the map alone 22.7 dB;
     #   20 -> 27.0 / 25.8 dB (no appearance: 25.9-26.2 dB)
-    sensor_field_px: int = 0  # >0: one camera-fixed gain/offset field of these cells shared by every
-    #   frame (residual flat-field shading and housing offset that the high-pass NUC leaves), for
-    #   radiometric targets; 0 = none
+    sensor_field_px: int = 0  # >0: a camera-fixed field of these cells shared by every frame, for
+    #   radiometric targets: gain and offset (residual flat-field shading, housing offset that the
+    #   high-pass NUC leaves) and the shape of the offset drift, scaled per frame by one amplitude
+    #   (a microbolometer's drift grows with housing temperature until the next flat-field
+    #   correction); 0 = none
+
+    gain_weight: float = 1.0  # identity-prior weight of the gain channel relative to the offset's
+    #   (radiometric maps: 100, a microbolometer's drift is an offset; a free gain trades with it)
 
     def __post_init__(self) -> None:
         if self.model not in APPEARANCE_MODELS:
@@ -98,9 +105,19 @@ def apply_appearance(gray: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return (1.0 + a) * gray + b
 
 
-def appearance_penalty(grids: torch.Tensor) -> torch.Tensor:
-    """Identity prior: mean of the squared grid values (gain-1 and bias) of the given grids."""
-    return (grids ** 2).mean()
+def apply_sensor_field(gray: torch.Tensor, field: torch.Tensor, amplitude) -> torch.Tensor:
+    """``(1 + A) * gray + B + c * D`` with the camera-fixed field ``field`` [3, fh, fw] (gain-1 A,
+    offset B, drift shape D, bilinear at ``gray``'s size) and the frame's drift amplitude ``c``."""
+    f = F.interpolate(field[None].to(gray.dtype), size=gray.shape[-2:], mode="bilinear", align_corners=False)[0]
+    return (1.0 + f[0]) * gray + f[1] + amplitude * f[2]
+
+
+def appearance_penalty(grids: torch.Tensor, gain_weight: float = 1.0) -> torch.Tensor:
+    """Identity prior: mean of the squared grid values (gain-1 weighted by ``gain_weight``, and bias)
+    of the given grids [..., 2, gh, gw]."""
+    if gain_weight == 1.0 or grids.dim() < 3:
+        return (grids ** 2).mean()
+    return 0.5 * (gain_weight * (grids[..., 0, :, :] ** 2).mean() + (grids[..., 1, :, :] ** 2).mean())
 
 
 def interpolate_grids(grids: np.ndarray, frames: np.ndarray, t: float) -> np.ndarray:

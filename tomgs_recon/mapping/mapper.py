@@ -39,7 +39,7 @@ import torch
 
 from tomgs_recon.geometry.camera import PinholeCamera
 from tomgs_recon.mapping.appearance import (AppearanceConfig, appearance_grid_shape, appearance_penalty,
-                                             apply_appearance, grid_shape)
+                                             apply_appearance, apply_sensor_field, grid_shape)
 from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
 from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, update_window
 from tomgs_recon.mapping.losses import LossWeights, isotropic_loss, mapping_loss
@@ -158,10 +158,11 @@ class Mapper:
         gh, gw = appearance_grid_shape(h, w, cfg.appearance)
         self.app = torch.zeros(n, 2, gh, gw, device=self.device, requires_grad=True)
         self.opt_app = torch.optim.Adam([self.app], lr=cfg.appearance.learning_rate())
-        # camera-fixed gain/offset field shared by every frame (residual flat-field shading)
+        # camera-fixed field shared by every frame (gain, offset, drift shape) + per-frame drift amplitude
         fh, fw = grid_shape(h, w, cfg.appearance.sensor_field_px) if cfg.appearance.sensor_field_px > 0 else (0, 0)
-        self.field = torch.zeros(2, fh, fw, device=self.device, requires_grad=True)
-        self.opt_field = torch.optim.Adam([self.field], lr=cfg.appearance.lr)
+        self.field = torch.zeros(3, fh, fw, device=self.device, requires_grad=True)
+        self.drift = torch.zeros(n, device=self.device, requires_grad=True)
+        self.opt_field = self._field_optimizer()
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.next_cand = 0            # next tracker keyframe to consider
@@ -253,9 +254,10 @@ class Mapper:
         use_app = self.cfg.appearance.enabled
         grids = self.appearance_grids(views) if use_app else None
         fld = self.sensor_field() if self.field.numel() else None
+        amp = self.drift_amplitudes(views) if fld is not None else None
         for j, k in enumerate(views):
             out = self.render(k, cam=cam)
-            gray = out.gray if fld is None else apply_appearance(out.gray, fld)
+            gray = out.gray if fld is None else apply_sensor_field(out.gray, fld, amp[j])
             gray = apply_appearance(gray, grids[j]) if use_app else gray
             loss, p = mapping_loss(gray, out.depth, img[k], prox[k], val[k], self.cfg.loss, pixel_mask=pm)
             total = total + loss
@@ -268,9 +270,9 @@ class Mapper:
             if vis.any():
                 total = total + self.cfg.loss.lambda_iso * isotropic_loss(self.model.log_scales[vis.to(self.device)])
         if use_app and self.cfg.appearance.weight > 0:
-            total = total + self.cfg.appearance.weight * appearance_penalty(grids)
+            total = total + self.cfg.appearance.weight * appearance_penalty(grids, self.cfg.appearance.gain_weight)
         if fld is not None and self.cfg.appearance.weight > 0:
-            total = total + self.cfg.appearance.weight * appearance_penalty(fld)
+            total = total + self.cfg.appearance.weight * (appearance_penalty(fld) + appearance_penalty(amp))
         if use_app:
             self.opt_app.zero_grad(set_to_none=True)
         if fld is not None:
@@ -309,9 +311,19 @@ class Mapper:
         return sel - mean
 
     def sensor_field(self) -> torch.Tensor:
-        """The camera-fixed field [2, fh, fw], centred (zero mean per channel: the per-frame terms
+        """The camera-fixed field [3, fh, fw], centred (zero mean per channel: the per-frame terms
         and the map carry the overall level)."""
         return self.field - self.field.mean(dim=(1, 2), keepdim=True)
+
+    def drift_amplitudes(self, views: list[int] | None = None) -> torch.Tensor:
+        """Drift amplitudes of ``views`` (default: the kept inputs), centred over the kept ones (their
+        mean times the drift shape is a static offset, which the field carries)."""
+        kept = self.kept or [0]
+        return self.drift[views if views is not None else kept] - self.drift[kept].mean()
+
+    def _field_optimizer(self) -> torch.optim.Adam:
+        return torch.optim.Adam([{"params": [self.field], "lr": self.cfg.appearance.lr},
+                                 {"params": [self.drift], "lr": self.cfg.appearance.global_lr}])
 
     def _views(self) -> list[int]:
         c = self.cfg
@@ -356,6 +368,7 @@ class Mapper:
         if self.kept and self.cfg.appearance.enabled:
             with torch.no_grad():   # tone mapping changes smoothly: start from the previous keyframe's
                 self.app[k] = self.app[self.kept[-1]]
+                self.drift[k] = self.drift[self.kept[-1]]
         n_before = len(self.model)
         added = self.strategy.add(self.model, self.opt, new, self.gen)
         pad = lambda m: torch.cat([m, torch.zeros(len(self.model) - m.numel(), dtype=torch.bool)])  # noqa: E731
@@ -384,6 +397,7 @@ class Mapper:
         if self.cfg.appearance.enabled:
             with torch.no_grad():
                 self.app[k] = self.app[self.kept[-1]]
+                self.drift[k] = self.drift[self.kept[-1]]
         self.kept.append(k)
         self.log["events"].append({"iter": self.global_iter, "support_view": k})
         return True
@@ -466,7 +480,8 @@ class Mapper:
             "final_iter": self.final_iter, "phase": self.phase, "log": self.log,
             "render_seconds": self.render_seconds, "renders": self.renders, "cfg": asdict(self.cfg),
             "app": self.app.detach().clone(), "opt_app": self.opt_app.state_dict(),
-            "field": self.field.detach().clone(), "opt_field": self.opt_field.state_dict(),
+            "field": self.field.detach().clone(), "drift": self.drift.detach().clone(),
+            "opt_field": self.opt_field.state_dict(),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -484,9 +499,10 @@ class Mapper:
             self.app = d["app"].clone().to(self.device).requires_grad_(True)
             self.opt_app = torch.optim.Adam([self.app], lr=self.cfg.appearance.learning_rate())
             self.opt_app.load_state_dict(d["opt_app"])
-        if "field" in d and d["field"].shape == self.field.shape:
+        if "field" in d and d["field"].shape == self.field.shape and "drift" in d:
             self.field = d["field"].clone().to(self.device).requires_grad_(True)
-            self.opt_field = torch.optim.Adam([self.field], lr=self.cfg.appearance.lr)
+            self.drift = d["drift"].clone().to(self.device).requires_grad_(True)
+            self.opt_field = self._field_optimizer()
             self.opt_field.load_state_dict(d["opt_field"])
 
     def iterations_done(self) -> int:
@@ -503,6 +519,14 @@ def _all_grids(mapper: Mapper) -> np.ndarray:
     with torch.no_grad():
         if mapper.kept:
             out[mapper.kept] = mapper.appearance_grids().cpu().numpy()
+    return out
+
+
+def _all_drift(mapper: Mapper) -> np.ndarray:
+    out = np.zeros(mapper.drift.shape[0], np.float32)
+    with torch.no_grad():
+        if mapper.kept:
+            out[mapper.kept] = mapper.drift_amplitudes().cpu().numpy()
     return out
 
 
@@ -572,7 +596,9 @@ def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_s
         # array, not JSON: callers write it with tomgs_formats.appearance)
         "appearance": _all_grids(mapper) if cfg.appearance.enabled else None,
         "appearance_cell_px": int(cfg.appearance.cell_px) if cfg.appearance.model == "grid" else 0,
-        # camera-fixed gain/offset field [2, fh, fw] (numpy) or None
+        # camera-fixed field [3, fh, fw] (gain-1, offset, drift shape; numpy) or None, and the
+        # per-input drift amplitudes [K] (rows of unkept inputs zero)
         "sensor_field": mapper.sensor_field().detach().cpu().numpy() if mapper.field.numel() else None,
+        "sensor_drift": _all_drift(mapper) if mapper.field.numel() else None,
     })
     return mapper.model.detached(), log

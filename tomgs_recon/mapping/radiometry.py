@@ -10,7 +10,7 @@ normalised by the *same* linear map (:class:`Radiometry`), and tone-maps afterwa
   frames' counts widened by a margin, so the map's value (clamped to [0, 1]) has room for the
   drift and for surfaces seen only in a few frames.
 * Temperature (optional): ``kelvin = kelvin_per_count * counts + kelvin_offset``, as FLIR's
-  TLinear output (0.01 or 0.04 K per count; docs/thermal.md §3), or from two known temperatures
+  TLinear output (e.g. 0.01 K per count; docs/thermal.md §3), or from two known temperatures
   in the scene (:func:`two_point_calibration`). Linear: exact for TLinear streams, an
   approximation of the Planck counts curve over a scene's range otherwise.
 """

@@ -86,11 +86,13 @@ class MapStageConfig:
 
 def radiometric_mapper_config(mc: MapConfig, sensor_field_px: int = 32) -> MapConfig:
     """The mapper configuration for a radiometric target: per-frame global gain/offset (not a spatial
-    grid per frame) and, unless one was set, the camera-fixed sensor field."""
+    grid per frame; the gain held near 1 by a 100x identity prior) and, unless one was set, the
+    camera-fixed sensor field."""
     import copy
 
     mc = copy.deepcopy(mc)
     mc.appearance.model = "global"
+    mc.appearance.gain_weight = max(mc.appearance.gain_weight, 100.0)
     if mc.appearance.sensor_field_px == 0:
         mc.appearance.sensor_field_px = int(sensor_field_px)
     return mc
@@ -350,11 +352,11 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         elif ws.nuc_pattern_npy.exists():
             ws.nuc_pattern_npy.unlink()
         app = log.pop("appearance")
-        field_grid = log.pop("sensor_field", None)
+        field_grid, drift = log.pop("sensor_field", None), log.pop("sensor_drift", None)
         if app is not None:
-            write_appearance(ws.appearance_npz, AppearanceGrids(app[log["keyframes_used"]], np.asarray(used),
-                                                                log["appearance_cell_px"], cam.width, cam.height,
-                                                                field_grid))
+            write_appearance(ws.appearance_npz, AppearanceGrids(
+                app[log["keyframes_used"]], np.asarray(used), log["appearance_cell_px"], cam.width, cam.height,
+                field_grid, None if drift is None else drift[log["keyframes_used"]]))
         elif ws.appearance_npz.exists():
             ws.appearance_npz.unlink()
         log_out = dict(log)

@@ -42,7 +42,7 @@ from tomgs_formats.radiometry import read_radiometry
 from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, frame_stem
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
-from tomgs_recon.mapping.appearance import apply_appearance, interpolate_grids
+from tomgs_recon.mapping.appearance import apply_appearance, apply_sensor_field, interpolate_grids
 from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
 
@@ -119,7 +119,8 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
                             cam.width, cam.height, backend=backend, bg=bg)
             v = out.gray
             if app is not None and app.field is not None:
-                v = apply_appearance(v, torch.as_tensor(app.field, device=dev))
+                c_i = float(interpolate_grids(app.drift, app.frames, i))
+                v = apply_sensor_field(v, torch.as_tensor(app.field, device=dev), c_i)
             if app is not None:
                 v = apply_appearance(v, torch.as_tensor(interpolate_grids(app.grids, app.frames, i), device=dev))
                 write_png(tmp / "canonical" / f"{frame_stem(i)}.png", _u8(out.gray))
