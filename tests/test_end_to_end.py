@@ -83,8 +83,13 @@ def test_every_artifact_present_and_well_formed(done_ws):
     canon = sorted((ws.renders_dir / "canonical").glob("*.png"))
     assert [c.name for c in canon] == [r.name for r in renders]
     m = json.loads(ws.metrics_json.read_text())
-    assert 10.0 < m["psnr_canonical"] < 60.0 and 0.0 < m["ssim_canonical"] <= 1.0
-    assert "canonical" in (ws.eval_dir / "metrics.md").read_text()
+    # 16-bit input: a radiometric map; the map alone scored in its own tone map, counts and kelvin
+    assert json.loads(ws.radiometry_json.read_text())["target"] == "radiometric" and m["map_target"] == "radiometric"
+    assert 10.0 < m["psnr_ply"] < 60.0 and m["psnr_ply_min"] <= m["psnr_ply"]
+    assert 0.0 < m["radiometric_mae_counts"] < 50.0
+    rad = sorted(ws.renders_radiometric_dir.glob("*.png"))
+    assert [r.name for r in rad] == [r.name for r in renders] and read_image(rad[0]).dtype == np.uint16
+    assert "PSNR PLY" in (ws.eval_dir / "metrics.md").read_text()
     assert m["ate_n"] == n and m["ate_rmse_percent_path"] < 10.0      # tiny, fast settings: loose bound
     assert 10.0 < m["psnr"] < 60.0 and 0.0 < m["ssim"] <= 1.0
     assert str(m["lpips"]).startswith("unavailable")
@@ -198,6 +203,6 @@ def test_render_video_and_canonical_option(done_ws, tmp_path):
     assert not (ws.renders_dir / "canonical").exists()
     plain = {p.name: read_image(p) for p in ws.renders_dir.glob("*.png")}
     assert plain.keys() == canon.keys() == with_app.keys()
-    for k in plain:   # the plain render is the canonical one; the appearance changes it
-        np.testing.assert_array_equal(plain[k], canon[k])
+    # a radiometric map: the 8-bit render is the enhancement of its counts; without the per-frame
+    # terms (and the sensor field) the counts, and so the 8-bit render, change
     assert any(np.abs(plain[k].astype(int) - with_app[k]).max() > 0 for k in plain)
