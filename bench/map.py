@@ -224,10 +224,14 @@ def main() -> None:
             return (g.numpy() if radiometric else g.clamp(0, 1).numpy()), canon
 
     rendered = {i: render_view(i) for i in held}
+    protocol_ceiling = None
     if radiometric:   # the paper's protocol: the enhancement applied to the rendered counts
         counts = {i: rad.to_counts(rendered[i][0]) for i in held}
         enh_r = enhance_replaced(raw, {i: np.clip(np.rint(c), 0, 65535).astype(np.uint16) for i, c in counts.items()})
         eight = {i: enh_r[i].astype(np.float32) / 255.0 for i in held}
+        # what a perfect render would score in this protocol: the noise-free sensor's frame in place
+        quiet_in = enhance_replaced(raw, {i: raw_q[i] for i in held})
+        protocol_ceiling = float(np.mean([psnr(quiet_in[i].astype(np.float32) / 255.0, enh[i]) for i in held]))
     else:
         eight = {i: rendered[i][0] for i in held}
     p_ply, mae_c, t_raw, t_gt, t_gt_rmse = [], [], [], [], []
@@ -275,6 +279,7 @@ def main() -> None:
         "psnr_heldout_vs_noise_free": float(np.mean(pq)), "psnr_heldout_canonical": float(np.mean(pc)),
         "appearance": app is not None, "target": a.target if radiometric else "enhanced",
         "psnr_ply": float(np.mean(p_ply)), "psnr_ply_min": float(np.min(p_ply)),
+        "psnr_protocol_ceiling": protocol_ceiling,
         "radiometric_mae_counts": float(np.mean(mae_c)) if mae_c else None,
         "temperature_mae_k_vs_raw": float(np.mean(t_raw)) if t_raw else None,
         "temperature_mae_k_vs_gt": float(np.mean(t_gt)) if t_gt else None,
@@ -297,6 +302,8 @@ def main() -> None:
     print(f"  psnr_ply (the map alone vs the held-out frame in the sequence-wide tone map, global gain/offset fit): "
           f"{results['psnr_ply']:.2f} dB (min {results['psnr_ply_min']:.2f})   [target >= 30 dB]")
     if radiometric:
+        print(f"  protocol ceiling (the noise-free sensor's frame enhanced in place of each held-out frame): "
+              f"{protocol_ceiling:.2f} dB")
         print(f"  radiometric MAE {results['radiometric_mae_counts']:.2f} counts; temperature MAE vs the raw frame "
               f"{results['temperature_mae_k_vs_raw']:.3f} K, vs ground truth {results['temperature_mae_k_vs_gt']:.3f} K "
               f"(RMSE {results['temperature_rmse_k_vs_gt']:.3f} K; linear calibration {k_per_count:.4f} K/count "

@@ -58,6 +58,20 @@ def test_kelvin_conversion_and_two_point_calibration():
             two_point_calibration(*bad)
     with pytest.raises(ValueError):
         Radiometry(0.0, 1.0, kelvin_per_count=-0.01)
+    # the command line and the stage option
+    from tomgs_cli.cmd_map import _two_point
+    from tomgs_recon.errors import InputError
+    from tomgs_recon.stages.map import MapStageConfig, calibration
+    assert _two_point("7000:293.15,7180:303.15") == (7000.0, 293.15, 7180.0, 303.15)
+    with pytest.raises(ValueError, match="two-point"):
+        _two_point("7000:293.15")
+    assert calibration(MapStageConfig(two_point=(7000, 293.15, 7180, 303.15))) == pytest.approx((slope, off))
+    assert calibration(MapStageConfig(kelvin_per_count=0.01, kelvin_offset=1.5)) == (0.01, 1.5)
+    assert calibration(MapStageConfig()) == (None, 0.0)
+    with pytest.raises(InputError, match="two-point"):
+        calibration(MapStageConfig(two_point=(7000, 300, 7000, 300)))
+    with pytest.raises(InputError, match="kelvin-per-count"):
+        calibration(MapStageConfig(kelvin_per_count=0.0))
 
 
 def test_gain_offset_fit_and_colormaps():
