@@ -4,6 +4,7 @@
                           [--no-colmap] [--no-prior] [--no-nuc] [--seed S] [--write-results]
                           [--perturb drop|occlude|noise:FIRST:COUNT]
                           [--tracking-image local|enhanced|both] [--gain-jitter]
+                          [--prior-bias A] [--prior-noise F] [--prior-shift S] [--paper-dso]
 
 For each motion: simulate (``tomgs_recon.simulate``), apply the scene-based NUC and enhance
 (Fieldscale) as ``tomgs enhance`` does by default (``--no-nuc`` skips the NUC), track without and
@@ -16,6 +17,8 @@ The tracker sees the locally normalised image of the NUC-corrected raw frames
 ``--tracking-image enhanced``, the enhanced frames; ``both`` runs each in the same process.
 ``--gain-jitter`` gives every 8-bit frame a random gain 0.8-1.2 and offset +-20 gray levels (8-bit
 AGC footage): the enhanced frames are jittered and the local image is made from them.
+``--prior-bias/--prior-noise/--prior-shift`` make the simulated prior worse
+(``simulate.sensor.corrupt_prior``: smooth shape error, pixel noise, a shift of either sign).
 Targets: every frame posed, ATE <= 0.5 % (smooth) / 1 % (aggressive) of the path,
 <= 0.2 s/frame on 2 cores, DSO lowering ATE or keyframe depth error.
 """
@@ -37,7 +40,8 @@ from tomgs_recon.errors import TrackingFailure
 from tomgs_recon.evaluation.ate import ate
 from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.simulate import SimConfig, simulate_sequence
-from tomgs_recon.simulate.sensor import SensorConfig
+from tomgs_recon.simulate.sensor import SensorConfig, corrupt_prior
+from tomgs_recon.tracking.dso import DSOConfig
 from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
 from tomgs_recon.tracking.tracking_image import tracking_images
 
@@ -88,11 +92,14 @@ def gain_jitter(images: np.ndarray, seed: int) -> np.ndarray:
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def run_tracker(seq, images, prior: bool, label: str = "") -> dict:
+def run_tracker(seq, images, prior: bool, label: str = "", paper_dso: bool = False) -> dict:
     t = time.perf_counter()
+    cfg = TrackerConfig()
+    if paper_dso:
+        cfg.dso = DSOConfig.paper()
     try:
         res = track_sequence(images, seq.camera, seq.timestamps, seq.frozen,
-                             seq.prior_disp if prior else None, None, TrackerConfig())
+                             seq.prior_disp if prior else None, None, cfg)
     except TrackingFailure as e:
         print(f"  {label}: tracking failed: {e}", flush=True)
         return {"ate": float("nan"), "ate_pct": float("nan"), "posed": 0.0,
@@ -179,6 +186,14 @@ def main(argv=None) -> int:
                          "track`), the enhanced frames, or both in turn")
     ap.add_argument("--gain-jitter", action="store_true",
                     help="random per-frame gain 0.8-1.2 and offset +-20 on the 8-bit frames (AGC)")
+    ap.add_argument("--paper-dso", action="store_true",
+                    help="also run the paper's DSO layer alone (DSOConfig.paper(): no fit weighting)")
+    ap.add_argument("--prior-bias", type=float, default=0.0,
+                    help="extra smooth multiplicative error of the prior (relative amplitude, e.g. 0.2)")
+    ap.add_argument("--prior-noise", type=float, default=0.0,
+                    help="extra prior noise as a fraction of the median disparity (e.g. 0.15)")
+    ap.add_argument("--prior-shift", type=float, default=0.0,
+                    help="extra prior shift as a fraction of the median disparity (negative: wrong sign)")
     ap.add_argument("--write-results", action="store_true", help="append the table to bench/RESULTS.md")
     args = ap.parse_args(argv)
     W, H = (int(v) for v in args.size.lower().split("x"))
@@ -187,6 +202,10 @@ def main(argv=None) -> int:
     for motion in args.motions:
         seq = simulate_sequence(SimConfig(scene=args.scene, motion=motion, frames=args.frames, width=W,
                                           height=H, seed=args.seed, sensor=sensor))
+        if args.prior_bias or args.prior_noise or args.prior_shift:
+            import dataclasses
+            seq = dataclasses.replace(seq, prior_disp=corrupt_prior(seq.prior_disp, args.prior_bias, args.prior_noise,
+                                                                    args.prior_shift, seed=args.seed))
         raw = list(seq.raw)
         if not args.no_nuc:   # as `tomgs enhance` does by default
             pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
@@ -214,6 +233,10 @@ def main(argv=None) -> int:
             if not args.no_prior:
                 runs.append(("tio flow + DSO prior" + tag,
                              run_tracker(seq, timgs, prior=True, label=motion + " tio flow + DSO prior" + tag)))
+            if not args.no_prior and args.paper_dso:
+                runs.append(("tio flow + paper DSO" + tag,
+                             run_tracker(seq, timgs, prior=True, label=motion + " tio flow + paper DSO" + tag,
+                                         paper_dso=True)))
         if not args.no_colmap:
             runs.append(("colmap", run_colmap(seq, images)))
         for name, r in runs:
@@ -223,7 +246,9 @@ def main(argv=None) -> int:
                   + (f"  kf-depth err {100 * r['depth_err']:.1f} %" if "depth_err" in r else ""), flush=True)
     lines = [f"### Tracking ({args.scene}, {W}x{H}, {args.frames} frames, seed {args.seed}, "
              f"sensor NETD {sensor.netd_mk:.0f} mK, tracking image {args.tracking_image}"
-             + (", gain jitter" if args.gain_jitter else "") + ")", "",
+             + (", gain jitter" if args.gain_jitter else "")
+             + (f", prior bias {args.prior_bias} noise {args.prior_noise} shift {args.prior_shift}"
+                if args.prior_bias or args.prior_noise or args.prior_shift else "") + ")", "",
              "| motion | method | ATE RMSE | % of path | posed | s/frame | kf depth err |",
              "|---|---|---|---|---|---|---|"]
     for motion, name, path, r in rows:

@@ -80,3 +80,82 @@ def test_dso_step_fuses_prior_into_inconsistent_pixels():
     fit = th[2] * prior[2] + ga[2]
     assert torch.allclose(d[2], fit, atol=1e-3)
     assert float((d[0] - disps[0]).abs().max()) < 1e-3
+
+
+def test_robust_fit_ignores_pixels_where_the_prior_is_wrong():
+    """A tenth of the valid pixels carry a prior 50 % off: the plain fit is pulled away, the
+    Cauchy-reweighted fit (DSOConfig.fit_iters) recovers theta and gamma; the paper's bad-frame
+    residual still sees every valid pixel."""
+    g = torch.Generator().manual_seed(0)
+    d = 0.2 + torch.rand(2, H, W, dtype=torch.float64, generator=g)
+    theta = torch.tensor([0.5, 2.0], dtype=torch.float64)
+    gamma = torch.tensor([0.1, -0.3], dtype=torch.float64)
+    prior = (d - gamma[:, None, None]) / theta[:, None, None]
+    wrong = torch.rand(2, H, W, generator=g) < 0.1
+    prior = torch.where(wrong, prior * 1.5, prior)
+    valid = torch.ones_like(d, dtype=torch.bool)
+    th0, ga0, rel0, _ = align_scale_shift(prior, d, valid, mono_thres=1.0)
+    th, ga, rel, _ = align_scale_shift(prior, d, valid, mono_thres=1.0, iters=DSOConfig().fit_iters)
+    assert float((th0 - theta).abs().max()) > 0.05
+    assert torch.allclose(th, theta, rtol=1e-3) and torch.allclose(ga, gamma, atol=1e-3)
+    assert float(rel.min()) > 0.02            # the wrong pixels still count in the bad-frame test
+
+
+def test_prior_weights_follow_the_fit_and_the_pixel_disagreement():
+    """Keyframe weight falls with the fit spread; on consistent pixels the weight falls where the
+    aligned prior disagrees with the tracked disparity; inconsistent pixels keep the keyframe's."""
+    from tomgs_recon.tracking.dso import fit_spread, keyframe_weight, prior_weights
+    cfg = DSOConfig()
+    g = torch.Generator().manual_seed(1)
+    d = 0.5 + torch.rand(2, H, W, dtype=torch.float64, generator=g)
+    noise = torch.tensor([0.01, 0.2], dtype=torch.float64)[:, None, None]
+    prior = d * (1 + noise * torch.randn(2, H, W, dtype=torch.float64, generator=g))
+    prior[0, :3, :3] *= 1.5                    # a patch where frame 0's prior is wrong
+    cons = torch.ones_like(d, dtype=torch.bool)
+    cons[0, 6:, :] = False
+    th, ga = torch.ones(2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+    spread = fit_spread(prior, d, cons, th, ga)
+    assert 0.005 < float(spread[0]) < 0.03 and float(spread[1]) > 0.1
+    kw = keyframe_weight(spread, cfg)
+    assert float(kw[0]) > 0.7 and float(kw[1]) < cfg.min_keyframe_weight * 3
+    pw = prior_weights(prior, d, th, ga, cons, spread, kw, cfg)
+    assert float(pw[0, :3, :3].max()) < 0.05 * float(kw[0])       # the wrong patch
+    assert float(pw[0, 3:6, 4:].median()) > 0.8 * float(kw[0])     # the rest of the consistent pixels
+    assert torch.allclose(pw[0, 6:], torch.full_like(pw[0, 6:], float(kw[0])))  # inconsistent: keyframe weight
+
+
+def test_a_prior_that_fits_nowhere_turns_the_layer_off_and_costs_nothing():
+    """Depth passed where disparity is expected (the affine fit's scale comes out negative on
+    every keyframe): the layer switches itself off for the sequence and the ATE is that of the
+    run without a prior (the paper's layer alone: 1.28x, project measurement)."""
+    import numpy as np
+
+    from tomgs_recon.evaluation.ate import ate
+    from tomgs_recon.simulate import SimConfig, simulate_sequence
+    from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
+    from tomgs_recon.tracking.tracking_image import tracking_images
+    s = simulate_sequence(SimConfig(frames=48, width=160, height=128, motion="aggressive", seed=1))
+    imgs = tracking_images(list(s.raw))
+
+    def run(prior):
+        r = track_sequence(imgs, s.camera, s.timestamps, s.frozen, prior, None, TrackerConfig())
+        return ate(camera_to_world(r.T_cw)[:, :3, 3], s.T_wc[:, :3, 3]).rmse
+
+    base = run(None)
+    wrong = run(1.0 / np.maximum(s.prior_disp, 1e-3))
+    assert wrong <= 1.05 * base, (wrong, base)
+
+
+def test_corrupt_prior_adds_what_it_says():
+    import numpy as np
+
+    from tomgs_recon.simulate.sensor import corrupt_prior
+    p = np.random.default_rng(0).uniform(0.5, 1.5, (3, 32, 40)).astype(np.float32)
+    assert np.allclose(corrupt_prior(p), p)
+    shifted = corrupt_prior(p, shift=-0.4)
+    assert np.allclose(p - shifted, 0.4 * np.median(p, axis=(1, 2))[:, None, None], atol=1e-5)
+    noisy = corrupt_prior(p, noise=0.15)
+    assert abs(float((noisy - p).std(axis=(1, 2)).mean()) - 0.15 * float(np.median(p))) < 0.02
+    biased = corrupt_prior(p, bias=0.3)
+    ratio = biased / p
+    assert 0.15 < float(ratio.std()) < 0.45 and (biased > 0).all()

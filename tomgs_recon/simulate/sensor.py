@@ -226,3 +226,26 @@ def simulate_prior(disp: np.ndarray, scale: float, shift_frac: float, cfg: Prior
 def lowfreq_field(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     """Smooth unit-std field for the prior's shape error."""
     return _smooth_field(rng, h, w, cells=3)
+
+
+def corrupt_prior(prior: np.ndarray, bias: float = 0.0, noise: float = 0.0, shift: float = 0.0,
+                  seed: int = 0) -> np.ndarray:
+    """A worse monocular prior (N, H, W) made from a simulated one, to test that depth fusion
+    copes with what a network gives on thermal frames: a smooth multiplicative shape error of
+    relative amplitude ``bias`` (one field per sequence drifting slowly into a second), pixel
+    noise of ``noise`` x the frame's median disparity (2-px correlation) and an added shift of
+    ``shift`` x the median (negative: a shift of the wrong sign). Values <= 0 become 1e-6 (no
+    prior there)."""
+    p = np.asarray(prior, dtype=np.float32)
+    n, h, w = p.shape
+    rng = np.random.default_rng(seed)
+    f0, f1 = lowfreq_field(rng, h, w), lowfreq_field(rng, h, w)
+    out = np.empty_like(p)
+    for i in range(n):
+        a = i / max(n - 1, 1)
+        field = (1 - a) * f0 + a * f1
+        med = float(np.median(p[i][p[i] > 1e-6])) if (p[i] > 1e-6).any() else 1.0
+        e = psf_blur(rng.standard_normal((h, w)).astype(np.float32), 2.0)
+        e *= np.float32(noise * med / max(float(e.std()), 1e-9))
+        out[i] = p[i] * (1.0 + bias * field) + e + shift * med
+    return np.where(out > 1e-6, out, 1e-6).astype(np.float32)

@@ -10,6 +10,22 @@ disparities with a per-keyframe affine (scale theta_i, shift gamma_i), poses fix
   per § 3.3 (high-error pixels alpha1 = 0.01; consistent pixels Hessian 1.0 / gradient 0.1, i.e.
   alpha2 = 0.1 with extra damping); disparities are Schur-eliminated, leaving one 2x2 system per
   keyframe.
+
+A prior that is only relative, smoothly biased and noisy (what a monocular network gives on
+thermal frames) must not pull good multi-view depth away, so the paper's alpha values are the
+base of a weight that the prior has to earn:
+
+* the scale/shift fit is robust (:func:`align_scale_shift` with ``fit_iters`` Cauchy-reweighted
+  rounds), and its spread (:func:`fit_spread`: robust relative residual on the consistent pixels)
+  says how well the prior agrees with the multi-view depth;
+* each keyframe's prior weight falls with that spread (:func:`keyframe_weight`); a keyframe whose
+  weight is below ``min_keyframe_weight`` is treated like the paper's bad frame (layer off);
+* per pixel, consistent pixels whose prior disagrees with their depth by much more than the
+  keyframe's spread are down-weighted (:func:`prior_weights`);
+* when most fitted keyframes are bad, the layer is off for the rest of the sequence
+  (``FactorGraph.dso_update``);
+* the DSO step (poses fixed) follows a DBA update instead of replacing every other one, so the
+  poses get as many updates as without a prior (``alternate``).
 """
 from __future__ import annotations
 
@@ -35,6 +51,22 @@ class DSOConfig:
     mono_thres: float = 0.1     # bad frame if mean |residual| / mean disparity > this (§ 3.2)
     min_valid: float = 0.5      # bad frame if fewer valid pixels than this fraction (§ 3.2)
     min_prior: float = 1e-6     # prior disparities below this are dropped (§ 3.3)
+    fit_iters: int = 5          # Cauchy-reweighted rounds of the scale/shift fit (0 = plain least squares)
+    fit_ref: float = 0.05       # keyframe weight 1 / (1 + (fit spread / fit_ref)^2)
+    min_keyframe_weight: float = 0.1  # below this the keyframe's prior is off (fit spread > 3 x fit_ref)
+    pixel_k: float = 3.0        # consistent pixels: weight 1 / (1 + (residual / (pixel_k x spread))^2)
+    sequence_bad_fraction: float = 0.5  # more fitted keyframes bad than this: layer off for the sequence
+    sequence_min_fits: int = 4  # ... judged once this many keyframes have been fitted
+    alternate: bool = False     # True: the DSO step replaces every other DBA update (paper); False: it
+                                # follows the DBA update. Replacing halves the pose updates: aggressive
+                                # seed 2 of the project bench 0.70 -> 1.10 % ATE with the prior unused
+
+    @classmethod
+    def paper(cls) -> "DSOConfig":
+        """The paper's layer alone: plain least-squares fit, alpha weights unmodulated, never off
+        for the sequence, alternating with DBA (for comparison)."""
+        return cls(fit_iters=0, fit_ref=float("inf"), min_keyframe_weight=0.0, pixel_k=float("inf"),
+                   sequence_bad_fraction=1.0, alternate=True)
 
 
 def multiview_consistency(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor,
@@ -83,10 +115,56 @@ def multiview_consistency(poses: torch.Tensor, disps: torch.Tensor, intr: torch.
     return ok & (depth < max_depth_ratio * med[:, None, None])
 
 
+def _masked_median(x: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Per-row median of ``x`` (K, N) over the entries where ``m`` > 0 (nan for empty rows)."""
+    return torch.where(m > 0, x, torch.full_like(x, float("nan"))).nanmedian(-1).values
+
+
+def fit_spread(prior: torch.Tensor, disp: torch.Tensor, valid: torch.Tensor, theta: torch.Tensor,
+               gamma: torch.Tensor) -> torch.Tensor:
+    """Robust spread (K) of the aligned prior around the disparities on the ``valid`` pixels:
+    1.4826 x the median of |theta D + gamma - d| / d (a standard deviation for Gaussian errors);
+    inf where nothing is valid or the fit failed."""
+    K = prior.shape[0]
+    D = prior.reshape(K, -1).to(torch.float64)
+    d = disp.reshape(K, -1).to(torch.float64)
+    m = (valid.reshape(K, -1) & (D > 1e-6)).to(torch.float64)
+    th = theta.to(torch.float64)[:, None]
+    r = ((th * D + gamma.to(torch.float64)[:, None] - d).abs() / d.clamp_min(DISP_MIN))
+    s = 1.4826 * _masked_median(r, m)
+    return torch.where(torch.isfinite(s) & torch.isfinite(theta), s, torch.full_like(s, float("inf")))
+
+
+def keyframe_weight(spread: torch.Tensor, cfg: "DSOConfig") -> torch.Tensor:
+    """Prior weight (K) in [0, 1] of each keyframe from its :func:`fit_spread`."""
+    return 1.0 / (1.0 + (spread / cfg.fit_ref) ** 2)
+
+
+def prior_weights(prior: torch.Tensor, disp: torch.Tensor, theta: torch.Tensor, gamma: torch.Tensor,
+                  consistent: torch.Tensor, spread: torch.Tensor, kf_weight: torch.Tensor,
+                  cfg: "DSOConfig") -> torch.Tensor:
+    """Per-pixel factor (K, h, w) on the alpha weights: the keyframe's weight, times, on consistent
+    pixels, a Cauchy weight of the prior's relative disagreement with the tracked disparity in
+    units of ``pixel_k`` x the keyframe's spread (inconsistent pixels, whose disparity is not
+    trusted, keep the keyframe's weight: there the prior is what fills them in)."""
+    D = prior.to(torch.float64)
+    d = disp.to(torch.float64)
+    th = torch.nan_to_num(theta.to(torch.float64), nan=0.0)[:, None, None]
+    ga = torch.nan_to_num(gamma.to(torch.float64), nan=0.0)[:, None, None]
+    r = (th * D + ga - d).abs() / d.clamp_min(DISP_MIN)
+    scale = (cfg.pixel_k * spread.to(torch.float64)).clamp_min(1e-6)[:, None, None]
+    pix = torch.where(consistent, 1.0 / (1.0 + (r / scale) ** 2), torch.ones_like(r))
+    return kf_weight.to(torch.float64)[:, None, None] * pix
+
+
 def align_scale_shift(prior: torch.Tensor, disp: torch.Tensor, valid: torch.Tensor,
                       weight: torch.Tensor | None = None, mono_thres: float = 0.1,
-                      min_valid: float = 0.5):
+                      min_valid: float = 0.5, iters: int = 0):
     """Eq. (4): weighted least squares ``theta * prior + gamma ~ disp`` per frame (K, h, w).
+
+    With ``iters`` > 0 the fit is repeated that many times with Cauchy weights on the relative
+    residual (scale 2.385 x its robust spread, 95 % efficiency for Gaussian errors), so that the
+    pixels where the prior is wrong do not bias theta and gamma.
 
     Returns ``theta (K)``, ``gamma (K)``, relative residual (K) and ``bad (K)`` (residual /
     mean disparity > mono_thres, non-finite, theta < 0, or valid fraction < min_valid).
@@ -94,9 +172,28 @@ def align_scale_shift(prior: torch.Tensor, disp: torch.Tensor, valid: torch.Tens
     K = prior.shape[0]
     D = prior.reshape(K, -1).to(torch.float64)
     d = disp.reshape(K, -1).to(torch.float64)
-    m = valid.reshape(K, -1).to(torch.float64) * (D > 1e-6)
+    m0 = valid.reshape(K, -1).to(torch.float64) * (D > 1e-6)
     if weight is not None:
-        m = m * weight.reshape(K, -1).to(torch.float64)
+        m0 = m0 * weight.reshape(K, -1).to(torch.float64)
+    m = m0
+    for _ in range(max(0, iters)):
+        th, ga = _solve_affine(D, d, m)
+        r = (th[:, None] * D + ga[:, None] - d) / d.clamp_min(DISP_MIN)
+        s = (1.4826 * _masked_median(r.abs(), m0)).clamp_min(1e-6)
+        ok = torch.isfinite(th) & torch.isfinite(s)
+        m = torch.where(ok[:, None], m0 / (1.0 + (r / (2.385 * s[:, None])) ** 2), m0)
+        m = torch.nan_to_num(m, nan=0.0)
+    theta, gamma = _solve_affine(D, d, m)
+    # the paper's bad-frame test on every valid pixel (the robust weights only steer the fit)
+    res = (m0 * (theta[:, None] * D + gamma[:, None] - d).abs()).sum(-1) / m0.sum(-1).clamp_min(1e-9)
+    rel = res / ((m0 * d).sum(-1) / m0.sum(-1).clamp_min(1e-9)).clamp_min(1e-9)
+    frac = valid.reshape(K, -1).double().mean(-1)
+    bad = ~torch.isfinite(theta) | (theta < 0) | (rel > mono_thres) | (frac < min_valid)
+    return theta, gamma, rel, bad
+
+
+def _solve_affine(D: torch.Tensor, d: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closed-form weighted least squares (theta, gamma) per row (nan where degenerate)."""
     a00 = (m * D * D).sum(-1)
     a01 = (m * D).sum(-1)
     a11 = m.sum(-1)
@@ -107,22 +204,20 @@ def align_scale_shift(prior: torch.Tensor, disp: torch.Tensor, valid: torch.Tens
     theta = (a11 * b0 - a01 * b1) / det_s
     gamma = (-a01 * b0 + a00 * b1) / det_s
     theta = torch.where(det.abs() < 1e-12, torch.full_like(theta, float("nan")), theta)
-    res = (m * (theta[:, None] * D + gamma[:, None] - d).abs()).sum(-1) / a11.clamp_min(1e-9)
-    rel = res / ((m * d).sum(-1) / a11.clamp_min(1e-9)).clamp_min(1e-9)
-    frac = valid.reshape(K, -1).double().mean(-1)
-    bad = ~torch.isfinite(theta) | (theta < 0) | (rel > mono_thres) | (frac < min_valid)
-    return theta, gamma, rel, bad
+    return theta, gamma
 
 
 def dso_step(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, target: torch.Tensor,
              weight: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, prior: torch.Tensor,
              theta: torch.Tensor, gamma: torch.Tensor, consistent: torch.Tensor,
              active: torch.Tensor, cfg: DSOConfig, lm: float = 1e-4, ep: float = 0.1,
-             eta: float = 1e-3, weight_scale: float = 1e-3, robust_delta: float | None = None):
+             eta: float = 1e-3, weight_scale: float = 1e-3, robust_delta: float | None = None,
+             prior_weight: torch.Tensor | None = None):
     """Eq. (3): one Gauss-Newton step on disparities, theta and gamma with the poses fixed.
 
     ``prior`` (K, h, w) prior disparity, ``consistent`` (K, h, w) multi-view mask,
-    ``active`` (K,) keyframes whose prior is used (good frames). Returns (disps, theta, gamma).
+    ``active`` (K,) keyframes whose prior is used (good frames), ``prior_weight`` (K, h, w) an
+    optional factor on the alpha weights (:func:`prior_weights`). Returns (disps, theta, gamma).
     """
     K, h, w = disps.shape
     N = h * w
@@ -134,6 +229,9 @@ def dso_step(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
     use = active[:, None] & (D > cfg.min_prior)
     a_h = torch.where(cons, torch.full_like(D, cfg.consistent_hessian), torch.full_like(D, cfg.alpha1)) * use
     a_g = torch.where(cons, torch.full_like(D, cfg.alpha2), torch.full_like(D, cfg.alpha1)) * use
+    if prior_weight is not None:
+        pw = prior_weight.reshape(K, N).to(torch.float64)
+        a_h, a_g = a_h * pw, a_g * pw
     d = disps.reshape(K, N)
     th = torch.nan_to_num(theta.to(torch.float64), nan=0.0)
     ga = torch.nan_to_num(gamma.to(torch.float64), nan=0.0)

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from tomgs_recon.tracking.ba import BAInfo, dense_ba
-from tomgs_recon.tracking.dso import DSOConfig, align_scale_shift, dso_step, multiview_consistency
+from tomgs_recon.tracking.dso import (DSOConfig, align_scale_shift, dso_step, fit_spread, keyframe_weight,
+                                      multiview_consistency, prior_weights)
 from tomgs_recon.tracking.operator import UpdateOperator
 from tomgs_recon.tracking.projective import projective_transform
 
@@ -60,6 +61,8 @@ class FactorGraph:
         self.theta = torch.zeros(0, dtype=torch.float64)
         self.gamma = torch.zeros(0, dtype=torch.float64)
         self.dso_good = torch.zeros(0, dtype=torch.bool)
+        self.dso_fit: dict[int, tuple[float, float, bool]] = {}  # slot -> (weight, spread, bad) of its last fit
+        self.dso_off = False                # the prior was judged poor for this sequence
         self.edges: list[tuple[int, int]] = []              # active, slot ids
         self.inactive: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
         self.last_meas: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
@@ -175,8 +178,9 @@ class FactorGraph:
         return (torch.cat([ii, ii2]), torch.cat([jj, jj2]), torch.cat([target, t2]), torch.cat([weight, w2]))
 
     def update(self, n: int, t0: int, t1: int, opts: BAOptions, use_dso: bool = False) -> BAInfo | None:
-        """``n`` updates: operator step on the active edges, then DBA over poses [t0, t1) (and on
-        odd updates, when priors exist, the DSO step eq. (3) alternating with DBA, § 3.3)."""
+        """``n`` updates: operator step on the active edges, then DBA over poses [t0, t1); on odd
+        updates, when priors exist, the DSO step eq. (3) first (§ 3.3), instead of the DBA when
+        ``DSOConfig.alternate`` (the paper's schedule)."""
         info = None
         if not self.edges:
             return None
@@ -187,9 +191,9 @@ class FactorGraph:
             damp = eta if eta is not None else opts.disp_damping
             if eta is not None and eta.shape[0] != self.K:
                 damp = opts.disp_damping
-            if use_dso and self.prior is not None and self.stats.iterations % 2 == 1:
-                self.dso_update(ii, jj, target, weight, opts, damp)
-            else:
+            dso_ran = (use_dso and self.prior is not None and self.stats.iterations % 2 == 1
+                       and self.dso_update(ii, jj, target, weight, opts, damp))
+            if not dso_ran or not (self.dso_cfg or DSOConfig()).alternate:
                 self.poses, self.disps, info = dense_ba(
                     self.poses, self.disps, self.intr, target, weight, ii, jj, t0, t1,
                     iters=opts.ba_iters, lm=opts.lm, ep=opts.ep, eta=damp,
@@ -205,20 +209,42 @@ class FactorGraph:
         return multiview_consistency(self.poses, self.disps, self.intr, cfg.eta, cfg.visible_num,
                                      cfg.neighbours, cfg.max_depth_ratio)
 
-    def dso_update(self, ii, jj, target, weight, opts: BAOptions, damp) -> None:
+    def dso_update(self, ii, jj, target, weight, opts: BAOptions, damp) -> bool:
+        """The DSO step (eq. 3) with the prior weighted by how well it fits (dso.py); keyframes
+        without a good fit are (re)fitted first. False when the layer is off for the sequence
+        (the caller runs DBA instead)."""
         cfg = self.dso_cfg or DSOConfig()
+        if self.dso_off:
+            return False
         cons = self.consistency()
         new = ~torch.isfinite(self.theta)
         if bool(new.any()):
             th, ga, _, bad = align_scale_shift(self.prior, self.disps, cons, mono_thres=cfg.mono_thres,
-                                               min_valid=cfg.min_valid)
+                                               min_valid=cfg.min_valid, iters=cfg.fit_iters)
+            spread = fit_spread(self.prior, self.disps, cons, th, ga)
+            kw = keyframe_weight(spread, cfg)
+            bad = bad | (kw < cfg.min_keyframe_weight)
+            for k in torch.nonzero(new).flatten().tolist():
+                self.dso_fit[self.slots[k]] = (float(kw[k]), float(spread[k]), bool(bad[k]))
+            fits = [self.dso_fit[s] for s in self.slots if s in self.dso_fit]
+            if (len(fits) >= cfg.sequence_min_fits
+                    and sum(f[2] for f in fits) > cfg.sequence_bad_fraction * len(fits)):
+                self.dso_off = True
+                self.theta = torch.full_like(self.theta, float("nan"))
+                self.dso_good = torch.zeros_like(self.dso_good)
+                return False
             self.theta = torch.where(new, th, self.theta)
             self.gamma = torch.where(new, ga, self.gamma)
             self.dso_good = torch.where(new, ~bad, self.dso_good)
         active = self.dso_good & torch.isfinite(self.theta)
+        fit = [self.dso_fit.get(s, (0.0, float("inf"), True)) for s in self.slots]
+        kw = torch.tensor([f[0] for f in fit], dtype=torch.float64)
+        spread = torch.tensor([f[1] for f in fit], dtype=torch.float64)
+        pw = prior_weights(self.prior, self.disps, self.theta, self.gamma, cons, spread, kw, cfg)
         eta = damp if isinstance(damp, float) else 1e-3
         self.disps, self.theta, self.gamma = dso_step(
             self.poses, self.disps, self.intr, target, weight, ii, jj, self.prior,
             self.theta, self.gamma, cons, active, cfg, lm=opts.lm, ep=opts.ep, eta=eta,
-            weight_scale=opts.weight_scale, robust_delta=opts.robust_delta)
+            weight_scale=opts.weight_scale, robust_delta=opts.robust_delta, prior_weight=pw)
         self.theta = torch.where(active, self.theta, torch.full_like(self.theta, float("nan")))
+        return True
