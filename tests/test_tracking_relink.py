@@ -118,3 +118,24 @@ def test_new_motions_are_what_they_claim(motion):
         assert rate.min() > 80 and rate.max() > 250
     else:   # out and back: the last pose is the first one
         assert np.linalg.norm(seq.T_wc[0, :3, 3] - seq.T_wc[-1, :3, 3]) < 0.02
+
+
+def test_feature_pose_starts_keyframes_after_a_wrong_motion_model_guess(monkeypatch):
+    """Every motion-model guess off by 45 degrees of yaw (as after a sudden pan): the dense BA from
+    it fails, the next start is the feature pose, and the trajectory stays good."""
+    import torch
+
+    from tomgs_recon.geometry.lie import se3_exp
+    from tomgs_recon.tracking.frontend import Frontend
+
+    seq = simulate_sequence(SimConfig(frames=40, width=W, height=H, seed=0))
+    im = _images(seq)
+    good = Frontend._motion_model
+    kick = se3_exp(torch.tensor([[0.0, 0.0, 0.0, 0.0, np.radians(45.0), 0.0]], dtype=torch.float64))[0]
+    monkeypatch.setattr(Frontend, "_motion_model", lambda self: kick @ good(self) if self.g.K > 2 else good(self))
+    cfg = TrackerConfig()
+    cfg.frontend.flow_init = False
+    res = track_sequence(im, seq.camera, seq.timestamps, seq.frozen, None, None, cfg)
+    assert len(res.figures["feature_seeds"]) >= 3 and res.failures == []
+    a = ate(camera_to_world(res.T_cw)[:, :3, 3], seq.T_wc[:, :3, 3])
+    assert a.rmse_percent_of_path < 2.0
