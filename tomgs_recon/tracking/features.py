@@ -185,10 +185,13 @@ def relative_pose(fa: Features, fb: Features, disp_a: np.ndarray | None, K: np.n
         if n_h < cfg.min_inliers:
             return None
         R_h, spread = _rotation_from_homography(H, K)
-        if spread > 1.1 and R is None:      # a plane seen with translation, not a rotation
+        if spread <= 1.1:                   # K^-1 H K is a rotation: a pan
+            R, tdir, use = R_h, np.zeros(3), inl_h.ravel() > 0
+            info["model"] = "rotation"
+        elif R is None:                     # a plane seen with translation, not a rotation
             return None
-        R, tdir, use = (R_h, np.zeros(3), inl_h.ravel() > 0) if spread <= 1.1 or R is None else (R, tdir, use)
-        info["model"] = "rotation"
+        else:                               # little parallax, but not a rotation either
+            info["model"] = "essential"
     else:
         info["model"] = "essential"
     n_in = int(use.sum())
