@@ -29,7 +29,7 @@ from tomgs_formats.trajectory import read_tum, write_tum
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
 from tomgs_recon.errors import InputError, TrackingFailure
 from tomgs_recon.geometry.camera import invert_pose
-from tomgs_recon.tracking.sfm import MethodChoice, SfmConfig, choose_method, run_sfm, sparse_depth, triangulate
+from tomgs_recon.tracking.sfm import SfmConfig, choose_method, run_sfm, sparse_depth, triangulate
 
 log = logging.getLogger("tomgs")
 METHODS = ("auto", "flow", "sfm")

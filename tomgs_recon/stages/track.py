@@ -76,7 +76,7 @@ TRACKING_IMAGES = ("local", "enhanced")
 def tracking_frames(ws: Workspace, frames, cfg: TrackConfig, mask: np.ndarray | None,
                     shape: tuple[int, int]) -> np.ndarray:
     """The frames the tracker sees (N, H, W) uint8: :func:`tracking_images` of the raw frames
-    after the fixed-pattern removal (frozen frames excluded from its estimate)."""
+    after the fixed-pattern removal (frozen and dead frames excluded from its estimate)."""
     from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
     raw = [read_raw(ws, f) for f in frames]
     for f, r in zip(frames, raw):
@@ -84,7 +84,7 @@ def tracking_frames(ws: Workspace, frames, cfg: TrackConfig, mask: np.ndarray | 
             raise InputError(f"{ws.raw_frame(f.index)}: raw frame is {r.shape[1]}x{r.shape[0]}, enhanced "
                              f"frames are {shape[1]}x{shape[0]} (rerun `tomgs enhance`)")
     pattern, _ = estimate_fixed_pattern(raw, NUCConfig(enabled=cfg.nuc),
-                                        usable=~np.array([f.frozen for f in frames]))
+                                        usable=~np.array([f.no_info for f in frames]))
     return tracking_images((apply_fixed_pattern(r, pattern) for r in raw), cfg.local_image, mask)
 
 

@@ -106,9 +106,11 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     if s < 1.0:
         size = (int(round(w * s)), int(round(h * s)))
         frames = [cv2.resize(np.asarray(f), size, interpolation=cv2.INTER_AREA) for f in frames]
-        sw, sh = size
+        if mask is not None:
+            mask = cv2.resize(np.asarray(mask, np.uint8), size, interpolation=cv2.INTER_NEAREST)
+        sw = size[0]
     else:
-        sw, sh = w, h
+        sw = w
     cx, cy = principal if principal is not None else ((w - 1) / 2.0, (h - 1) / 2.0)
     f0 = focal0 * s if focal0 else fov_focal(sw, cfg.fov_deg)
     # the resizing rule of geometry/camera.py: x -> (x + 0.5) s - 0.5
