@@ -234,7 +234,7 @@ def main() -> None:
         protocol_ceiling = float(np.mean([psnr(quiet_in[i].astype(np.float32) / 255.0, enh[i]) for i in held]))
     else:
         eight = {i: rendered[i][0] for i in held}
-    p_ply, mae_c, t_raw, t_gt, t_gt_rmse = [], [], [], [], []
+    p_ply, p_flat, mae_c, t_raw, t_gt, t_gt_rmse = [], [], [], [], [], []
     # linear calibration from reference temperatures in the mapping views only (as a calibration
     # from known surfaces would be): least squares of ground-truth kelvin on NUC-corrected counts
     sub = np.s_[::4, ::4]
@@ -250,6 +250,13 @@ def main() -> None:
         target = rad.normalise(raw[i]) if radiometric else enh[i]
         gain, off = fit_gain_offset(canon, target)
         p_ply.append(psnr(np.clip(gain * canon + off, 0, 1), np.clip(target, 0, 1)))
+        if field is not None:   # the frame flat-field corrected by the learned camera-fixed field
+            f = torch.nn.functional.interpolate(torch.as_tensor(field)[None], size=(h, w), mode="bilinear",
+                                                align_corners=False)[0].numpy().astype(np.float64)
+            amp = float(interpolate_grids(drift[log["keyframes_used"]], app_frames, i))
+            flat = (target - f[1] - amp * f[2]) / (1.0 + f[0])
+            gain, off = fit_gain_offset(canon, flat)
+            p_flat.append(psnr(np.clip(gain * canon + off, 0, 1), np.clip(flat, 0, 1)))
         if radiometric:
             c = counts[i]
             mae_c.append(float(np.abs(c - raw[i].astype(np.float64)).mean()))
@@ -280,6 +287,8 @@ def main() -> None:
         "appearance": app is not None, "target": a.target if radiometric else "enhanced",
         "psnr_ply": float(np.mean(p_ply)), "psnr_ply_min": float(np.min(p_ply)),
         "psnr_protocol_ceiling": protocol_ceiling,
+        "psnr_ply_flat_field": float(np.mean(p_flat)) if p_flat else None,
+        "psnr_ply_flat_field_min": float(np.min(p_flat)) if p_flat else None,
         "radiometric_mae_counts": float(np.mean(mae_c)) if mae_c else None,
         "temperature_mae_k_vs_raw": float(np.mean(t_raw)) if t_raw else None,
         "temperature_mae_k_vs_gt": float(np.mean(t_gt)) if t_gt else None,
@@ -301,6 +310,9 @@ def main() -> None:
               f"{results['psnr_heldout_canonical']:.2f} dB)")
     print(f"  psnr_ply (the map alone vs the held-out frame in the sequence-wide tone map, global gain/offset fit): "
           f"{results['psnr_ply']:.2f} dB (min {results['psnr_ply_min']:.2f})   [target >= 30 dB]")
+    if p_flat:
+        print(f"  psnr_ply with the frame flat-field corrected by the map's camera-fixed field (learned without it): "
+              f"{results['psnr_ply_flat_field']:.2f} dB (min {results['psnr_ply_flat_field_min']:.2f})")
     if radiometric:
         print(f"  protocol ceiling (the noise-free sensor's frame enhanced in place of each held-out frame): "
               f"{protocol_ceiling:.2f} dB")

@@ -10,7 +10,8 @@ Side by side per held-out view: ``psnr`` (the paper's protocol: the 8-bit render
 enhanced frame), ``psnr_ply`` (the map alone, as the PLY holds it, against the held-out frame in
 the same sequence-wide tone map as the map — the radiometric normalisation of its NUC-corrected
 counts, or the enhanced frame for an 8-bit map — after only a global gain/offset least-squares fit
-per frame), and for radiometric maps ``radiometric_mae_counts`` (the 16-bit render against the
+per frame; ``psnr_ply_flat_field`` also removes the map's camera-fixed sensor field, learned
+without the frame, from the frame first), and for radiometric maps ``radiometric_mae_counts`` (the 16-bit render against the
 NUC-corrected raw frame) and, when calibrated, ``temperature_mae_k`` / ``temperature_rmse_k``
 against the raw frame in the same calibration and, with ``gt_temperature`` (a folder of
 per-frame kelvin ``.npy`` files named like the input frames, as ``tomgs simulate --temperature``
@@ -112,6 +113,8 @@ class _Radiometric:
         self.pattern = read_float_image(ws.nuc_pattern_npy) if self.rad and ws.nuc_pattern_npy.exists() else None
         self.records = {f"{f.index:06d}": f for f in read_frames(ws)} if self.rad else {}
         self.gt_dir = Path(cfg.gt_temperature) if cfg.gt_temperature else None
+        from tomgs_formats.appearance import read_appearance
+        self.app = read_appearance(ws.appearance_npz) if self.rad and ws.appearance_npz.exists() else None
         if self.gt_dir is not None and not self.gt_dir.is_dir():
             raise InputError(f"{self.gt_dir}: ground-truth temperature folder not found")
 
@@ -139,6 +142,16 @@ class _Radiometric:
         g, o = fit_gain_offset(alone, target)
         row = {"psnr_ply": psnr(np.clip(g * alone + o, 0, 1), np.clip(target, 0, 1)),
                "radiometric_mae_counts": float(np.abs(c - ref).mean())}
+        if self.app is not None and self.app.field is not None:
+            # the frame flat-field corrected by the map's camera-fixed field (learned without it)
+            from tomgs_recon.mapping.appearance import interpolate_grids
+
+            f = np.stack([cv2.resize(ch, (target.shape[1], target.shape[0]), interpolation=cv2.INTER_LINEAR)
+                          for ch in self.app.field]).astype(np.float64)
+            amp = float(interpolate_grids(self.app.drift, self.app.frames, int(stem)))
+            flat = (target - f[1] - amp * f[2]) / (1.0 + f[0])
+            g, o = fit_gain_offset(alone, flat)
+            row["psnr_ply_flat_field"] = psnr(np.clip(g * alone + o, 0, 1), np.clip(flat, 0, 1))
         kp = self.ws.renders_radiometric_dir / f"{stem}_kelvin.npy"
         if self.rad.calibrated and kp.exists():
             k = read_float_image(kp).astype(np.float64)
@@ -198,7 +211,7 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
     keys = ["psnr", "ssim"] + (["lpips"] if model is not None else [])
     if all("psnr_canonical" in r for r in rows):
         keys += ["psnr_canonical", "ssim_canonical"]
-    for k in ("psnr_ply", "radiometric_mae_counts", "temperature_mae_k", "temperature_rmse_k",
+    for k in ("psnr_ply", "psnr_ply_flat_field", "radiometric_mae_counts", "temperature_mae_k", "temperature_rmse_k",
               "temperature_mae_gt_k", "temperature_rmse_gt_k"):
         if rows and all(k in r for r in rows):
             keys.append(k)
