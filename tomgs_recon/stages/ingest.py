@@ -57,10 +57,10 @@ class IngestConfig:
     gt: str | None = None        # ground truth (TUM, KITTI or EuRoC CSV); default: INPUT/groundtruth.txt,
                                  # VIVID poses_thermal.txt or RRXIO <seq>_gt.csv when present
     gt_format: str = "auto"      # auto | tum | kitti | euroc
-
     self_calibrate: bool = True  # no calibration file: estimate focal + radial distortion from the frames
     fov_deg: float = 45.0        # no calibration file: horizontal field-of-view guess (self-calibration's
                                  # start; used as the camera when self-calibration fails or is off)
+
 
 def parse_resize(spec: str | None, native: tuple[int, int]) -> tuple[int, int]:
     """(W, H) from ``"WxH"``; ``native``/``none``/``0`` keep the input size."""
@@ -176,9 +176,6 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
     """The work of the stage (``seq`` opened by :func:`run`; ``cal`` None: self-calibrate first)."""
     t0 = time.perf_counter()
     notes: list[str] = []
-    for note in getattr(seq, "notes", []):
-        _warn(note, notes)
-    gt = traj_io.read_groundtruth(gt_path, cfg.gt_format) if gt_path is not None else None
     selfcal = None
     if cal is None:  # no calibration file: estimate one from the frames (stages/calibrate.py)
         from tomgs_recon.stages.calibrate import calibration_record, self_calibrate_input
@@ -187,6 +184,9 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
         if not selfcal.ok:
             _warn(f"{seq.where}: no calibration file; using a {cfg.fov_deg:g} deg field-of-view guess "
                   f"(f={selfcal.focal:.1f} px, no distortion): {selfcal.reason}", notes)
+    for note in getattr(seq, "notes", []):
+        _warn(note, notes)
+    gt = traj_io.read_groundtruth(gt_path, cfg.gt_format) if gt_path is not None else None
     frames = iter(seq.iter_frames())
     head = next(frames, None)
     if head is None:
@@ -250,10 +250,10 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
         traj_io.write_tum(ws.gt_trajectory, t_gt, T_wc)
         n_gt = len(T_wc)
     original = {**cal.to_dict(), "source": str(calib_path),
+                **({"self_calibration": calibration_record(selfcal)} if selfcal is not None else {}),
                 "undistorted": und.camera.to_dict(),
                 "undistortion": ("none" if und.map1 is None else
                                  "cv2.fisheye balance=0" if cal.distortion_model == "equidistant"
-                **({"self_calibration": calibration_record(selfcal)} if selfcal is not None else {}),
                                  else "cv2.getOptimalNewCameraMatrix alpha=0 (isotropic)")}
     write_camera(ws, cam, original)
     write_frames(ws, records)  # last: its presence marks a finished ingest
@@ -269,12 +269,12 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
         "mask": mask is not None, "gt_poses": n_gt, "ms_per_frame": round(1000 * dt / len(records), 2),
         "times": getattr(seq, "time_source", "message stamps"), "dropout": len(dead),
     }
-    if notes:
-        figs["warnings"] = notes
-    return figs
     if selfcal is not None:
         figs["calibration"] = selfcal.summary()
         figs["self_calibrated"] = selfcal.ok
+    if notes:
+        figs["warnings"] = notes
+    return figs
 
 
 def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
