@@ -36,7 +36,8 @@ from tomgs_formats.frames import FLAG_DROPOUT, FrameRecord, write_camera, write_
 from tomgs_formats.imagefolder import ImageFolderSequence, find_image_folder, open_input, parse_selection
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, run_stage
-from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem
+from tomgs_formats.outputs import check_workspace_root
+from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.enhance.dropout import dropout_reason
 from tomgs_recon.errors import InputError
 
@@ -153,6 +154,8 @@ def _check_frame(i, t, src, img, first, prev_t, where):
                          f"{f_shape[1]}x{f_shape[0]} (mixed image sizes)")
     if img.dtype != f_dtype:
         raise InputError(f"{src}: frame is {img.dtype}, earlier frames are {f_dtype} (mixed bit depths)")
+    if not np.isfinite(t):
+        raise InputError(f"{where}: timestamp {float(t)!r} at frame {i} ({src}) is not finite")
     if prev_t is not None and not t > prev_t:
         kind = "duplicate" if t == prev_t else "non-monotonic"
         raise InputError(f"{where}: {kind} timestamp {float(t)!r} at frame {i} ({src}), previous {float(prev_t)!r}")
@@ -297,7 +300,6 @@ def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
         ([ws.gt_trajectory] if gt_path else [])
     params = {**asdict(cfg), "resolved_calib": str(calib_path) if calib_path else "self-calibration", "resolved_gt": str(gt_path) if gt_path else None,
               "topic_used": getattr(seq, "topic", None)}
-    ws.root.mkdir(parents=True, exist_ok=True)
-    clean_stale_tmp(ws.root)  # leftovers of a killed earlier run
+    check_workspace_root(ws.root)  # never write into a folder that tomgs did not make
     return run_stage(ws, "ingest", params, inputs=inputs, outputs=outputs,
                      work=lambda: ingest(ws, cfg, seq, calib_path, cal, gt_path), force=force)

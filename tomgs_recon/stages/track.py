@@ -28,6 +28,7 @@ Reads ``WS/raw/``, ``WS/enhanced/``, ``WS/frames.json`` (timestamps, frozen flag
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -43,8 +44,8 @@ from tomgs_formats.trajectory import write_tum
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
 from tomgs_recon.stages.common import read_enhanced, read_raw
 from tomgs_recon.errors import InputError, MissingArtifactError
-from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
 from tomgs_recon.tracking.sfm import MethodChoice, SfmConfig
+from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
 from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_images
 
 
@@ -62,13 +63,13 @@ class TrackConfig:
     nuc: bool = True                  # scene-based fixed-pattern removal of the raw frames (as enhance)
     local_image: TrackingImageConfig = field(default_factory=TrackingImageConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
-
     method: str = "auto"              # auto (sfm for photo sets, else flow; sfm when flow loses many
     #   frames) | flow | sfm (pycolmap on the enhanced frames); stages/posing.py
     from_colmap: str | None = None    # import poses from this COLMAP model folder instead of tracking
     from_tum: str | None = None       # import poses from this TUM file (matched by timestamp)
     sfm: SfmConfig = field(default_factory=SfmConfig)
     choice: MethodChoice = field(default_factory=MethodChoice)  # --method auto thresholds
+
 
 TRACKING_IMAGES = ("local", "enhanced")
 
@@ -118,7 +119,12 @@ def _load_prior(ws: Workspace, n: int, shape) -> np.ndarray | None:
         raise InputError(f"{ws.priors_dir}: priors are {maps.shape[2]}x{maps.shape[1]}, frames are "
                          f"{shape[1]}x{shape[0]}")
     from tomgs_recon.depth.base import to_disparity
-    return to_disparity(maps, meta["kind"])
+    disp = to_disparity(maps, meta["kind"])
+    if not (np.isfinite(disp) & (disp > 0)).any():  # nothing to fuse: the DSO layer would only mislead
+        logging.getLogger("tomgs").warning(f"{ws.priors_dir}: every prior pixel is invalid; "
+                                           "tracking without the depth prior (DSO layer off)")
+        return None
+    return disp
 
 
 def keyframe_points(result: TrackResult, camera, images: np.ndarray, stride: int, select=None):
