@@ -13,6 +13,13 @@ Writes ``WS/proxy_depth/`` (NNNNNN.npy + .png preview + NNNNNN_valid.png + meta.
 tracker keyframes minus the redundant ones it dropped, plus the support views — which the
 render/eval stages use to pick held-out frames: every 5th frame not in this list).
 
+Target (``target``, default auto): for 14/16-bit raw frames the map fits the raw counts after the
+fixed-pattern removal (``WS/map/nuc_pattern.npy``, estimated without the held-out frames), every
+frame through one linear normalisation fitted on the mapping views (``WS/map/radiometry.json``,
+with the optional kelvin calibration), with per-frame global gain/offset terms and the camera-fixed
+sensor field (:func:`radiometric_mapper_config`); the PLY then carries ``counts`` (and ``kelvin``)
+as extra vertex properties. 8-bit input maps the enhanced frames.
+
 Held out (``holdout_every``, default 5): every 5th frame is never a mapping view, neither as a
 tracker keyframe nor as a support view, so render/eval always have test views to score whatever
 the keyframe rule (a photo set where every frame is a keyframe included). Frames without a pose
