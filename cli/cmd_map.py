@@ -36,11 +36,12 @@ def command(
     support_gap: Optional[int] = typer.Option(None, "--support-gap",
                                               help="add tracked non-keyframes as photometric-only views so that mapping "
                                                    "views are at most N frames apart (0 = tracker keyframes only)"),
-    target: str = typer.Option("auto", "--target", help="what the map fits: auto (radiometric for 14/16-bit raw "
-                               "frames, enhanced for 8-bit) | radiometric (NUC-corrected counts) | enhanced (8-bit frames)"),
-    appearance_model: str = typer.Option("global", "--appearance", help="per-frame terms: global (one gain and "
-                                         "offset per frame) | grid (16-px gain/bias fields per frame: best 8-bit "
-                                         "renders, but the map alone matches no frame)"),
+    target: str = typer.Option("enhanced", "--target", help="what the map fits: enhanced (8-bit frames) | "
+                               "radiometric (NUC-corrected counts; 14/16-bit input) | auto (radiometric for 14/16-bit)"),
+    appearance_model: str = typer.Option("grid", "--appearance", help="per-frame terms of an enhanced map: grid "
+                                         "(16-px gain/bias fields per frame: best 8-bit renders, but the map alone "
+                                         "matches no frame) | global (one gain and offset per frame); radiometric "
+                                         "maps always use global"),
     sensor_field: Optional[int] = typer.Option(None, "--sensor-field", help="radiometric: cells (px) of the "
                                                "camera-fixed gain/offset field shared by all frames (default 32; 0 = none)"),
     kelvin_per_count: Optional[float] = typer.Option(None, "--kelvin-per-count", help="linear temperature "

@@ -25,7 +25,7 @@ from tomgs_formats.workspace import Workspace
 from tomgs_recon.stages.pipeline import PipelineConfig, run_pipeline
 
 FAST_MAP = {"mapper.init_iterations": 40, "mapper.iters_per_keyframe": 8, "mapper.final_iterations": 60,
-            "mapper.checkpoint_every_iters": 20, "mapper.backend": "cpu"}
+            "mapper.checkpoint_every_iters": 20, "mapper.backend": "cpu", "target": "auto"}   # auto: radiometric
 
 
 def _overrides(res="160x128"):

@@ -198,6 +198,7 @@ def test_heldout_pixels_never_reach_their_render(tmp_path, monkeypatch):
 
     monkeypatch.setattr(stage, "train_map", spy)
     cfg = _stage_cfg()
+    cfg.target = "radiometric"
     cfg.kelvin_per_count = 1.0 / 18.0
     cfg.kelvin_offset = 293.15 - 7000.0 / 18.0
     res = stage.run(ws, cfg)

@@ -44,7 +44,7 @@ class AppearanceConfig:
     """Per-keyframe appearance terms (see module docstring)."""
 
     enabled: bool = True
-    model: str = "global"    # global: one gain and one offset per frame (sensor drift, flat-field
+    model: str = "grid"      # global: one gain and one offset per frame (sensor drift, flat-field
     #   steps; MonoGS-style exposure terms), the map alone stays a faithful image of every frame.
     #   grid: smooth per-frame fields of cell_px cells that also absorb an 8-bit frame's local tone
     #   mapping: best held-out renders from enhanced frames (bench: 31.7 dB), but the map alone

@@ -13,7 +13,7 @@ Writes ``WS/proxy_depth/`` (NNNNNN.npy + .png preview + NNNNNN_valid.png + meta.
 tracker keyframes minus the redundant ones it dropped, plus the support views — which the
 render/eval stages use to pick held-out frames: every 5th frame not in this list).
 
-Target (``target``, default auto): for 14/16-bit raw frames the map fits the raw counts after the
+Target (``target``, default enhanced; ``radiometric``, or ``auto`` for 16-bit input): the map fits the raw counts after the
 fixed-pattern removal (``WS/map/nuc_pattern.npy``, estimated without the held-out frames), every
 frame through one linear normalisation fitted on the mapping views (``WS/map/radiometry.json``,
 with the optional kelvin calibration), with per-frame global gain/offset terms and the camera-fixed
@@ -75,9 +75,9 @@ class MapStageConfig:
     #   are at most this many frames apart (photometric only; mapping/keyframes.support_frames; 0 = off)
     holdout_every: int = HELDOUT_EVERY  # every N-th frame never trains the map: the held-out views that
     #   render/eval score (stages/common.is_heldout; 0 = train on every keyframe)
-    target: str = "auto"          # what the map fits: radiometric (the NUC-corrected counts, one
-    #   sequence-wide normalisation; default for 14/16-bit raw frames) | enhanced (the 8-bit frames;
-    #   default for 8-bit input) | auto
+    target: str = "enhanced"      # what the map fits: enhanced (the 8-bit frames; best on the paper's
+    #   protocol, bench/RESULTS.md) | radiometric (the NUC-corrected counts in one sequence-wide
+    #   normalisation: a PLY right on its own; 14/16-bit input only) | auto (radiometric when 16-bit)
     sensor_field_px: int = 32     # radiometric: cells of one camera-fixed gain/offset field shared by all
     #   frames (housing offset and shading the high-pass NUC leaves; 0 = none)
     nuc: bool = True              # radiometric: remove the fixed pattern (as `tomgs enhance`), estimated
