@@ -47,7 +47,8 @@ from tomgs_formats.depthmaps import read_depth, write_depth
 from tomgs_formats.frames import read_camera, read_frames
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.mapdocs import MapFrames, write_map_frames, write_train_log
-from tomgs_formats.manifest import StageResult, fingerprint_path, run_stage, stage_fingerprint
+from tomgs_formats.manifest import (FINGERPRINT_CACHE, FingerprintCache, StageResult, fingerprint_path,
+                                   run_stage, stage_fingerprint)
 from tomgs_formats.radiometry import write_float_image, write_radiometry
 from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem
@@ -58,7 +59,7 @@ from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
 from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
-from tomgs_recon.mapping.radiometry import Radiometry, fit_normalisation, two_point_calibration
+from tomgs_recon.mapping.radiometry import fit_normalisation, two_point_calibration
 from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout, read_raw
 from tomgs_recon.stages.progress import progress_bar
 
@@ -306,7 +307,8 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         # --- mapping with resume ------------------------------------------------------------
         ws.map_dir.mkdir(parents=True, exist_ok=True)
         clean_stale_tmp(ws.map_dir)
-        key = stage_fingerprint(params, {str(p): fingerprint_path(p) for p in inputs})
+        cache = FingerprintCache(ws.root / FINGERPRINT_CACHE)   # run_stage just hashed these inputs
+        key = stage_fingerprint(params, {str(p): fingerprint_path(p, cache) for p in inputs})
         resume = None
         ck = ws.map_checkpoint
         if ck.exists() and not force:
