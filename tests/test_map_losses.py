@@ -75,3 +75,38 @@ def test_static_mask_excludes_pixels_from_photometric_terms():
     masked, parts = mapping_loss(r, z, g, z, mask, w, pixel_mask=mask)
     assert full > 0.05 and masked < 0.2 * full    # (SSIM windows still straddle the band edge)
     assert parts["l1"] < 1e-7
+
+
+def test_cpu_blur_matches_convolution_and_its_gradient_is_exact(monkeypatch):
+    """The OpenCV blur behind SSIM on CPU equals the grouped-convolution blur, and its hand-written
+    backward (the same blur: zero padding, symmetric window) passes gradcheck."""
+    import torch.nn.functional as F
+
+    from tomgs_recon.mapping.losses import _blur, _gauss_1d
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 5, 23, 31, generator=g, dtype=torch.float64)
+    w = _gauss_1d(11, 1.5).to(torch.float64)
+    ref = F.conv2d(x, w.view(1, 1, 1, 11).expand(5, 1, 1, 11), padding=(0, 5), groups=5)
+    ref = F.conv2d(ref, w.view(1, 1, 11, 1).expand(5, 1, 11, 1), padding=(5, 0), groups=5)
+    assert torch.allclose(_blur(x, 11, 1.5), ref, atol=1e-12)
+    xs = x[:1, :2, :9, :12].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: _blur(t, 11, 1.5), (xs,), eps=1e-6, atol=1e-8)
+    # SSIM's gradient through the OpenCV blur equals the one through torch's convolution
+    import tomgs_recon.mapping.losses as L
+
+    def conv_blur(t, size, sigma):
+        c = t.shape[1]
+        k = _gauss_1d(size, sigma).to(t.dtype)
+        t = F.conv2d(t, k.view(1, 1, 1, size).expand(c, 1, 1, size), padding=(0, size // 2), groups=c)
+        return F.conv2d(t, k.view(1, 1, size, 1).expand(c, 1, size, 1), padding=(size // 2, 0), groups=c)
+
+    a = torch.rand(40, 48, generator=g)
+    b = torch.rand(40, 48, generator=g)
+    grads = []
+    for blur in (L._blur, conv_blur):
+        monkeypatch.setattr(L, "_blur", blur)
+        t = a.clone().requires_grad_(True)
+        ssim(t, b).backward()
+        grads.append(t.grad)
+    assert torch.allclose(grads[0], grads[1], rtol=1e-4, atol=1e-7)

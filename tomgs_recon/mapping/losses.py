@@ -2,13 +2,16 @@
 
 SSIM follows MonoGS/graphdeco ``loss_utils.ssim``: 11x11 Gaussian window with σ = 1.5, constants
 C1 = 0.01², C2 = 0.03² (data range 1), zero padding of half the window ("same" size), mean over
-pixels. It is a separable torch convolution, so it is differentiable and fast on CPU.
+pixels. The window is separable; on CPU it runs as OpenCV's ``sepFilter2D`` behind an autograd
+function (:class:`_SepBlurCPU`), elsewhere as two grouped torch convolutions.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -25,8 +28,37 @@ def _gauss_1d(size: int, sigma: float) -> torch.Tensor:
     return g / g.sum()
 
 
+class _SepBlurCPU(torch.autograd.Function):
+    """Separable zero-padded "same" blur of CPU images [B,C,H,W] with OpenCV.
+
+    The operator is linear and, with a symmetric window and zero padding, self-adjoint, so the
+    backward pass is the same blur of the incoming gradient. OpenCV's SIMD filter is ~15x faster
+    than torch's grouped ``conv2d`` on one CPU thread at 320x256 (bench/RESULTS.md, mapping speed).
+    """
+
+    @staticmethod
+    def forward(ctx, x, g):
+        ctx.g = g
+        return _sep_filter(x, g)
+
+    @staticmethod
+    def backward(ctx, v):
+        return _sep_filter(v.contiguous(), ctx.g), None
+
+
+def _sep_filter(x: torch.Tensor, g: np.ndarray) -> torch.Tensor:
+    a = x.detach().numpy().reshape(-1, x.shape[-2], x.shape[-1])
+    out = np.empty_like(a)
+    k = g.astype(a.dtype)
+    for i in range(a.shape[0]):
+        cv2.sepFilter2D(a[i], -1, k, k, dst=out[i], borderType=cv2.BORDER_CONSTANT)
+    return torch.from_numpy(out.reshape(x.shape))
+
+
 def _blur(x: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
     """Separable Gaussian filter of every channel of x [B,C,H,W], zero padding (same output size)."""
+    if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):
+        return _SepBlurCPU.apply(x.contiguous(), _gauss_1d(size, sigma).numpy())
     c = x.shape[1]
     g = _gauss_1d(size, sigma).to(device=x.device, dtype=x.dtype)
     pad = size // 2
