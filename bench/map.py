@@ -2,7 +2,7 @@
 
     python bench/map.py [--frames 240] [--size 320x256] [--backend cpu] [--kf-every 4]
                         [--support-gap 4] [--netd-mk 50] [--invalid 0.3] [--iterations N]
-                        [--final-iterations N] [--out DIR]
+                        [--final-iterations N] [--profile] [--out DIR]
 
 Data: ``simulate_sequence`` (room scene, smooth motion) at the given size; raw frames enhanced with
 Fieldscale (sequence mode). "Tracked" inputs are emulated from ground truth: poses = GT, keyframes =
@@ -17,6 +17,7 @@ Timings on a shared machine are noisy.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 from dataclasses import asdict
@@ -44,6 +45,8 @@ from tomgs_recon.simulate.sensor import SensorConfig
 from tomgs_recon.stages.map import MapStageConfig
 from tomgs_recon.simulate.sequence import SimConfig, simulate_sequence
 
+from map_profile import profiled, set_field
+
 
 def _blobs(shape, frac, rng):
     """Random smooth blobs covering about ``frac`` of the image (the 'high-error' pixels)."""
@@ -51,18 +54,6 @@ def _blobs(shape, frac, rng):
         return np.zeros(shape, bool)
     noise = cv2.GaussianBlur(rng.normal(size=shape).astype(np.float32), (0, 0), max(shape) / 30)
     return noise > np.quantile(noise, 1 - frac)
-
-
-def _set_field(cfg, kv: str) -> None:
-    """``--set a.b=value`` on a (nested) dataclass, value parsed as the field's current type."""
-    key, val = kv.split("=", 1)
-    *path, last = key.split(".")
-    obj = cfg
-    for part in path:
-        obj = getattr(obj, part)
-    cur = getattr(obj, last)
-    typ = type(cur)
-    setattr(obj, last, (val.lower() in ("1", "true", "yes")) if typ is bool else typ(val))
 
 
 def consistency_ceiling(enh, depth, T_wc, cam, frames, offsets=(1, 3, 6)) -> float:
@@ -118,6 +109,8 @@ def main() -> None:
                          "as `tomgs map` for 14/16-bit input); enhanced: the 8-bit Fieldscale frames")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a MapConfig field (e.g. --set spawn_downsample=8, --set loss.lambda_ssim=0.1)")
+    ap.add_argument("--profile", action="store_true",
+                    help="time each part of the mapping run (bench/map_profile.py) and print the table")
     ap.add_argument("--out", type=Path, default=None, help="write results.json, train_log.json, splats.ply, appearance.npz, loss_curve.png and heldout_sheet.png here")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -188,7 +181,7 @@ def main() -> None:
     if a.final_iterations is not None:
         cfg.final_iterations = a.final_iterations
     for kv in a.set:
-        _set_field(cfg, kv)
+        set_field(cfg, kv)
     t1 = time.perf_counter()
     n_final = cfg.final_iterations + (cfg.final_coarse_per_keyframe * (len(kfs) - len(sup)) if cfg.coarse_factor > 1 else 0)
 
@@ -197,9 +190,12 @@ def main() -> None:
               f"refinement {st['final_iter']}/{n_final}, {st['model']['means'].shape[0]} Gaussians",
               flush=True)
 
-    model, log = train_map(images[kfs], T_cw[kfs], np.stack(prox), np.stack(val), seq.camera, cfg,
-                           progress=False, checkpoint_cb=_report, support=is_sup)
+    with profiled() if a.profile else contextlib.nullcontext() as prof:
+        model, log = train_map(images[kfs], T_cw[kfs], np.stack(prox), np.stack(val), seq.camera, cfg,
+                               progress=False, checkpoint_cb=_report, support=is_sup)
     t_map = time.perf_counter() - t1
+    if prof is not None:
+        prof.print(f"bench/map.py --frames {a.frames} --size {a.size} --scene {a.scene} {' '.join(a.set)}")
 
     used = {kfs[i] for i in log["keyframes_used"]}
     held = [i for i in range(n) if i % 5 == 0 and i not in used]
