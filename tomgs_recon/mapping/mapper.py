@@ -31,81 +31,21 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 
 import cv2
 import numpy as np
 import torch
 
 from tomgs_recon.geometry.camera import PinholeCamera
-from tomgs_recon.mapping.appearance import (AppearanceConfig, appearance_grid_shape, appearance_penalty,
+from tomgs_recon.mapping.appearance import (appearance_grid_shape, appearance_penalty,
                                              apply_appearance, apply_sensor_field, grid_shape)
 from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
 from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, update_window
-from tomgs_recon.mapping.losses import LossWeights, isotropic_loss, mapping_loss
+from tomgs_recon.mapping.losses import isotropic_loss, mapping_loss
+from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.raster import rasterize, resolve
-from tomgs_recon.mapping.strategy import AbsGSStrategy, StrategyConfig, make_optimizer
-
-
-@dataclass
-class MapConfig:
-    """Mapper parameters. Paper/MonoGS/Splat-SLAM values are GPU-scale; the CPU defaults are scaled
-    so that a 240-frame 320x256 sequence maps in <= 10 min on 2 cores (the scaling is stated)."""
-
-    backend: str = "auto"            # rasterizer backend: auto | cpu | torch | gsplat
-    init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
-    iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
-    #   at 1/coarse_factor resolution (each ~3x cheaper than full size at 320x256)
-    final_iterations: int = 1000     # full-size refinement over all keyframes (MonoGS/Splat-SLAM
-    #   26000; ~1/26), after the final_coarse_per_keyframe x K coarse ones
-    window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
-    views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
-    random_past: int = 1             # random older keyframes per iteration (MonoGS 2)
-    covis_filter: bool = True        # drop redundant tracker keyframes with MonoGS's keyframe test
-    kf_overlap: float = 0.95         # IoU threshold (Splat-SLAM kf_overlap 0.95; MonoGS mono 0.9)
-    kf_translation: float = 0.04     # × median depth (Splat-SLAM 0.04; MonoGS mono 0.08)
-    kf_min_translation: float = 0.02  # × median depth (Splat-SLAM 0.02; MonoGS mono 0.05)
-    kf_cutoff: float = 0.3           # window overlap-coefficient cutoff (MonoGS TUM 0.3)
-    spawn_downsample_first: int = 16  # keep 1/16 of pixels on the first keyframe (Splat-SLAM 16)
-    spawn_downsample: int = 32       # ... 1/32 afterwards (Splat-SLAM pcd_downsample 32)
-    spawn_uncovered_only: bool = True  # spawn only where the map is transparent or off in depth
-    spawn_alpha: float = 0.95        # "covered" = rendered alpha above this ...
-    spawn_depth_tol: float = 0.1     # ... and |rendered − proxy| depth below this fraction
-    densify_every: int = 100         # AbsGS densify/prune interval 100 (MonoGS 150)
-    densify_from: int = 50           # first densify after this many iterations
-    final_densify_fraction: float = 0.0  # densify/prune during this first part of the refinement
-    #   (MonoGS's colour refinement does not densify). bench/map.py 240 frames: 0.5 + 600 its
-    #   24.3 dB, 105k Gaussians, 452 s; 0 + 1000 its 25.4 dB, 69k Gaussians, 592 s (load ~3)
-    coarse_factor: int = 2           # >1: the per-keyframe iterations render at 1/f resolution
-    #   (images INTER_AREA, proxy depth nearest); the refinement always renders full size.
-    #   bench/map.py --frames 40: f=2 with 2x the iterations 27.9 dB held-out in 50 s of keyframe
-    #   mapping vs f=1 27.7 dB in 81 s
-    final_coarse_per_keyframe: int = 20  # refinement iterations at 1/coarse_factor per tracker
-    #   keyframe, before the full-size ones (each ~1/2 the cost of a full-size iteration at 70k
-    #   Gaussians; 0 = none). Scales with the map: 240-frame bench (49 keyframes) 980, 9-keyframe
-    #   demo 180. bench/map.py 240 frames: no coarse refinement 25.30 dB held-out (25.90 vs
-    #   noise-free), 443 s quiet; 1000 coarse + 1000 full 26.02 dB (26.82); lr_gray 0.01 instead
-    #   of either: 25.31 dB
-    visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
-    lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
-    lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
-    lr_opacity: float = 0.05         # graphdeco/MonoGS 0.05
-    lr_quats: float = 1e-3           # graphdeco/MonoGS 1e-3
-    lr_gray: float = 5e-3            # f_dc 0.0025 in SH units ≈ 7e-4 in gray; ×7 for short schedules
-    #   (0.01 / 0.025 fitted each view's noise: held-out PSNR -0.4 / -0.7 dB on bench/map.py --frames 40;
-    #   decaying it and the opacity/scale/rotation rates to x0.1 over the refinement: 28.39 dB on the
-    #   240-frame bench, no change)
-    torch_threads: int = 1           # torch intra-op threads while mapping (0 = leave as is). The
-    #   tensors are small and the rasterizer's numba kernels bring their own threads; on a shared
-    #   2-core CPU two OpenMP threads made SSIM forward+backward 40x slower (observed 0.84 s vs 0.02 s)
-    bg: float = 0.0                  # background gray
-    seed: int = 0
-    loss: LossWeights = field(default_factory=LossWeights)
-    strategy: StrategyConfig = field(default_factory=StrategyConfig)
-    appearance: AppearanceConfig = field(default_factory=AppearanceConfig)  # per-keyframe gain/bias
-    #   fields for the frames' own tone mapping (mapping/appearance.py; not in TOM-GS)
-    checkpoint_every_keyframes: int = 5   # checkpoint cadence while mapping
-    checkpoint_every_iters: int = 300     # ... and during refinement
+from tomgs_recon.mapping.strategy import AbsGSStrategy, make_optimizer
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,7 +114,7 @@ class Mapper:
         self.final_iter = 0
         self.phase = "map"
         self.log: dict[str, list] = {"iter": [], "phase": [], "loss": [], "l1": [], "ssim": [], "depth_l1": [],
-                                     "n_gaussians": [], "events": []}
+                                     "l1_map": [], "n_gaussians": [], "events": []}
         self.render_seconds = 0.0
         self.renders = 0
 
@@ -260,6 +200,7 @@ class Mapper:
             gray = out.gray if fld is None else apply_sensor_field(out.gray, fld, amp[j])
             gray = apply_appearance(gray, grids[j]) if use_app else gray
             loss, p = mapping_loss(gray, out.depth, img[k], prox[k], val[k], self.cfg.loss, pixel_mask=pm)
+            p["l1_map"] = map_alone_l1(out.gray, img[k], pm)
             total = total + loss
             outs.append(out)
             parts.append(p)
@@ -294,8 +235,8 @@ class Mapper:
         lg["iter"].append(it)
         lg["phase"].append(self.phase)
         lg["loss"].append(float(total.detach()) / len(views))
-        for key in ("l1", "ssim", "depth_l1"):
-            lg[key].append(float(np.mean([p[key] for p in parts])))
+        for key in ("l1", "ssim", "depth_l1", "l1_map"):
+            lg.setdefault(key, []).append(float(np.mean([p[key] for p in parts])))
         lg["n_gaussians"].append(len(self.model))
         if densify_ok and self.cfg.densify_every > 0 and it >= self.cfg.densify_from and (it + 1) % self.cfg.densify_every == 0:
             info = self.strategy.densify_and_prune(self.model, self.opt, self.extent, self.gen)
@@ -528,6 +469,23 @@ def _all_drift(mapper: Mapper) -> np.ndarray:
         if mapper.kept:
             out[mapper.kept] = mapper.drift_amplitudes().cpu().numpy()
     return out
+
+
+def map_alone_l1(gray: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """Mean |g·render + o − target| of the map's own render (no appearance terms), with the global
+    gain g and offset o fitted by least squares: how well the map alone, as the PLY holds it,
+    explains a view up to its exposure (the training-view side of ``tomgs eval``'s ``psnr_ply``)."""
+    with torch.no_grad():
+        x, y = gray.detach().reshape(-1).double(), target.reshape(-1).double()
+        if mask is not None:
+            m = mask.reshape(-1)
+            x, y = x[m], y[m]
+        if x.numel() < 2:
+            return 0.0
+        xm, ym = x.mean(), y.mean()
+        var = ((x - xm) ** 2).mean()
+        g = ((x - xm) * (y - ym)).mean() / var if var > 1e-12 else x.new_zeros(())
+        return float((g * (x - xm) + ym - y).abs().mean())
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
