@@ -136,3 +136,20 @@ def isotropic_loss(log_scales: torch.Tensor) -> torch.Tensor:
         return log_scales.new_zeros(())
     s = torch.exp(log_scales)
     return (s - s.mean(dim=1, keepdim=True)).abs().mean()
+
+
+def map_alone_l1(gray: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
+    """Mean |g·render + o − target| of the map's own render (no appearance terms), with the global
+    gain g and offset o fitted by least squares: how well the map alone, as the PLY holds it,
+    explains a view up to its exposure (the training-view side of ``tomgs eval``'s ``psnr_ply``)."""
+    with torch.no_grad():
+        x, y = gray.detach().reshape(-1).double(), target.reshape(-1).double()
+        if mask is not None:
+            m = mask.reshape(-1)
+            x, y = x[m], y[m]
+        if x.numel() < 2:
+            return 0.0
+        xm, ym = x.mean(), y.mean()
+        var = ((x - xm) ** 2).mean()
+        g = ((x - xm) * (y - ym)).mean() / var if var > 1e-12 else x.new_zeros(())
+        return float((g * (x - xm) + ym - y).abs().mean())

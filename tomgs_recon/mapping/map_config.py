@@ -17,8 +17,13 @@ class MapConfig:
     init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
     iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
     #   at 1/coarse_factor resolution (each ~3x cheaper than full size at 320x256)
-    final_iterations: int = 1000     # full-size refinement over all keyframes (MonoGS/Splat-SLAM
+    final_iterations: int = 1000     # cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM
     #   26000; ~1/26), after the final_coarse_per_keyframe x K coarse ones
+    final_per_view: float = 0.0      # full-size refinement iterations per mapping input (keyframes and
+    #   support views), capped by final_iterations, so the refinement grows with the map (0 = the cap)
+    plateau_window: int = 50         # iterations per window of the refinement's convergence test
+    plateau_tol: float = 0.0         # end a refinement part when its map-alone L1 fell by less than this
+    #   fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)
     window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
     views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
     random_past: int = 1             # random older keyframes per iteration (MonoGS 2)

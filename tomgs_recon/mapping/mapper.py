@@ -20,7 +20,9 @@ Loop (poses fixed, no pose refinement):
    only enter the optimisation as random past views and in the refinement.
 5. Refinement over all kept keyframes (one random view each, no isotropic term):
    ``final_coarse_per_keyframe`` x K iterations at 1/f resolution (K tracker keyframes), then
-   ``final_iterations`` at full size; densification only during the first ``final_densify_fraction``,
+   ``final_per_view`` x (number of inputs) at full size, at most ``final_iterations``; each part
+   ends early when its map-alone L1 plateaus (``plateau_window`` / ``plateau_tol``,
+   :mod:`.schedule`); densification only during the first ``final_densify_fraction``,
    default none), as MonoGS/Splat-SLAM colour refinement.
 
 The loop is a resumable state machine: :meth:`Mapper.state_dict` holds everything needed to
@@ -42,9 +44,10 @@ from tomgs_recon.mapping.appearance import (appearance_grid_shape, appearance_pe
                                              apply_appearance, apply_sensor_field, grid_shape)
 from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
 from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, update_window
-from tomgs_recon.mapping.losses import isotropic_loss, mapping_loss
+from tomgs_recon.mapping.losses import isotropic_loss, map_alone_l1, mapping_loss
 from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.raster import rasterize, resolve
+from tomgs_recon.mapping.schedule import plateaued, scaled_budget
 from tomgs_recon.mapping.strategy import AbsGSStrategy, make_optimizer
 
 
@@ -90,7 +93,8 @@ class Mapper:
         self._coarse = self._make_coarse(max(int(cfg.coarse_factor), 1))
         n_kf = int(real.sum())
         self.n_coarse_final = max(int(cfg.final_coarse_per_keyframe), 0) * n_kf if self._coarse else 0
-        self.n_final = self.n_coarse_final + cfg.final_iterations
+        self.n_final = self.n_coarse_final + scaled_budget(cfg.final_per_view, n, cfg.final_iterations)
+        self.stopped_early: list[int] = []   # refinement iterations at which a part converged
         self.total_planned = cfg.init_iterations + max(n_kf - 1, 0) * cfg.iters_per_keyframe + self.n_final
         self.model = GaussianModel.empty().to(self.device)
         self.strategy = AbsGSStrategy(cfg.strategy)
@@ -398,6 +402,7 @@ class Mapper:
             self._step(view, iso=False, densify_ok=dens)
             self.final_iter += 1
             adv()
+            self._convergence_test()
             if checkpoint_cb and self.final_iter % max(c.checkpoint_every_iters, 1) == 0:
                 checkpoint_cb(self.state_dict())
         if self.phase == "final":
@@ -409,6 +414,29 @@ class Mapper:
             self.phase = "done"
             if checkpoint_cb:
                 checkpoint_cb(self.state_dict())
+
+    def _convergence_test(self) -> None:
+        """End the current part of the refinement (coarse, then full size) once its map-alone L1
+        has plateaued (:func:`.schedule.plateaued`), after at least ``plateau_window`` x 2
+        iterations of that part."""
+        c = self.cfg
+        if c.plateau_tol <= 0 or c.plateau_window <= 0:
+            return
+        if self.final_iter == self.n_coarse_final:
+            return
+        coarse = self.final_iter < self.n_coarse_final
+        start = 0 if coarse else self.n_coarse_final
+        part = self.log["l1_map"][len(self.log["l1_map"]) - (self.final_iter - start):] if self.final_iter > start else []
+        if not plateaued(part, c.plateau_window, c.plateau_tol):
+            return
+        self.log["events"].append({"iter": self.global_iter + self.final_iter,
+                                   "converged": "coarse refinement" if coarse else "refinement"})
+        self.stopped_early.append(self.final_iter)
+        if coarse:
+            self.n_final -= self.n_coarse_final - self.final_iter
+            self.n_coarse_final = self.final_iter
+        else:
+            self.n_final = self.final_iter
 
     # --- checkpointing ------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -423,6 +451,7 @@ class Mapper:
             "app": self.app.detach().clone(), "opt_app": self.opt_app.state_dict(),
             "field": self.field.detach().clone(), "drift": self.drift.detach().clone(),
             "opt_field": self.opt_field.state_dict(),
+            "n_coarse_final": self.n_coarse_final, "n_final": self.n_final, "stopped_early": list(self.stopped_early),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -436,6 +465,9 @@ class Mapper:
             setattr(self, key, d[key])
         self.kept, self.dropped, self.window = list(d["kept"]), list(d["dropped"]), list(d["window"])
         self.vis = {int(k): v for k, v in d["vis"].items()}
+        if "n_final" in d:
+            self.n_coarse_final, self.n_final = int(d["n_coarse_final"]), int(d["n_final"])
+            self.stopped_early = [int(v) for v in d["stopped_early"]]
         if "app" in d and d["app"].shape == self.app.shape:
             self.app = d["app"].clone().to(self.device).requires_grad_(True)
             self.opt_app = torch.optim.Adam([self.app], lr=self.cfg.appearance.learning_rate())
@@ -469,23 +501,6 @@ def _all_drift(mapper: Mapper) -> np.ndarray:
         if mapper.kept:
             out[mapper.kept] = mapper.drift_amplitudes().cpu().numpy()
     return out
-
-
-def map_alone_l1(gray: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> float:
-    """Mean |g·render + o − target| of the map's own render (no appearance terms), with the global
-    gain g and offset o fitted by least squares: how well the map alone, as the PLY holds it,
-    explains a view up to its exposure (the training-view side of ``tomgs eval``'s ``psnr_ply``)."""
-    with torch.no_grad():
-        x, y = gray.detach().reshape(-1).double(), target.reshape(-1).double()
-        if mask is not None:
-            m = mask.reshape(-1)
-            x, y = x[m], y[m]
-        if x.numel() < 2:
-            return 0.0
-        xm, ym = x.mean(), y.mean()
-        var = ((x - xm) ** 2).mean()
-        g = ((x - xm) * (y - ym)).mean() / var if var > 1e-12 else x.new_zeros(())
-        return float((g * (x - xm) + ym - y).abs().mean())
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -542,6 +557,8 @@ def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_s
     if resume_state is not None:
         mapper.load_state_dict(resume_state)
     mapper.run(_progress_steps(mapper, progress) if callable(progress) else None, checkpoint_cb)
+    if callable(progress):   # a converged refinement ends before the planned iterations
+        progress(mapper.total_planned, mapper.total_planned, f"{len(mapper.model)} gaussians")
     log = dict(mapper.log)
     log.update({
         "keyframes_used": [int(k) for k in mapper.kept], "keyframes_dropped": [int(k) for k in mapper.dropped],
@@ -550,6 +567,7 @@ def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_s
         "renders": mapper.renders, "render_seconds": mapper.render_seconds,
         "render_ms": 1000.0 * mapper.render_seconds / max(mapper.renders, 1), "extent": mapper.extent,
         "messages": list(mapper.strategy.messages), "resumed": resume_state is not None,
+        "refinement_iterations": int(mapper.final_iter), "refinement_converged_at": list(mapper.stopped_early),
         # per-keyframe appearance grids [K, 2, gh, gw] (rows of unkept keyframes are zero; a numpy
         # array, not JSON: callers write it with tomgs_formats.appearance)
         "appearance": _all_grids(mapper) if cfg.appearance.enabled else None,

@@ -384,6 +384,7 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             "support_views": len(support_used), "gaussians": len(model),
             "iterations": n_it, "final_loss": float(np.mean(tail)), "backend": log["backend"],
             "render_ms": round(log["render_ms"], 2), "map_seconds": round(log["seconds"], 1),
+            "s_per_keyframe": round(log["seconds"] / max(len(used) - len(support_used), 1), 2),
             "prior": kind or "none", "prior_fit_residual": float(np.median(res)) if res else None,
             "resumed": bool(log["resumed"]), "seconds": round(time.perf_counter() - t_start, 1),
             "target": target,
