@@ -41,6 +41,7 @@ from tomgs_recon.mapping.radiometry import fit_gain_offset, fit_normalisation
 from tomgs_recon.enhance.pipeline import enhance_replaced
 from tomgs_recon.stages.map import radiometric_mapper_config
 from tomgs_recon.mapping.raster import rasterize
+from tomgs_recon.mapping.schedule import refinement_plan
 from tomgs_recon.simulate.sensor import SensorConfig
 from tomgs_recon.stages.map import MapStageConfig
 from tomgs_recon.simulate.sequence import SimConfig, simulate_sequence
@@ -183,7 +184,7 @@ def main() -> None:
     for kv in a.set:
         set_field(cfg, kv)
     t1 = time.perf_counter()
-    n_final = cfg.final_iterations + (cfg.final_coarse_per_keyframe * (len(kfs) - len(sup)) if cfg.coarse_factor > 1 else 0)
+    n_final = sum(refinement_plan(cfg, len(kfs), cfg.coarse_factor > 1))
 
     def _report(st: dict) -> None:   # plain progress lines (rich bars do not show in a log file)
         print(f"  [{time.perf_counter() - t1:7.1f} s] phase {st['phase']}, keyframe {st['next_cand']}/{len(kfs)}, "

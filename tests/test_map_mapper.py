@@ -214,7 +214,7 @@ def test_map_stage_artifacts_ply_and_resume(tmp_path, monkeypatch):
 
 
 def test_refinement_starts_coarse_then_renders_full_size(monkeypatch):
-    """final_coarse_per_keyframe x K refinement iterations render at 1/coarse_factor, then
+    """final_coarse_per_view x N refinement iterations render at 1/coarse_factor, then
     final_iterations at full size."""
     from tomgs_recon.mapping import mapper as mapper_mod
     img, depth, T_cw, cam, _ = _sequence(n=6, w=64, h=48)
@@ -227,7 +227,7 @@ def test_refinement_starts_coarse_then_renders_full_size(monkeypatch):
 
     monkeypatch.setattr(mapper_mod.Mapper, "render", spy)
     cfg = MapConfig(backend=_backend(), init_iterations=4, iters_per_keyframe=2, final_iterations=4,
-                    final_coarse_per_keyframe=2, coarse_factor=2, spawn_downsample_first=4, spawn_downsample=8)
+                    final_coarse_per_view=2, coarse_factor=2, spawn_downsample_first=4, spawn_downsample=8)
     _, log = train_map(img[:3], T_cw[:3], depth[:3], np.ones_like(depth[:3], bool), cam, cfg, progress=False)
     final = [(it, w) for ph, it, w in seen if ph == "final"]
     assert [w for it, w in final if it < 6] == [32] * 6          # 2 per keyframe x 3 keyframes

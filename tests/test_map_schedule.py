@@ -45,7 +45,7 @@ def _mapper(**kw):
     img, depth, T_cw, cam, _ = _sequence(n=12, w=48, h=40)
     kf = [1, 3, 6, 8, 11]
     cfg = MapConfig(backend=_backend(), init_iterations=20, iters_per_keyframe=4, final_iterations=400,
-                    final_coarse_per_keyframe=0, densify_every=0, spawn_downsample_first=4,
+                    final_coarse_iterations=0, densify_every=0, spawn_downsample_first=4,
                     spawn_downsample=8, appearance=AppearanceConfig(enabled=False), **kw)
     return Mapper(img[kf], T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg)
 

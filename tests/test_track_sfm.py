@@ -121,7 +121,7 @@ def test_heldout_frames_never_train_the_map(sfm_ws):
     from tomgs_recon.stages import map as map_stage
     ws = Workspace(sfm_ws)
     mc = MapConfig(backend="cpu", init_iterations=5, iters_per_keyframe=1, final_iterations=2,
-                   final_coarse_per_keyframe=0, densify_every=1000)
+                   final_coarse_iterations=0, densify_every=1000)
     map_stage.run(ws, map_stage.MapStageConfig(progress=False, mapper=mc))
     doc = json.loads((sfm_ws / "map" / "frames.json").read_text())
     used = set(doc["frames"]) | set(doc["support"]) | set(doc["dropped"])

@@ -17,10 +17,13 @@ class MapConfig:
     init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
     iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
     #   at 1/coarse_factor resolution (each ~3x cheaper than full size at 320x256)
-    final_iterations: int = 1000     # cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM
-    #   26000; ~1/26), after the final_coarse_per_keyframe x K coarse ones
-    final_per_view: float = 0.0      # full-size refinement iterations per mapping input (keyframes and
-    #   support views), capped by final_iterations, so the refinement grows with the map (0 = the cap)
+    final_coarse_per_view: float = 20.0  # refinement iterations at 1/coarse_factor per mapping input
+    #   (tracker keyframes and support views), before the full-size ones: each costs ~0.45 of a
+    #   full-size one, and the map alone gains about as much from it (bench/RESULTS.md, mapping speed)
+    final_coarse_iterations: int = 1000  # cap on the coarse refinement (0 = none)
+    final_per_view: float = 0.0      # full-size refinement iterations per mapping input (0 = the cap)
+    final_iterations: int = 1000     # cap on the full-size refinement over all keyframes
+    #   (MonoGS/Splat-SLAM 26000; ~1/26)
     plateau_window: int = 50         # iterations per window of the refinement's convergence test
     plateau_tol: float = 0.0         # end a refinement part when its map-alone L1 fell by less than this
     #   fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)
@@ -46,12 +49,6 @@ class MapConfig:
     #   (images INTER_AREA, proxy depth nearest); the refinement always renders full size.
     #   bench/map.py --frames 40: f=2 with 2x the iterations 27.9 dB held-out in 50 s of keyframe
     #   mapping vs f=1 27.7 dB in 81 s
-    final_coarse_per_keyframe: int = 20  # refinement iterations at 1/coarse_factor per tracker
-    #   keyframe, before the full-size ones (each ~1/2 the cost of a full-size iteration at 70k
-    #   Gaussians; 0 = none). Scales with the map: 240-frame bench (49 keyframes) 980, 9-keyframe
-    #   demo 180. bench/map.py 240 frames: no coarse refinement 25.30 dB held-out (25.90 vs
-    #   noise-free), 443 s quiet; 1000 coarse + 1000 full 26.02 dB (26.82); lr_gray 0.01 instead
-    #   of either: 25.31 dB
     visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
     lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
     lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)

@@ -19,8 +19,9 @@ Loop (poses fixed, no pose refinement):
    steps 1-4 except the visible set: they are kept without the keyframe test, spawn nothing and
    only enter the optimisation as random past views and in the refinement.
 5. Refinement over all kept keyframes (one random view each, no isotropic term):
-   ``final_coarse_per_keyframe`` x K iterations at 1/f resolution (K tracker keyframes), then
-   ``final_per_view`` x (number of inputs) at full size, at most ``final_iterations``; each part
+   ``final_coarse_per_view`` x N iterations at 1/f resolution (N mapping inputs, at most
+   ``final_coarse_iterations``), then ``final_per_view`` x N at full size (at most
+   ``final_iterations``), so the budget grows with the map up to its caps; each part
    ends early when its map-alone L1 plateaus (``plateau_window`` / ``plateau_tol``,
    :mod:`.schedule`); densification only during the first ``final_densify_fraction``,
    default none), as MonoGS/Splat-SLAM colour refinement.
@@ -47,7 +48,7 @@ from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, up
 from tomgs_recon.mapping.losses import isotropic_loss, map_alone_l1, mapping_loss
 from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.raster import rasterize, resolve
-from tomgs_recon.mapping.schedule import plateaued, scaled_budget
+from tomgs_recon.mapping.schedule import plateaued, refinement_plan
 from tomgs_recon.mapping.strategy import AbsGSStrategy, make_optimizer
 
 
@@ -92,8 +93,9 @@ class Mapper:
         self.median_depth = np.array([np.median(p[v]) if v.any() else 1.0 for p, v in zip(self.proxy_np, self.valid_np)])
         self._coarse = self._make_coarse(max(int(cfg.coarse_factor), 1))
         n_kf = int(real.sum())
-        self.n_coarse_final = max(int(cfg.final_coarse_per_keyframe), 0) * n_kf if self._coarse else 0
-        self.n_final = self.n_coarse_final + scaled_budget(cfg.final_per_view, n, cfg.final_iterations)
+        n_coarse, n_full = refinement_plan(cfg, n, self._coarse is not None)
+        self.n_coarse_final = n_coarse
+        self.n_final = n_coarse + n_full
         self.stopped_early: list[int] = []   # refinement iterations at which a part converged
         self.total_planned = cfg.init_iterations + max(n_kf - 1, 0) * cfg.iters_per_keyframe + self.n_final
         self.model = GaussianModel.empty().to(self.device)

@@ -32,3 +32,10 @@ def plateaued(values: Sequence[float], window: int, rel_tol: float) -> bool:
     if not np.isfinite(before) or not np.isfinite(last):
         return False
     return before - last < rel_tol * abs(before)
+
+
+def refinement_plan(cfg, n_inputs: int, coarse: bool) -> tuple[int, int]:
+    """(coarse, full-size) refinement iterations of a map of ``n_inputs`` mapping inputs under a
+    :class:`~tomgs_recon.mapping.map_config.MapConfig` (no coarse part when ``coarse`` is False)."""
+    n_coarse = scaled_budget(cfg.final_coarse_per_view, n_inputs, cfg.final_coarse_iterations) if coarse else 0
+    return n_coarse, scaled_budget(cfg.final_per_view, n_inputs, cfg.final_iterations)
