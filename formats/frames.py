@@ -23,7 +23,11 @@ import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
+from tomgs_formats.images import read_image
 from tomgs_formats.workspace import Workspace, write_text_atomic
+from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.geometry.camera import PinholeCamera
 
 FLAG_FROZEN = "frozen"
@@ -118,3 +122,34 @@ def read_camera(ws: Workspace) -> PinholeCamera:
 
 def read_camera_original(ws: Workspace) -> dict:
     return json.loads(Path(ws.camera_json).read_text()).get("original", {})
+
+
+def read_raw(ws: Workspace, record: FrameRecord) -> np.ndarray:
+    """The ingested raw frame of ``record`` (2-D uint16 or uint8) from ``WS/raw``, by index or,
+    failing that, by its recorded name."""
+    p = ws.raw_frame(record.index)
+    if not p.exists() and record.name and (ws.raw_dir / record.name).exists():
+        p = ws.raw_dir / record.name
+    if not p.exists():
+        raise MissingArtifactError(f"{p}: raw frame {record.index} missing (rerun `tomgs ingest`)")
+    im = read_image(p)
+    if im.ndim != 2:
+        raise InputError(f"{p}: raw frames must be single-channel, got shape {im.shape}")
+    return im
+
+
+def read_enhanced(ws: Workspace, index: int, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """The 8-bit enhanced frame ``index`` (2-D uint8) from ``WS/enhanced``: the one reader of it.
+
+    Missing, not 8-bit, or (with ``shape`` = (height, width)) not at the working resolution is an
+    error naming the file."""
+    p = ws.enhanced_frame(index)
+    if not p.exists():
+        raise MissingArtifactError(f"{p}: enhanced frame {index} missing (run `tomgs enhance` first)")
+    im = read_image(p)
+    if im.dtype != np.uint8:
+        raise InputError(f"{p}: enhanced frames must be 8-bit, got {im.dtype}")
+    if shape is not None and im.shape != tuple(shape):
+        raise InputError(f"{p}: {im.shape[1]}x{im.shape[0]}, expected the working resolution "
+                         f"{shape[1]}x{shape[0]} (camera.json)")
+    return im

@@ -1,4 +1,5 @@
-"""The map stage's JSON documents: ``WS/map/frames.json`` (mapping views) and ``train_log.json``.
+"""The map stage's JSON documents: ``WS/map/frames.json`` (mapping views), ``train_log.json`` and
+``WS/proxy_depth/meta.json``.
 
 ``frames.json``::
 
@@ -8,12 +9,14 @@
      "note": "..."}
 
 Render and eval pick held-out frames as every 5th frame *not* in ``frames``.
-``train_log.json`` is the mapper's log (per-iteration losses, events, timing, the config) as is.
+``train_log.json`` is the mapper's log (per-iteration losses, events, timing) plus the stage's
+bookkeeping (:class:`TrainLog`).
 """
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from tomgs_formats.workspace import Workspace, write_text_atomic
 from tomgs_recon.errors import InputError
@@ -46,5 +49,50 @@ def read_map_frames(ws: Workspace) -> MapFrames | None:
         raise InputError(f"{p}: malformed mapping frame list ({e})") from e
 
 
-def write_train_log(ws: Workspace, log: dict) -> None:
-    write_text_atomic(ws.train_log_json, json.dumps(log, default=float))
+@dataclass
+class TrainLog:
+    """``WS/map/train_log.json``: the mapper's own log (per-iteration ``iter``/``phase``/``loss``/``l1``/
+    ``depth_l1``, events, timing) with the map stage's view bookkeeping beside it, stored flat."""
+
+    mapper: dict
+    frames_used: list[int] = field(default_factory=list)
+    frames_dropped: list[int] = field(default_factory=list)
+    tracker_keyframes: list[int] = field(default_factory=list)
+    support_frames: list[int] = field(default_factory=list)
+    proxy_depth: list[dict] = field(default_factory=list)
+    config: dict = field(default_factory=dict)
+    target: str = "enhanced"
+    radiometry: dict | None = None
+    nuc: dict = field(default_factory=dict)
+
+    STAGE_KEYS = ("frames_used", "frames_dropped", "tracker_keyframes", "support_frames", "proxy_depth",
+                  "config", "target", "radiometry", "nuc")
+
+    def to_dict(self) -> dict:
+        d = dict(self.mapper)
+        d.update({k: getattr(self, k) for k in self.STAGE_KEYS})
+        return d
+
+
+def write_train_log(path: str | Path, log: TrainLog | dict) -> None:
+    """Write a train log (``ws.train_log_json``, or a bench output folder's ``train_log.json``)."""
+    write_text_atomic(path, json.dumps(log.to_dict() if isinstance(log, TrainLog) else log, default=float))
+
+
+def read_train_log(ws: Workspace) -> TrainLog | None:
+    """The map stage's train log, or None when the map stage has not written one."""
+    p = ws.train_log_json
+    if not p.exists():
+        return None
+    try:
+        d = json.loads(p.read_text())
+        stage = {k: d.pop(k) for k in TrainLog.STAGE_KEYS if k in d}
+        return TrainLog(d, **stage)
+    except (TypeError, AttributeError, json.JSONDecodeError) as e:
+        raise InputError(f"{p}: malformed train log ({e})") from e
+
+
+def write_proxy_depth_meta(path: str | Path, prior_kind: str | None, fits: list[dict]) -> None:
+    """``proxy_depth/meta.json``: the prior kind and each keyframe's prior fit (scale, shift, residual)."""
+    write_text_atomic(path, json.dumps({"prior_kind": prior_kind, "keyframes": fits,
+                                        "eq": "12-13 (Splat-SLAM proxy depth)"}, indent=1, default=float))

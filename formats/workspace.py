@@ -123,10 +123,30 @@ class Workspace:
     def tracking_depth_dir(self) -> Path:
         return self.tracking_dir / "depth"
 
+    def tracking_depth(self, index: int, folder: Path | None = None) -> Path:
+        """Keyframe ``index``'s z-depth (``.npy``) in ``tracking/depth/`` (or ``folder``, a temporary one)."""
+        return Path(folder or self.tracking_depth_dir) / f"{frame_stem(index)}.npy"
+
+    def tracking_valid(self, index: int, folder: Path | None = None) -> Path:
+        """Keyframe ``index``'s multi-view-consistency mask (PNG, 255 = consistent)."""
+        return Path(folder or self.tracking_depth_dir) / f"{frame_stem(index)}_valid.png"
+
     # --- map ------------------------------------------------------------------------------
     @property
     def proxy_depth_dir(self) -> Path:
         return self.root / "proxy_depth"
+
+    @property
+    def proxy_depth_meta_json(self) -> Path:
+        """The per-keyframe prior fits of the proxy depth (``tomgs_formats.mapdocs``)."""
+        return self.proxy_depth_dir / "meta.json"
+
+    def proxy_depth(self, index: int, folder: Path | None = None) -> Path:
+        """Keyframe ``index``'s proxy depth (``.npy``) in ``proxy_depth/`` (or ``folder``)."""
+        return Path(folder or self.proxy_depth_dir) / f"{frame_stem(index)}.npy"
+
+    def proxy_valid(self, index: int, folder: Path | None = None) -> Path:
+        return Path(folder or self.proxy_depth_dir) / f"{frame_stem(index)}_valid.png"
 
     @property
     def map_dir(self) -> Path:

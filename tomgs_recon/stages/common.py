@@ -1,18 +1,16 @@
 """Artifact loading shared by the output stages (render, mesh, export): map, poses, frame sets."""
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import torch
 
 from tomgs_formats import trajectory as traj_io
 from tomgs_formats.frames import read_frames
-from tomgs_formats.images import read_image
+from tomgs_formats.keyframes import read_keyframes
 from tomgs_formats.mapdocs import read_map_frames
 from tomgs_formats.splat_ply import read_splat_ply
 from tomgs_formats.workspace import Workspace
-from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.errors import MissingArtifactError
 from tomgs_recon.geometry.camera import invert_pose
 
 
@@ -63,13 +61,7 @@ def load_trajectory(ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
 
 def keyframe_indices(ws: Workspace) -> list[int]:
     """Frame indices of the tracker's keyframes (``WS/tracking/keyframes.json``)."""
-    p = ws.keyframes_json
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: missing (run `tomgs track` first)")
-    try:
-        return [int(k["index"]) for k in json.loads(p.read_text())["keyframes"]]
-    except (KeyError, TypeError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: malformed keyframes file ({e})") from e
+    return read_keyframes(ws).indices
 
 
 def mapping_frame_indices(ws: Workspace) -> list[int]:
@@ -90,28 +82,3 @@ def heldout_indices(ws: Workspace, every: int = 5) -> list[int]:
     posed = np.isfinite(load_trajectory(ws)[1]).all(axis=(1, 2)) if ws.trajectory_txt.exists() else None
     return [f.index for f in frames if f.index % every == 0 and f.index not in used and not f.no_info
             and (posed is None or posed[f.index])]
-
-
-def read_raw(ws: Workspace, record) -> np.ndarray:
-    """The ingested raw frame of ``record`` (a ``FrameRecord``; 2-D uint16 or uint8) from
-    ``WS/raw``, by index or, failing that, by its recorded name."""
-    p = ws.raw_frame(record.index)
-    if not p.exists() and record.name and (ws.raw_dir / record.name).exists():
-        p = ws.raw_dir / record.name
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: raw frame {record.index} missing (rerun `tomgs ingest`)")
-    im = read_image(p)
-    if im.ndim != 2:
-        raise InputError(f"{p}: raw frames must be single-channel, got shape {im.shape}")
-    return im
-
-
-def read_enhanced(ws: Workspace, index: int) -> np.ndarray:
-    """The 8-bit enhanced frame ``index`` (2-D uint8); clear errors when missing or not 8-bit."""
-    p = ws.enhanced_frame(index)
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: enhanced frame {index} missing (run `tomgs enhance` first)")
-    im = read_image(p)
-    if im.dtype != np.uint8:
-        raise InputError(f"{p}: enhanced frames must be 8-bit, got {im.dtype}")
-    return im

@@ -28,7 +28,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from tomgs_formats.depthmaps import write_depth
-from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.frames import read_camera, read_enhanced, read_frames
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.priors import (EXTERNAL_META, files_sha1, find_hf_snapshot, hf_weight_files, list_prior_maps,
                                   read_external_meta, read_hf_config, read_prior_map, resolve_hf_weights,
@@ -38,7 +38,6 @@ from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.depth.base import LocalWeights, build_backend, resolve_model
 from tomgs_recon.depth.external import match_maps, prepare_map, resolve_kind, resolve_scale
 from tomgs_recon.errors import InputError, MissingArtifactError
-from tomgs_recon.stages.common import read_enhanced
 
 _console = Console(stderr=True)
 
@@ -92,14 +91,6 @@ def _load_frames(ws: Workspace):
     return frames, cam
 
 
-def _read_enhanced(ws: Workspace, index: int, width: int, height: int) -> np.ndarray:
-    img = read_enhanced(ws, index)
-    if img.shape != (height, width):
-        raise InputError(f"{ws.enhanced_frame(index)}: {img.shape[1]}x{img.shape[0]}, expected the working "
-                         f"resolution {width}x{height} (camera.json)")
-    return img
-
-
 def _progress() -> Progress:
     return Progress(TextColumn("[bold]depth[/bold] {task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeRemainingColumn(), console=_console, transient=True)
@@ -124,7 +115,7 @@ def _run_network(ws: Workspace, cfg: DepthConfig, backend, frames, cam, out: Pat
         task = prog.add_task(backend.info.model, total=n)
         for s in range(0, n, bs):
             chunk = frames[s:s + bs]
-            batch = np.stack([_read_enhanced(ws, f.index, cam.width, cam.height) for f in chunk])
+            batch = np.stack([read_enhanced(ws, f.index, (cam.height, cam.width)) for f in chunk])
             t1 = time.perf_counter()
             maps = backend.predict(batch)
             t_net += time.perf_counter() - t1

@@ -120,7 +120,7 @@ class _Radiometric:
 
     def counts(self, stem: str) -> np.ndarray:
         from tomgs_recon.enhance.nuc import apply_fixed_pattern
-        from tomgs_recon.stages.common import read_raw
+        from tomgs_formats.frames import read_raw
 
         return apply_fixed_pattern(read_raw(self.ws, self.records[stem]), self.pattern).astype(np.float64)
 

@@ -24,14 +24,14 @@ import numpy as np
 
 from tomgs_formats import trajectory as traj_io
 from tomgs_formats.colmap import read_colmap_model, write_colmap_model
-from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.frames import read_camera, read_enhanced, read_frames
 from tomgs_formats.images import write_png
 from tomgs_formats.manifest import StageResult
 from tomgs_formats.outputs import EXPORT_MARKER, check_output_dir, check_output_file, write_marker
 from tomgs_formats.splat_ply import read_splat_ply, write_splat_ply
 from tomgs_formats.workspace import Workspace, atomic_dir
 from tomgs_recon.errors import InputError, MissingArtifactError
-from tomgs_recon.stages.common import load_trajectory, read_enhanced
+from tomgs_recon.stages.common import load_trajectory
 
 
 @dataclass

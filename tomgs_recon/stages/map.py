@@ -32,7 +32,6 @@ frozen and dropout (dead) frames are never used.
 """
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field
@@ -44,14 +43,16 @@ import numpy as np
 from tomgs_formats.appearance import AppearanceGrids, write_appearance
 from tomgs_formats.checkpoint import load_checkpoint, save_checkpoint
 from tomgs_formats.depthmaps import read_depth, write_depth
-from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.frames import read_camera, read_enhanced, read_frames, read_raw
 from tomgs_formats.images import read_image, write_png
-from tomgs_formats.mapdocs import MapFrames, write_map_frames, write_train_log
+from tomgs_formats.keyframes import read_keyframes
+from tomgs_formats.mapdocs import MapFrames, TrainLog, write_map_frames, write_proxy_depth_meta, write_train_log
 from tomgs_formats.manifest import (FINGERPRINT_CACHE, FingerprintCache, StageResult, fingerprint_path,
                                    run_stage, stage_fingerprint)
+from tomgs_formats.priors import read_priors_meta
 from tomgs_formats.radiometry import write_float_image, write_radiometry
 from tomgs_formats.splat_ply import write_splat_ply
-from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp, frame_stem
+from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.evaluation import plots
 from tomgs_recon.geometry.camera import invert_pose
@@ -60,7 +61,7 @@ from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
 from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
 from tomgs_recon.mapping.radiometry import fit_normalisation, two_point_calibration
-from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout, read_raw
+from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout
 from tomgs_recon.stages.progress import progress_bar
 
 CHECKPOINT_VERSION = 2  # npz + JSON layout (tomgs_formats.checkpoint)
@@ -178,43 +179,15 @@ def _frame_poses(ws: Workspace, frames) -> np.ndarray:
 
 def _keyframes(ws: Workspace) -> tuple[list[int], list[int]]:
     """(tracker keyframe indices, frames the tracker lost) from keyframes.json."""
-    p = ws.keyframes_json
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: missing (run `tomgs track` first)")
-    try:
-        doc = json.loads(p.read_text())
-        kfs = [int(k["index"]) for k in doc["keyframes"]]
-        lost = [f for r in doc.get("failures", []) for f in range(int(r["first"]), int(r["last"]) + 1)]
-        lost += [int(f) for f in doc.get("unregistered", [])]
-    except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: malformed keyframes file ({e})") from e
-    if not kfs:
-        raise InputError(f"{p}: no keyframes")
-    return kfs, lost
-
-
-def _read_enhanced(ws: Workspace, k: int, cam) -> np.ndarray:
-    """Enhanced frame ``k`` as float32 in [0, 1] (8- or 16-bit PNG), checked against the camera."""
-    p = ws.enhanced_frame(k)
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: missing (run `tomgs enhance` first)")
-    img = read_image(p).astype(np.float32)
-    img = img / (65535.0 if img.max() > 255 else 255.0)
-    if img.shape != (cam.height, cam.width):
-        raise InputError(f"{p}: {img.shape[1]}x{img.shape[0]}, camera is {cam.width}x{cam.height}")
-    return img
+    doc = read_keyframes(ws)
+    if not doc.keyframes:
+        raise InputError(f"{ws.keyframes_json}: no keyframes")
+    return doc.indices, doc.lost_frames()
 
 
 def _prior_kind(ws: Workspace) -> str | None:
-    if not ws.priors_meta_json.exists():
-        return None
-    try:
-        kind = json.loads(ws.priors_meta_json.read_text())["kind"]
-    except (KeyError, json.JSONDecodeError) as e:
-        raise InputError(f"{ws.priors_meta_json}: malformed ({e})") from e
-    if kind not in ("depth", "disparity"):
-        raise InputError(f"{ws.priors_meta_json}: kind must be depth or disparity, got {kind!r}")
-    return kind
+    meta = read_priors_meta(ws)
+    return None if meta is None else meta["kind"]
 
 
 def _loss_curve_png(path: Path, log: dict) -> None:
@@ -278,18 +251,18 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             rad = rad.with_calibration(*calibration(cfg))
             load_view = lambda k: rad.normalise(corrected[k])  # noqa: E731
         else:
-            load_view = lambda k: _read_enhanced(ws, k, cam)  # noqa: E731
+            load_view = lambda k: read_enhanced(ws, k, (cam.height, cam.width)) / np.float32(255)  # noqa: E731
         # --- proxy depth per keyframe (eq. 12-13) -------------------------------------------
         imgs, proxies, valids, fits = [], [], [], []
         for k in kfs:
             img = load_view(k)
-            dp = ws.tracking_depth_dir / f"{frame_stem(k)}.npy"
+            dp = ws.tracking_depth(k)
             if not dp.exists():
                 raise MissingArtifactError(f"{dp}: missing keyframe depth (run `tomgs track` first)")
             d = read_depth(dp)
             if d.shape != img.shape:
                 d = cv2.resize(d, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
-            v = _read_valid(ws.tracking_depth_dir / f"{frame_stem(k)}_valid.png", d.shape)
+            v = _read_valid(ws.tracking_valid(k), d.shape)
             prior = read_depth(ws.prior_frame(k)) if kind and ws.prior_frame(k).exists() else None
             r = proxy_depth(d, v, prior, kind or "depth", cfg.proxy)
             imgs.append(img); proxies.append(r.depth); valids.append(r.valid)
@@ -300,10 +273,9 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         clean_stale_tmp(ws.root)
         with atomic_dir(ws.proxy_depth_dir) as tmp:
             for k, dmap, vm in zip(kfs, proxies, valids):
-                write_depth(tmp / f"{frame_stem(k)}.npy", dmap, preview=True)
-                write_png(tmp / f"{frame_stem(k)}_valid.png", (vm * 255).astype(np.uint8))
-            (tmp / "meta.json").write_text(json.dumps(
-                {"prior_kind": kind, "keyframes": fits, "eq": "12-13 (Splat-SLAM proxy depth)"}, indent=1, default=float))
+                write_depth(ws.proxy_depth(k, tmp), dmap, preview=True)
+                write_png(ws.proxy_valid(k, tmp), (vm * 255).astype(np.uint8))
+            write_proxy_depth_meta(tmp / ws.proxy_depth_meta_json.name, kind, fits)
         # --- mapping with resume ------------------------------------------------------------
         ws.map_dir.mkdir(parents=True, exist_ok=True)
         clean_stale_tmp(ws.map_dir)
@@ -368,12 +340,9 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
                 field_grid, None if drift is None else drift[log["keyframes_used"]]))
         elif ws.appearance_npz.exists():
             ws.appearance_npz.unlink()
-        log_out = dict(log)
-        log_out.update({"frames_used": used, "frames_dropped": dropped, "tracker_keyframes": kfs,
-                        "support_frames": support_used,
-                        "proxy_depth": fits, "config": asdict(mapper_cfg), "target": target,
-                        "radiometry": rad.to_dict() if rad is not None else None, "nuc": nuc_figs})
-        write_train_log(ws, log_out)
+        write_train_log(ws.train_log_json, TrainLog(
+            dict(log), used, dropped, kfs, support_used, fits, asdict(mapper_cfg), target,
+            rad.to_dict() if rad is not None else None, nuc_figs))
         _loss_curve_png(ws.loss_curve_png, log)
         write_map_frames(ws, MapFrames(used, dropped, support_used))
         n_it = len(log["iter"])

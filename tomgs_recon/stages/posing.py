@@ -15,7 +15,6 @@ They write the same ``WS/tracking/`` artifacts as the flow tracker:
 """
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,8 +24,9 @@ import numpy as np
 from tomgs_formats.colmap import read_colmap_model, write_colmap_model
 from tomgs_formats.depthmaps import write_depth
 from tomgs_formats.images import write_png
+from tomgs_formats.keyframes import Keyframe, KeyframesDoc, write_keyframes
 from tomgs_formats.trajectory import read_tum, write_tum
-from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
+from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.errors import InputError, TrackingFailure
 from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.tracking.sfm import SfmConfig, choose_method, run_sfm, sparse_depth, triangulate
@@ -63,7 +63,7 @@ def write_tracking(ws: Workspace, pose: PoseSet, frames, camera, method: str, re
     unreg = [int(i) for i in np.flatnonzero(~posed)]
     with atomic_dir(ws.tracking_dir) as tmp:
         write_tum(tmp / ws.trajectory_txt.name, ts[idx], invert_pose(pose.T_cw[idx]))
-        write_colmap_model(tmp / "sparse" / "0", camera, [names[i] for i in idx], pose.T_cw[idx],
+        write_colmap_model(tmp / ws.sparse_dir.relative_to(ws.tracking_dir), camera, [names[i] for i in idx], pose.T_cw[idx],
                            pose.points_xyz, pose.points_gray, text=text)
         ddir = tmp / ws.tracking_depth_dir.name
         ddir.mkdir()
@@ -71,14 +71,12 @@ def write_tracking(ws: Workspace, pose: PoseSet, frames, camera, method: str, re
         for i in idx:
             uv, ids = pose.observations[i] if pose.observations[i] is not None else (None, None)
             d, v = sparse_depth(pose.T_cw[i], pose.points_xyz, uv, ids, camera.width, camera.height, max_gap_px)
-            write_depth(ddir / f"{frame_stem(frames[i].index)}.npy", d)
-            write_png(ddir / f"{frame_stem(frames[i].index)}_valid.png", (v * 255).astype(np.uint8))
+            write_depth(ws.tracking_depth(frames[i].index, ddir), d)
+            write_png(ws.tracking_valid(frames[i].index, ddir), (v * 255).astype(np.uint8))
             fracs.append(float(v.mean()))
-            kfs.append({"index": int(frames[i].index), "name": names[i], "timestamp": float(ts[i]),
-                        "consistent_fraction": round(fracs[-1], 4)})
-        doc = {"keyframes": kfs, "failures": [], "restarts": [], "unregistered": unreg,
-               "method": method, "method_reason": reason, "working_camera": camera.to_dict()}
-        write_text_atomic(tmp / ws.keyframes_json.name, json.dumps(doc, indent=1))
+            kfs.append(Keyframe(int(frames[i].index), names[i], float(ts[i]), fracs[-1]))
+        write_keyframes(tmp / ws.keyframes_json.name, KeyframesDoc(
+            kfs, [], [], unreg, camera.to_dict(), method=method, method_reason=reason))
     figs = {"method": method, "method_reason": reason, "frames": n, "registered": int(len(idx)),
             "registered_fraction": round(len(idx) / n, 4), "unregistered": len(unreg),
             "keyframes": int(len(idx)), "points3D": int(len(pose.points_xyz)),

@@ -103,7 +103,7 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
     from tomgs_recon.enhance.nuc import CorrectedFrames
     from tomgs_recon.enhance.pipeline import enhance_replaced
     from tomgs_recon.evaluation.plots import false_colour_preview
-    from tomgs_recon.stages.common import read_raw
+    from tomgs_formats.frames import read_raw
 
     dev = splats["means"].device
     K = torch.as_tensor(cam.K, dtype=torch.float32, device=dev)

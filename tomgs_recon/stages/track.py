@@ -27,7 +27,6 @@ Reads ``WS/raw/``, ``WS/enhanced/``, ``WS/frames.json`` (timestamps, frozen flag
 """
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import asdict, dataclass, field
 
@@ -36,13 +35,13 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tomgs_formats.colmap import write_colmap_model
 from tomgs_formats.depthmaps import write_depth
-from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.frames import read_camera, read_enhanced, read_frames, read_raw
 from tomgs_formats.images import read_image, write_png
+from tomgs_formats.keyframes import Keyframe, KeyframesDoc, write_keyframes
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.priors import read_priors
 from tomgs_formats.trajectory import write_tum
-from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
-from tomgs_recon.stages.common import read_enhanced, read_raw
+from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.tracking.sfm import MethodChoice, SfmConfig
 from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
@@ -209,21 +208,15 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
             ddir.mkdir()
             kfs, others = [], []
             for k, f in enumerate(res.keyframes.tolist()):
-                stem = frame_stem(f)
-                write_depth(ddir / f"{stem}.npy", res.kf_depth[k])
-                write_png(ddir / f"{stem}_valid.png", (res.kf_valid[k] * 255).astype(np.uint8))
+                write_depth(ws.tracking_depth(f, ddir), res.kf_depth[k])
+                write_png(ws.tracking_valid(f, ddir), (res.kf_valid[k] * 255).astype(np.uint8))
                 (kfs if kcomp[k] == 0 else others).append(
-                    {"index": int(f), "name": names[f], "timestamp": float(ts[f]), "component": int(kcomp[k]),
-                     "consistent_fraction": round(float(res.kf_valid[k].mean()), 4)})
-            doc = {"keyframes": kfs, "failures": [{"first": a, "last": b, "reason": r}
-                                                  for a, b, r in res.failures],
-                   "restarts": list(res.figures.get("restarts", [])),
-                   "links": list(res.figures.get("links", [])),
-                   "components": comps, "frame_component": [int(c) for c in fcomp],
-                   "other_keyframes": others,
-                   "unregistered": [int(i) for i in np.flatnonzero(fcomp != 0)],
-                   "working_camera": camera.to_dict()}
-            write_text_atomic(tmp / ws.keyframes_json.name, json.dumps(doc, indent=1))
+                    Keyframe(int(f), names[f], float(ts[f]), float(res.kf_valid[k].mean()), int(kcomp[k])))
+            write_keyframes(tmp / ws.keyframes_json.name, KeyframesDoc(
+                kfs, list(res.failures), list(res.figures.get("restarts", [])),
+                [int(i) for i in np.flatnonzero(fcomp != 0)], camera.to_dict(),
+                links=list(res.figures.get("links", [])), components=comps, frame_component=list(fcomp),
+                other_keyframes=others))
         figs = dict(res.figures)
         figs["points3D"] = int(len(xyz))
         if res.failures:
