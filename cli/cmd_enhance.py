@@ -33,6 +33,7 @@ def command(
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
 ) -> None:
     """16->8-bit conversion -> WS/enhanced/NNNNNN.png; marks frozen (NUC) frames and gaps in frames.json."""
+    from tomgs_formats.reports import read_enhance_report
     from tomgs_formats.workspace import Workspace
     from tomgs_recon.stages.enhance import EnhanceConfig, run
 
@@ -44,8 +45,7 @@ def command(
     result = run(Workspace(ws), cfg, force=force)
     print_result(result)
     if report and not result.skipped:
-        import json
-        rep = json.loads(Workspace(ws).enhance_report_json.read_text())
+        rep = read_enhance_report(Workspace(ws))
         for name, f in rep["methods"].items():
             console.print(f"  {name:17s} entropy={f['entropy']:.2f} rms_contrast={f['rms_local_contrast']:.1f} "
                           f"saturated={f['saturated_pct']:.2f}% flicker={f['flicker']:.3f} "

@@ -45,14 +45,14 @@ def command(
         "ingest": {"calib": str(calib) if calib else None, "topic": topic, "resize": resize, "fps": fps,
                    "frames": frames, "stride": stride, "fov_deg": fov_deg, "gt": str(gt) if gt else None},
         "enhance": {"method": enhance_method},
-        "track": {"operator": operator, "method": track_method},
+        "track": {"tracker.operator": operator, "method": track_method},
         "map": {"mapper.backend": backend},
         "render": {"backend": backend},
     }
     if depth_weights:
         ov["depth"] = {"weights": str(depth_weights)}
     if droid_weights:
-        ov["track"]["weights"] = str(droid_weights)
+        ov["track"]["tracker.weights"] = str(droid_weights)
     if iterations is not None:
         ov["map"]["mapper.iters_per_keyframe"] = iterations
     if gt:

@@ -37,10 +37,11 @@ def command(
     from tomgs_formats.workspace import Workspace
     from tomgs_recon.stages.track import TrackConfig, run
 
-    cfg = TrackConfig(operator=operator, weights=str(weights) if weights else None, device=device,
-                      use_prior=not no_prior, text=text, tracking_image=tracking_image, method=method,
+    cfg = TrackConfig(text=text, tracking_image=tracking_image, method=method,
                       from_colmap=str(from_colmap) if from_colmap else None,
                       from_tum=str(from_tum) if from_tum else None)
+    cfg.tracker.operator, cfg.tracker.weights = operator, str(weights) if weights else None
+    cfg.tracker.device, cfg.tracker.use_prior = device, not no_prior
     if filter_thresh is not None:
         cfg.tracker.frontend.filter_thresh = filter_thresh
     if keyframe_thresh is not None:

@@ -125,6 +125,18 @@ def write_marker(folder: str | os.PathLike, marker: str, info: dict) -> None:
     (Path(folder) / marker).write_text(json.dumps(info, indent=1, default=str) + "\n")
 
 
+def read_marker(folder: str | os.PathLike, marker: str) -> dict | None:
+    """What :func:`write_marker` recorded in ``folder`` (``{}`` when unreadable), or None when absent."""
+    p = Path(folder) / marker
+    if not p.is_file():
+        return None
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+    return d if isinstance(d, dict) else {}
+
+
 def check_workspace_root(root: str | os.PathLike) -> None:
     """A folder used as a new workspace must be new, empty or already a tomgs workspace."""
     root = Path(root)

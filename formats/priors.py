@@ -191,6 +191,11 @@ def list_prior_maps(folder: str | Path, fmt: str | None = None) -> dict[str, Pat
     return found
 
 
+def write_external_meta(folder: str | Path, meta: dict) -> None:
+    """``DIR/meta.json`` of a prior-map folder (what :func:`read_external_meta` reads back)."""
+    write_text_atomic(Path(folder) / EXTERNAL_META, json.dumps(meta, indent=1) + "\n")
+
+
 def read_external_meta(folder: str | Path) -> dict | None:
     """Validated ``DIR/meta.json`` of an imported map folder, or ``None`` when absent."""
     p = Path(folder) / EXTERNAL_META

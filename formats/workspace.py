@@ -31,12 +31,109 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
+
 FRAME_NAME_DIGITS = 6
 
 
 def frame_stem(index: int) -> str:
     """File stem of frame ``index`` in every per-frame folder (``000042``)."""
     return f"{index:0{FRAME_NAME_DIGITS}d}"
+
+
+def _stem(view: int | str) -> str:
+    return frame_stem(view) if isinstance(view, (int, np.integer)) else str(view)
+
+
+@dataclass(frozen=True)
+class RenderFolder:
+    """Layout of a render folder (``WS/renders``, ``WS/renders_custom`` or ``tomgs render --out DIR``,
+    or the temporary folder that becomes one). Views are frame indices or file stems."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    def view(self, view: int | str) -> Path:
+        """The 8-bit render (``NNNNNN.png``)."""
+        return self.root / f"{_stem(view)}.png"
+
+    @property
+    def canonical_dir(self) -> Path:
+        """The map alone, without the per-frame appearance."""
+        return self.root / "canonical"
+
+    def canonical(self, view: int | str) -> Path:
+        return self.canonical_dir / f"{_stem(view)}.png"
+
+    @property
+    def depth_dir(self) -> Path:
+        return self.root / "depth"
+
+    def depth(self, view: int | str) -> Path:
+        return self.depth_dir / f"{_stem(view)}.npy"
+
+    @property
+    def radiometric_dir(self) -> Path:
+        """Radiometric renders: 16-bit counts, ``_kelvin.npy`` when calibrated, ``preview/``."""
+        return self.root / "radiometric"
+
+    def radiometric(self, view: int | str) -> Path:
+        return self.radiometric_dir / f"{_stem(view)}.png"
+
+    def kelvin(self, view: int | str) -> Path:
+        return self.radiometric_dir / f"{_stem(view)}_kelvin.npy"
+
+    @property
+    def preview_dir(self) -> Path:
+        return self.radiometric_dir / "preview"
+
+    def preview(self, view: int | str) -> Path:
+        return self.preview_dir / f"{_stem(view)}.png"
+
+    @property
+    def flythrough_mp4(self) -> Path:
+        return self.root / "flythrough.mp4"
+
+
+@dataclass(frozen=True)
+class EvalFolder:
+    """Layout of ``WS/eval`` (or the temporary folder that becomes it)."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def metrics_json(self) -> Path:
+        return self.root / "metrics.json"
+
+    @property
+    def metrics_md(self) -> Path:
+        return self.root / "metrics.md"
+
+    @property
+    def per_frame_csv(self) -> Path:
+        """Per held-out view: psnr, ssim, ... (one row per render)."""
+        return self.root / "per_frame.csv"
+
+    @property
+    def contact_sheet_png(self) -> Path:
+        return self.root / "contact_sheet.png"
+
+    @property
+    def ate_per_frame_csv(self) -> Path:
+        return self.root / "ate_per_frame.csv"
+
+    @property
+    def trajectory_top_png(self) -> Path:
+        return self.root / "trajectory_top.png"
+
+    @property
+    def ate_over_time_png(self) -> Path:
+        return self.root / "ate_over_time.png"
 
 
 @dataclass(frozen=True)
@@ -82,6 +179,11 @@ class Workspace:
     @property
     def enhance_report_json(self) -> Path:
         return self.enhanced_dir / "report.json"
+
+    @property
+    def enhance_report_sheet_png(self) -> Path:
+        """The report's contact sheet (in a subfolder, so ``enhanced/*.png`` are frames only)."""
+        return self.enhanced_dir / "report" / "contact_sheet.png"
 
     # --- depth ----------------------------------------------------------------------------
     @property
@@ -177,7 +279,7 @@ class Workspace:
 
     @property
     def renders_radiometric_dir(self) -> Path:
-        return self.renders_dir / "radiometric"
+        return self.renders.radiometric_dir
 
     @property
     def map_frames_json(self) -> Path:
@@ -198,16 +300,29 @@ class Workspace:
         return self.root / "renders"
 
     @property
+    def renders(self) -> RenderFolder:
+        return RenderFolder(self.renders_dir)
+
+    @property
+    def renders_custom_dir(self) -> Path:
+        """Renders at poses from a file (``tomgs render --poses``)."""
+        return self.root / "renders_custom"
+
+    @property
     def renders_depth_dir(self) -> Path:
-        return self.renders_dir / "depth"
+        return self.renders.depth_dir
 
     @property
     def eval_dir(self) -> Path:
         return self.root / "eval"
 
     @property
+    def eval(self) -> EvalFolder:
+        return EvalFolder(self.eval_dir)
+
+    @property
     def metrics_json(self) -> Path:
-        return self.eval_dir / "metrics.json"
+        return self.eval.metrics_json
 
     @property
     def mesh_dir(self) -> Path:
@@ -216,6 +331,11 @@ class Workspace:
     @property
     def mesh_ply(self) -> Path:
         return self.mesh_dir / "mesh.ply"
+
+    @property
+    def mesh_poisson_ply(self) -> Path:
+        """Screened-Poisson surface from the Gaussian centres (``tomgs mesh --poisson``)."""
+        return self.mesh_dir / "mesh_poisson.ply"
 
     # --- per-frame helpers ----------------------------------------------------------------
     def raw_frame(self, index: int) -> Path:

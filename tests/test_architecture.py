@@ -60,3 +60,36 @@ def test_checker_sees_function_level_imports(tmp_path):
     f.write_text("def g():\n    from tomgs_formats.images import read_image\n    import rich.progress\n")
     assert _bad(_imports(f), ("tomgs_formats", "rich")) == ["rich.progress", "tomgs_formats.images",
                                                              "tomgs_formats.images.read_image"]
+
+
+FILE_CALLS = {("json", "load"), ("json", "loads"), ("json", "dump"), ("np", "load"), ("np", "save"),
+              ("np", "savez"), ("numpy", "load"), ("cv2", "imread"), ("cv2", "imwrite")}
+FILE_METHODS = {"read_text", "write_text", "read_bytes", "write_bytes"}
+
+
+def _file_io(path: Path) -> list[str]:
+    """Calls that read or write a file by hand: json/np loads, Path.read_text/write_text, open()."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if not isinstance(node, ast.Call):
+            continue
+        f = node.func
+        if isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name) and (f.value.id, f.attr) in FILE_CALLS:
+            out.append(f"{f.value.id}.{f.attr}:{node.lineno}")
+        elif isinstance(f, ast.Attribute) and f.attr in FILE_METHODS:
+            out.append(f"{f.attr}:{node.lineno}")
+        elif isinstance(f, ast.Name) and f.id == "open":
+            out.append(f"open:{node.lineno}")
+    return out
+
+
+@pytest.mark.parametrize("folder", ["tomgs_recon/stages", "cli"])
+def test_artifacts_are_read_and_written_only_through_formats(folder):
+    bad = {str(p.relative_to(ROOT)): _file_io(p) for p in _files(folder)}
+    assert not {k: v for k, v in bad.items() if v}
+
+
+def test_file_io_checker_sees_hand_written_reads(tmp_path):
+    f = tmp_path / "m.py"
+    f.write_text("import json\ndef g(p):\n    d = json.loads(p.read_text())\n    open(p)\n")
+    assert sorted(_file_io(f)) == ["json.loads:3", "open:4", "read_text:3"]

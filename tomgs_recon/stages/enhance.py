@@ -33,7 +33,8 @@ from rich.progress import Progress
 from tomgs_formats.frames import FLAG_DROPOUT, FLAG_FROZEN, FLAG_GAP_BEFORE, FrameRecord, read_frames, write_frames
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, run_stage
-from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
+from tomgs_formats.reports import write_enhance_report
+from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.enhance import METHODS, EnhanceOptions, detect_frozen, iter_enhance
 from tomgs_recon.enhance.baselines import to_three_channel
 from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
@@ -41,7 +42,6 @@ from tomgs_recon.enhance.quality import contact_sheet, frame_figures, sequence_f
 from tomgs_recon.errors import InputError, MissingArtifactError
 
 _console = Console(stderr=True)
-REPORT_SHEET = Path("report") / "contact_sheet.png"   # relative to WS/enhanced (kept out of *.png)
 
 
 @dataclass
@@ -125,7 +125,7 @@ def _update_flags(ws: Workspace, frames: list[FrameRecord], frozen: np.ndarray, 
     return changed
 
 
-def _report(raw: RawFrames, cfg: EnhanceConfig, out_dir: Path, dead: np.ndarray) -> dict:
+def _report(raw: RawFrames, cfg: EnhanceConfig, sheet_png: Path, sheet_name: str, dead: np.ndarray) -> dict:
     """Every method on a contiguous clip: figures per method + a contact sheet."""
     n = len(raw)
     m = min(n, cfg.report_frames)
@@ -144,10 +144,10 @@ def _report(raw: RawFrames, cfg: EnhanceConfig, out_dir: Path, dead: np.ndarray)
         figures[label] = {**sequence_figures(out), "ms_per_frame": ms}
         rows[label] = [out[c] for c in cols]
     sheet = contact_sheet(rows)
-    (out_dir / REPORT_SHEET.parent).mkdir(parents=True, exist_ok=True)
-    write_png(out_dir / REPORT_SHEET, sheet)
+    sheet_png.parent.mkdir(parents=True, exist_ok=True)
+    write_png(sheet_png, sheet)
     return {"frames": [start, start + m], "sheet_frames": [int(start + c) for c in cols],
-            "sheet": str(REPORT_SHEET), "methods": figures,
+            "sheet": sheet_name, "methods": figures,
             "options": {k: v for k, v in asdict(cfg).items() if k not in ("report",)}}
 
 
@@ -193,10 +193,11 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
                     means.append(float(img.mean()))
                 write_png(Path(tmp) / f"{frame_stem(f.index)}.png", to_three_channel(img) if cfg.three_channel else img)
                 bar.advance(task)
-            report = _report(raw, cfg, Path(tmp), dead) if cfg.report else None
+            sheet = ws.enhance_report_sheet_png.relative_to(ws.enhanced_dir)
+            report = _report(raw, cfg, Path(tmp) / sheet, str(sheet), dead) if cfg.report else None
             if report is not None:
                 report["run"] = {"method": cfg.method, "frames": n}
-                write_text_atomic(Path(tmp) / ws.enhance_report_json.name, json.dumps(report, indent=1))
+                write_enhance_report(Path(tmp) / ws.enhance_report_json.name, report)
         _update_flags(ws, frames, frozen, gap)
         out = {
             "frames": n,

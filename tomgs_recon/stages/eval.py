@@ -19,7 +19,6 @@ writes), ``temperature_mae_gt_k`` / ``temperature_rmse_gt_k`` against ground tru
 """
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -27,9 +26,11 @@ import numpy as np
 
 from tomgs_formats import trajectory as traj_io
 from tomgs_formats.weights import find_lpips_weights, read_state_dict
+from tomgs_formats.frames import read_enhanced
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, run_stage
-from tomgs_formats.workspace import Workspace, atomic_dir
+from tomgs_formats.reports import write_csv, write_metrics
+from tomgs_formats.workspace import EvalFolder, Workspace, atomic_dir
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.evaluation import plots
 from tomgs_recon.evaluation.ate import ate
@@ -58,7 +59,7 @@ def _gt_path(ws: Workspace, cfg: EvalConfig) -> Path | None:
     return ws.gt_trajectory if ws.gt_trajectory.exists() else None
 
 
-def evaluate_trajectory(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
+def evaluate_trajectory(ws: Workspace, cfg: EvalConfig, out: EvalFolder) -> dict:
     if not ws.trajectory_txt.exists():
         raise MissingArtifactError(f"{ws.trajectory_txt}: missing (run `tomgs track` first)")
     gt = _gt_path(ws, cfg)
@@ -77,10 +78,10 @@ def evaluate_trajectory(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
         raise InputError(f"{gt}: only {len(i_e)} poses match the trajectory's timestamps "
                          f"within {cfg.max_time_diff} s")
     res = ate(T_est[i_e, :3, 3], T_gt[i_g, :3, 3], align=cfg.align)
-    write_png(out / "trajectory_top.png", plots.trajectory_top_view(res.aligned_positions, T_gt[i_g, :3, 3]))
-    write_png(out / "ate_over_time.png", plots.error_over_time(t_est[i_e], res.errors))
-    lines = ["timestamp,error"] + [f"{t:.6f},{e:.6f}" for t, e in zip(t_est[i_e], res.errors)]
-    (out / "ate_per_frame.csv").write_text("\n".join(lines) + "\n")
+    write_png(out.trajectory_top_png, plots.trajectory_top_view(res.aligned_positions, T_gt[i_g, :3, 3]))
+    write_png(out.ate_over_time_png, plots.error_over_time(t_est[i_e], res.errors))
+    write_csv(out.ate_per_frame_csv, ["timestamp", "error"],
+              [[f"{t:.6f}", f"{e:.6f}"] for t, e in zip(t_est[i_e], res.errors)])
     figs = res.figures()
     figs["ate_align"] = cfg.align
     figs["gt_file"] = str(gt)
@@ -133,7 +134,7 @@ class _Radiometric:
         if self.rad is None:
             return {}
         ref = self.counts(stem)
-        rp = self.ws.renders_radiometric_dir / f"{stem}.png"
+        rp = self.ws.renders.radiometric(stem)
         if not rp.exists():
             raise MissingArtifactError(f"{rp}: radiometric render missing (rerun `tomgs render`)")
         c = read_image(rp).astype(np.float64)
@@ -152,7 +153,7 @@ class _Radiometric:
             flat = (target - f[1] - amp * f[2]) / (1.0 + f[0])
             g, o = fit_gain_offset(alone, flat)
             row["psnr_ply_flat_field"] = psnr(np.clip(g * alone + o, 0, 1), np.clip(flat, 0, 1))
-        kp = self.ws.renders_radiometric_dir / f"{stem}_kelvin.npy"
+        kp = self.ws.renders.kelvin(stem)
         if self.rad.calibrated and kp.exists():
             k = read_float_image(kp).astype(np.float64)
             e = k - self.rad.to_kelvin(ref)
@@ -170,7 +171,7 @@ class _Radiometric:
         return row
 
 
-def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
+def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: EvalFolder) -> dict:
     renders = sorted(p for p in ws.renders_dir.glob("*.png")) if ws.renders_dir.is_dir() else []
     if not renders:
         return {"renders": "unavailable: no renders (run `tomgs render` first)"}
@@ -180,15 +181,14 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
     on_sheet = set(np.linspace(0, len(renders) - 1, n_sheet).round().astype(int).tolist()) if n_sheet else set()
     radio = _Radiometric(ws, cfg)
     for i, p in enumerate(renders):
-        ref_p = ws.enhanced_dir / p.name
-        if not ref_p.exists():
-            raise MissingArtifactError(f"{ref_p}: enhanced frame for render {p.name} is missing")
         a = read_image(p).astype(np.float64) / 255.0
-        b = read_image(ref_p).astype(np.float64) / 255.0
+        if not p.stem.isdigit():
+            raise InputError(f"{p}: not a held-out render (renders are named by frame index, NNNNNN.png)")
+        b = read_enhanced(ws, int(p.stem)).astype(np.float64) / 255.0
         if a.shape != b.shape:
             raise InputError(f"{p}: render size {a.shape} differs from enhanced frame {b.shape}")
         row = {"frame": p.stem, "psnr": psnr(a, b), "ssim": ssim(a, b)}
-        canon_p = ws.renders_dir / "canonical" / p.name
+        canon_p = ws.renders.canonical(p.stem)
         c = None
         if canon_p.exists():   # the map alone, without the keyframe appearance (see `tomgs render`)
             c = read_image(canon_p).astype(np.float64) / 255.0
@@ -215,9 +215,8 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: Path) -> dict:
               "temperature_mae_gt_k", "temperature_rmse_gt_k"):
         if rows and all(k in r for r in rows):
             keys.append(k)
-    lines = [",".join(["frame"] + keys)] + [",".join([r["frame"]] + [f"{r[k]:.6f}" for k in keys]) for r in rows]
-    (out / "per_frame.csv").write_text("\n".join(lines) + "\n")
-    write_png(out / "contact_sheet.png", plots.contact_sheet(sheet, ["render", "held-out frame", "|error| x4"]))
+    write_csv(out.per_frame_csv, ["frame"] + keys, [[r["frame"]] + [f"{r[k]:.6f}" for k in keys] for r in rows])
+    write_png(out.contact_sheet_png, plots.contact_sheet(sheet, ["render", "held-out frame", "|error| x4"]))
     figs = {"n_renders": len(rows)}
     for k in keys:
         figs[k] = float(np.mean([r[k] for r in rows]))
@@ -258,12 +257,12 @@ def run(ws: Workspace, cfg: EvalConfig, force: bool = False) -> StageResult:
         inputs.append(Path(cfg.gt_temperature))
 
     def work() -> dict:
-        with atomic_dir(ws.eval_dir) as out:
+        with atomic_dir(ws.eval_dir) as tmp:
+            out = EvalFolder(tmp)
             figs = {}
             figs.update(evaluate_trajectory(ws, cfg, out))
             figs.update(evaluate_renders(ws, cfg, out))
-            (out / "metrics.json").write_text(json.dumps(figs, indent=2))
-            (out / "metrics.md").write_text(markdown_table(figs))
+            write_metrics(out, figs, markdown_table(figs))
         return {k: v for k, v in figs.items() if not isinstance(v, str) or k == "ate_align"}
 
     return run_stage(ws, "eval", asdict(cfg), inputs, [ws.metrics_json], work, force=force)

@@ -70,7 +70,7 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
         figs = {"views": len(idx), "tsdf_vertices": raw_v, "tsdf_faces": raw_f,
                 "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
         with atomic_dir(ws.mesh_dir) as out:
-            write_mesh_ply(out / "mesh.ply", mesh.vertices, mesh.faces, mesh.colors)
+            write_mesh_ply(out / ws.mesh_ply.name, mesh.vertices, mesh.faces, mesh.colors)
             if cfg.poisson:
                 means = splats["means"].cpu().numpy().astype(np.float64)
                 keep = splats["opacities"].cpu().numpy() > 0.3
@@ -78,7 +78,7 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
                                      means[keep], invert_pose(T_cw)[:, :3, 3])
                 pm = trim_to_points(poisson_mesh(means[keep], n, cfg.poisson_depth), means[keep])
                 pm = clean_mesh(pm, cfg.cleanup)
-                write_mesh_ply(out / "mesh_poisson.ply", pm.vertices, pm.faces, None)
+                write_mesh_ply(out / ws.mesh_poisson_ply.name, pm.vertices, pm.faces, None)
                 figs.update(poisson_vertices=int(len(pm.vertices)), poisson_faces=int(len(pm.faces)))
         return figs
 

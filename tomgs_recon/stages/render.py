@@ -39,7 +39,7 @@ from tomgs_formats.images import write_png
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.outputs import check_output_dir, write_marker
 from tomgs_formats.radiometry import read_radiometry
-from tomgs_formats.workspace import Workspace, atomic_dir, atomic_file, frame_stem
+from tomgs_formats.workspace import RenderFolder, Workspace, atomic_dir, atomic_file, frame_stem
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
 from tomgs_recon.mapping.appearance import apply_appearance, apply_sensor_field, interpolate_grids
@@ -107,10 +107,10 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
 
     dev = splats["means"].device
     K = torch.as_tensor(cam.K, dtype=torch.float32, device=dev)
-    rdir = tmp / "radiometric"
-    (rdir / "preview").mkdir(parents=True)
+    out_dir = RenderFolder(tmp)
+    out_dir.preview_dir.mkdir(parents=True)
     if app is not None:
-        (tmp / "canonical").mkdir(exist_ok=True)
+        out_dir.canonical_dir.mkdir(exist_ok=True)
     counts: dict[int, np.ndarray] = {}
     with torch.no_grad():
         for i, T in zip(idx, T_cw):
@@ -123,27 +123,26 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
                 v = apply_sensor_field(v, torch.as_tensor(app.field, device=dev), c_i)
             if app is not None:
                 v = apply_appearance(v, torch.as_tensor(interpolate_grids(app.grids, app.frames, i), device=dev))
-                write_png(tmp / "canonical" / f"{frame_stem(i)}.png", _u8(out.gray))
+                write_png(out_dir.canonical(i), _u8(out.gray))
             c = rad.to_counts(v.cpu().numpy())
             counts[i] = np.clip(np.rint(c), 0, 65535).astype(np.uint16)
-            stem = frame_stem(i)
-            write_png(rdir / f"{stem}.png", counts[i])
+            write_png(out_dir.radiometric(i), counts[i])
             lab, shown = "counts (NUC-corrected)", c
             if rad.calibrated:
                 shown = rad.to_kelvin(c)
-                write_float_image(rdir / f"{stem}_kelvin.npy", shown)
+                write_float_image(out_dir.kelvin(i), shown)
                 lab = "temperature [K]"
             lo, hi = (rad.to_kelvin([rad.lo, rad.hi]) if rad.calibrated else (rad.lo, rad.hi))
-            write_png(rdir / "preview" / f"{stem}.png",
+            write_png(out_dir.preview(i),
                       false_colour_preview(shown, float(lo), float(hi), colormap, lab, f"frame {i}"))
-            write_depth(tmp / "depth" / f"{stem}.npy",
+            write_depth(out_dir.depth(i),
                         np.where(out.alpha.cpu().numpy() > 0.5, out.depth.cpu().numpy(), 0.0).astype(np.float32))
     frames = read_frames(ws)
     raw = CorrectedFrames(_RawSeq(ws, frames, read_raw), pattern)
     method, opts = _enhance_options(ws)
     enh = enhance_replaced(raw, counts, method, opts, skip=[f.dropout for f in frames])
     for i, img in enh.items():
-        write_png(tmp / f"{frame_stem(i)}.png", img)
+        write_png(out_dir.view(i), img)
 
 
 class _RawSeq:
@@ -192,7 +191,7 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
     from rich.progress import Progress
 
     custom = Path(cfg.poses) if cfg.poses else None
-    out_dir = Path(cfg.out) if cfg.out else (ws.root / "renders_custom" if custom else ws.renders_dir)
+    out_dir = Path(cfg.out) if cfg.out else (ws.renders_custom_dir if custom else ws.renders_dir)
     if cfg.out:  # a user-named folder: never replace what tomgs did not write
         check_output_dir(out_dir, RENDER_MARKER, cfg.overwrite)
     inputs = [ws.splats_ply, ws.trajectory_txt, ws.camera_json] + ([custom] if custom else [ws.keyframes_json])
@@ -227,37 +226,38 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
             rad = Radiometry(**rad_doc)
             pattern = read_float_image(ws.nuc_pattern_npy) if ws.nuc_pattern_npy.exists() else None
             with atomic_dir(out_dir) as tmp:
-                (tmp / "depth").mkdir()
+                RenderFolder(tmp).depth_dir.mkdir()
                 radiometric_heldout(ws, splats, idx, T_cw, cam, backend, cfg.bg, app if cfg.appearance else None,
                                     rad, pattern, cfg.colormap, tmp)
                 if cfg.video:
                     _, T_all = load_trajectory(ws)
                     posed = [i for i in range(len(T_all)) if np.isfinite(T_all[i]).all()]
                     vid = [g for g, _, _, _ in render_views(splats, T_all[posed], cam, backend, cfg.bg, None)]
-                    _write_video(tmp / "flythrough.mp4", vid, cfg.video_fps)
+                    _write_video(RenderFolder(tmp).flythrough_mp4, vid, cfg.video_fps)
             dt = time.perf_counter() - t0
             return {"views": len(stems), "gaussians": int(splats["means"].shape[0]), "target": target,
                     "appearance": app is not None and cfg.appearance, "calibrated": rad.calibrated,
                     "ms_per_view": 1000.0 * dt / max(1, len(stems)), "out": str(out_dir)}
         with atomic_dir(out_dir) as tmp, Progress(transient=True) as prog:
             task = prog.add_task("render", total=len(stems))
-            (tmp / "depth").mkdir()
+            dst = RenderFolder(tmp)
+            dst.depth_dir.mkdir()
             if cfg.out:
                 write_marker(tmp, RENDER_MARKER, {"kind": "render", "workspace": str(ws.root.resolve())})
             if grids is not None:
-                (tmp / "canonical").mkdir()
+                dst.canonical_dir.mkdir()
             for stem, (g, d, a, c) in zip(stems, render_views(splats, T_cw, cam, backend, cfg.bg, grids)):
-                write_png(tmp / f"{stem}.png", g)
+                write_png(dst.view(stem), g)
                 if c is not None:
-                    write_png(tmp / "canonical" / f"{stem}.png", c)
-                write_depth(tmp / "depth" / f"{stem}.npy", np.where(a > 0.5, d, 0.0))
+                    write_png(dst.canonical(stem), c)
+                write_depth(dst.depth(stem), np.where(a > 0.5, d, 0.0))
                 prog.advance(task)
             if cfg.video:
                 _, T_all = load_trajectory(ws)
                 posed = [i for i in range(len(T_all)) if np.isfinite(T_all[i]).all()]  # SfM may leave some out
                 vg = [interpolate_grids(app.grids, app.frames, i) for i in posed] if app else None
                 vid = [g for g, _, _, _ in render_views(splats, T_all[posed], cam, backend, cfg.bg, vg)]
-                _write_video(tmp / "flythrough.mp4", vid, cfg.video_fps)
+                _write_video(dst.flythrough_mp4, vid, cfg.video_fps)
         dt = time.perf_counter() - t0
         return {"views": len(stems), "gaussians": int(splats["means"].shape[0]), "appearance": grids is not None,
                 "ms_per_view": 1000.0 * dt / max(1, len(stems) + (len(T_cw) if cfg.video else 0)),

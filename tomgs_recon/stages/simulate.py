@@ -16,7 +16,6 @@ The whole folder is written inside :func:`atomic_dir`, so a killed run leaves no
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -30,7 +29,8 @@ from tomgs_formats.images import write_png
 from tomgs_formats.radiometry import write_float_image
 from tomgs_formats.manifest import StageResult
 from tomgs_formats.trajectory import write_tum
-from tomgs_formats.outputs import check_output_dir
+from tomgs_formats.outputs import check_output_dir, read_marker, write_marker
+from tomgs_formats.priors import write_external_meta
 from tomgs_formats.workspace import atomic_dir, frame_stem, write_text_atomic
 from tomgs_recon.errors import InputError
 from tomgs_recon.simulate import SimConfig, SimSequence, simulate_sequence
@@ -84,12 +84,8 @@ def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = Fals
     if out.exists():
         if not out.is_dir():
             raise InputError(f"{out}: exists and is not a folder")
-        marker = out / SIM_MARKER
-        if marker.exists():
-            try:
-                prev = json.loads(marker.read_text())
-            except json.JSONDecodeError:
-                prev = {}
+        prev = read_marker(out, SIM_MARKER)
+        if prev is not None:
             if not force and prev.get("params") == params:
                 return StageResult("simulate", dict(prev.get("figures", {})), skipped=True)
         elif any(out.iterdir()):
@@ -111,7 +107,7 @@ def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = Fals
             kpc = 1.0 / cfg.sim.sensor.counts_per_kelvin
             figures["kelvin_per_count"] = round(kpc, 6)
             figures["kelvin_offset"] = round(293.15 - cfg.sim.sensor.offset_counts * kpc, 4)
-        write_text_atomic(tmp / SIM_MARKER, json.dumps({"params": params, "figures": figures}, indent=1) + "\n")
+        write_marker(tmp, SIM_MARKER, {"params": params, "figures": figures})
     return StageResult("simulate", figures, skipped=False, seconds=time.perf_counter() - t0)
 
 
@@ -119,7 +115,15 @@ def _params(cfg: SimulateConfig) -> dict:
     d = asdict(cfg)
     d.pop("command", None)
     d["sim"].pop("workers", None)      # thread count never changes the output
-    return json.loads(json.dumps(d))   # tuples -> lists, so it compares equal to the JSON round trip
+    return _as_json(d)   # tuples -> lists, so it compares equal to what the marker reads back
+
+
+def _as_json(v):
+    if isinstance(v, dict):
+        return {str(k): _as_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_as_json(x) for x in v]
+    return v
 
 
 def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
@@ -149,7 +153,7 @@ def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
     if scale is not None:
         meta["scale"] = scale
         meta["value"] = "disparity = png / scale"
-    write_text_atomic(root / "prior" / "meta.json", json.dumps(meta, indent=1) + "\n")
+    write_external_meta(root / "prior", meta)
     write_text_atomic(root / "times.txt", "".join(f"{t:.9f}\n" for t in seq.timestamps))
     k = seq.distortion
     write_calibration(root / "calib.yaml", Calibration(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,

@@ -50,12 +50,9 @@ from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_im
 
 @dataclass
 class TrackConfig:
-    """``tomgs track`` options; the algorithm's parameters are in ``tracker``."""
+    """``tomgs track`` options; the algorithm's parameters (operator, weights, device, use_prior, ...)
+    are in ``tracker``."""
 
-    operator: str = "flow"            # flow (default, checkpoint-free) | droid
-    weights: str | None = None        # droid.pth for --operator droid
-    device: str = "cpu"               # droid operator device
-    use_prior: bool = True            # DSO layer when WS/priors exists
     point_stride: int = 4             # subsample keyframe depth every N pixels for points3D
     text: bool = False                # COLMAP text instead of binary
     tracking_image: str = "local"     # local (normalised raw counts) | enhanced (the 8-bit enhanced frames)
@@ -149,9 +146,6 @@ def keyframe_points(result: TrackResult, camera, images: np.ndarray, stride: int
 def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> StageResult:
     cfg = cfg or TrackConfig()
     ws = ws if isinstance(ws, Workspace) else Workspace(ws)
-    tcfg = cfg.tracker
-    tcfg.operator, tcfg.weights, tcfg.device = cfg.operator, cfg.weights, cfg.device
-    tcfg.use_prior = cfg.use_prior
     if cfg.tracking_image not in TRACKING_IMAGES:
         raise InputError(f"--tracking-image {cfg.tracking_image!r}: unknown "
                          f"(choose from {', '.join(TRACKING_IMAGES)})")
@@ -171,7 +165,7 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
 
     def flow_work() -> dict:
         frames, camera, images, mask = _load(ws)
-        prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.use_prior else None
+        prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.tracker.use_prior else None
         ts = np.array([f.timestamp for f in frames])
         frozen = np.array([f.no_info for f in frames])  # frozen or dropout: interpolated only
         with Progress(TextColumn("track {task.fields[phase]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
@@ -179,7 +173,7 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
             task = prog.add_task("track", total=len(frames), phase="frontend")
             seen = images if cfg.tracking_image == "enhanced" else \
                 tracking_frames(ws, frames, cfg, mask, images.shape[1:])
-            res = track_sequence(seen, camera, ts, frozen, prior, mask, tcfg,
+            res = track_sequence(seen, camera, ts, frozen, prior, mask, cfg.tracker,
                                  progress=lambda ph, i, n: prog.update(task, completed=i, phase=ph))
         names = [f"{frame_stem(f.index)}.png" for f in frames]
         n = len(frames)

@@ -9,8 +9,8 @@ keyframe intervals (at least ``chunk`` frames), jointly: their motion-only syste
 a constant-velocity prior over consecutive frames (:func:`acceleration_prior`, project addition),
 with the keyframes and already refined frames as fixed ends. Refining each frame on its own, as
 DROID does, leaves per-frame jitter from the flow errors of the short keyframe-to-frame motions;
-a prior towards the interpolation (``prior_weight``, the previous regulariser) removes jitter but
-pulls every frame back towards the interpolation's error.
+a prior towards the interpolation would remove the jitter but pull every frame back towards the
+interpolation's error (bench/RESULTS.md, "filler with an acceleration prior").
 A refinement whose residual is not healthy falls back to the interpolation (counted).
 """
 from __future__ import annotations
@@ -39,29 +39,15 @@ class FillerConfig:
     max_rms: float = 1.5       # grid px: refined residual above this -> keep the interpolation
     min_weight: float = 0.02   # mean grid confidence below this -> keep the interpolation
     robust_delta: float | None = 1.0
-    # acceleration prior (:func:`acceleration_prior`) over the frames of a chunk and the keyframes
-    # around them, smooth_weight x the median diagonal data curvature of the chunk's frames
-    # (0 = off: each frame refined on its own, as DROID). Simulated 320x256, 120 frames, seeds
-    # 0/1/2, ATE % of path, with the final keyframe (FrontendConfig.final_keyframe): the old
-    # prior towards the interpolation (prior_weight 0.3, no smoothing) -> smooth_weight 300: room
-    # smooth 0.36/0.53/0.54 -> 0.29/0.52/0.54, aggressive 1.04/1.05/1.05 -> 0.84/0.81/0.91;
-    # corridor 0.47/0.38/0.58, 0.54/0.79/0.57 -> 0.47/0.50/0.61, 0.41/0.63/0.47; office
-    # 0.58/0.40/0.47, 1.06/1.09/1.11 -> 0.46/0.38/0.40, 0.99/0.78/0.99 (18-run mean 0.70 -> 0.61;
-    # 100 gave 0.61, 1e5 -- a spline through the keyframes -- 0.75 on the room). Project choice,
-    # measured with bench/track.py.
     smooth_weight: float = 300.0
-    # pose prior towards the se(3) interpolation, prior_weight x each frame's own diagonal data
-    # curvature (the filler's previous regulariser; 0.3 before the acceleration prior). With the
-    # acceleration prior it only adds bias (room, prior 0.3 + smooth 10: mean 0.73 vs 0.71 at 0)
-    prior_weight: float = 0.0
-    # frames after the last keyframe (only when FrontendConfig.final_keyframe could not add one;
-    # applied with the acceleration prior, smooth_weight > 0):
-    # one keyframe and one side of the acceleration prior constrain them, so they also get the
-    # prior towards the constant-velocity extrapolation, tail_prior_weight x their data curvature.
-    # Simulated corridor aggressive seed 1 without the final keyframe (10-frame tail), ATE % of
-    # path: 0 -> 1.22, 0.3 -> 0.77, 1 -> 0.64, 3 -> 0.54, 10 -> 0.48 (extrapolation alone 0.45;
-    # the forward-motion flow of the tail to one keyframe is biased). Project choice.
+    """Acceleration prior (:func:`acceleration_prior`) over a chunk's frames and the keyframes around
+    them, this times the chunk's median diagonal data curvature (0 = off: each frame refined on its
+    own, as DROID). Project choice, bench/RESULTS.md "filler with an acceleration prior"."""
     tail_prior_weight: float = 10.0
+    """Frames after the last keyframe (only when ``FrontendConfig.final_keyframe`` could not add one;
+    with ``smooth_weight`` > 0): one keyframe and one side of the acceleration prior constrain them,
+    so they also get a prior towards the constant-velocity extrapolation, this times their data
+    curvature. Project choice, bench/RESULTS.md "filler tail prior"."""
 
 
 def interpolate_poses(kf_frames: np.ndarray, kf_poses: torch.Tensor, timestamps: np.ndarray,
@@ -223,7 +209,7 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
                                      len(sel), robust_delta=cfg.robust_delta)
                 for _ in range(cfg.ba_iters):
                     Hf, gf = terms(poses_f)
-                    pw = torch.where(torch.as_tensor(tail[sel]), cfg.tail_prior_weight, cfg.prior_weight)
+                    pw = torch.where(torch.as_tensor(tail[sel]), cfg.tail_prior_weight, 0.0)
                     if bool((pw > 0).any()):
                         lamp = pw[:, None].to(torch.float64) * torch.diagonal(Hf, dim1=-2, dim2=-1)
                         gf = gf + lamp * se3_log(interp[sel] @ se3_inv(poses_f))
@@ -237,8 +223,7 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
             else:
                 poses_f = motion_only_ba(graph.poses, graph.disps, poses_f, graph.intr, out.target, out.weight,
                                          ii, jj, iters=cfg.ba_iters, lm=cfg.lm, ep=cfg.ep,
-                                         robust_delta=cfg.robust_delta, prior=interp[sel],
-                                         prior_weight=cfg.prior_weight)
+                                         robust_delta=cfg.robust_delta)
         # health check per frame
         allp = torch.cat([graph.poses, poses_f])
         coords, valid = projective_transform(allp, dd, graph.intr, ii, jj + graph.K)

@@ -41,11 +41,8 @@ class TrackerConfig:
     flow: FlowOperatorConfig = field(default_factory=FlowOperatorConfig)
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
-    # filler: DROID's 6 motion-only updates per chunk. 12 (GlORIE-SLAM's value) helped before the
-    # filler's pose prior (aggressive seed 0: 1.43 -> 1.25 % of the path); with the prior the
-    # refinement is at its fixed point after 6 and 12 gives the same ATE on seeds 0-2 of both
-    # simulated motions (320x256, 120 frames; project bench)
-    filler: FillerConfig = field(default_factory=FillerConfig)
+    filler: FillerConfig = field(default_factory=FillerConfig)  # DROID's 6 motion-only updates per chunk
+    #   (12, GlORIE-SLAM's value, gives the same ATE: bench/RESULTS.md "filler updates")
     dso: DSOConfig = field(default_factory=DSOConfig)
     failure: FailureConfig = field(default_factory=FailureConfig)
 
@@ -60,7 +57,6 @@ class TrackResult:
     kf_valid: np.ndarray      # (K, H, W) bool multi-view-consistent mask
     figures: dict
     failures: list = field(default_factory=list)  # [(first_frame, last_frame, reason)]
-    kf_disp_grid: np.ndarray | None = None        # (K, h, w) 1/8-grid disparity
     # connected components (see :func:`frame_components`): 0 is the one with the most frames;
     # frames of -1 are not posed (lost between two components that could not be linked)
     kf_component: np.ndarray | None = None        # (K,) component of each keyframe
@@ -271,7 +267,7 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         figures["flow_calls"] = int(op.flow_calls)
     return TrackResult(T_cw=T_cw.numpy(), keyframes=np.asarray(graph.frames, dtype=np.int64),
                        kf_depth=kf_depth, kf_valid=kf_valid, figures=figures, failures=failures,
-                       kf_disp_grid=disp.astype(np.float32), kf_component=kf_comp,
+                       kf_component=kf_comp,
                        frame_component=frame_comp)
 
 
