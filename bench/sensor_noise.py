@@ -9,7 +9,7 @@ the 8-bit output, so **noise / range** is what reaches the mapper. The real sequ
 still (median flow 0.02 px), so its frame differences are noise; the simulated frames are the same
 temperature image through the sensor model, with fresh noise each time.
 
-Baseline: the session-1 sensor defaults (white 2.0 + row 0.6 counts, NETD 116 mK).
+Baseline: the 116 mK sensor of samples/ (white 2.0 + row 0.6 counts).
 """
 from __future__ import annotations
 

@@ -7,6 +7,7 @@ from typing import Optional
 import typer
 
 from tomgs_cli.common import cli_errors, print_result
+from tomgs_recon.stages.depth import DepthConfig as _D
 
 _MODEL_HELP = (
     "none | external | depth-anything-v2[-small|-base|-large] | zoedepth[-nyu|-kitti|-nyu-kitti] | "
@@ -17,7 +18,7 @@ _MODEL_HELP = (
 @cli_errors
 def command(
     ws: Path = typer.Argument(..., help="workspace folder (after `tomgs enhance`)"),
-    model: str = typer.Option("depth-anything-v2", "--model", "-m", help=_MODEL_HELP),
+    model: str = typer.Option(_D.model, "--model", "-m", help=_MODEL_HELP),
     weights: Optional[Path] = typer.Option(
         None, "--weights",
         help="local weights: a Hugging Face model folder (config.json, preprocessor_config.json, "
@@ -31,8 +32,8 @@ def command(
     scale: Optional[float] = typer.Option(None, "--scale", help="external 16-bit PNG maps: value = stored / scale"),
     metric: Optional[bool] = typer.Option(None, "--metric/--relative",
                                           help="external: values are metres / relative (default: DIR/meta.json, else relative)"),
-    device: str = typer.Option("cpu", "--device", help="cpu | cuda"),
-    batch: int = typer.Option(4, "--batch", help="frames per network call"),
+    device: str = typer.Option(_D.device, "--device", help="cpu | cuda"),
+    batch: int = typer.Option(_D.batch, "--batch", help="frames per network call"),
     input_size: Optional[int] = typer.Option(
         None, "--input-size",
         help="transformers models: network input target SIZE x SIZE (the processor keeps the aspect ratio "
@@ -46,14 +47,6 @@ def command(
     from tomgs_formats.workspace import Workspace
     from tomgs_recon.stages.depth import DepthConfig, run
 
-    if prior_kind is not None and prior_kind not in ("depth", "disparity"):
-        raise ValueError(f"--prior-kind {prior_kind!r}: expected depth or disparity")
-    if device != "cpu" and not device.startswith("cuda"):
-        raise ValueError(f"--device {device!r}: expected cpu or cuda")
-    if batch < 1:
-        raise ValueError(f"--batch {batch}: must be >= 1")
-    if model != "external" and (from_dir is not None or prior_kind is not None or scale is not None):
-        raise ValueError(f"--from/--prior-kind/--scale only apply to --model external (got --model {model})")
     cfg = DepthConfig(model=model, weights=str(weights) if weights else None, code_dir=str(code) if code else None,
                       from_dir=str(from_dir) if from_dir else None, prior_kind=prior_kind, scale=scale,
                       metric=metric, device=device, batch=batch, input_size=input_size, preview=not no_preview,

@@ -7,6 +7,7 @@ from typing import Optional
 import typer
 
 from tomgs_cli.common import cli_errors, print_result
+from tomgs_recon.stages.ingest import IngestConfig as _D
 
 
 @cli_errors
@@ -18,17 +19,17 @@ def command(
     calib: Optional[Path] = typer.Option(None, "--calib", help="calibration YAML (plain, Kalibr camchain, "
                                                               "ROS camera_info); default: one found in INPUT"),
     topic: Optional[str] = typer.Option(None, "--topic", help="bag image topic"),
-    resize: str = typer.Option("320x256", "--resize", help="working resolution WxH, or 'native'"),
+    resize: str = typer.Option(_D.resize, "--resize", help="working resolution WxH, or 'native'"),
     mask: Optional[Path] = typer.Option(None, "--mask", help="static mask of the input size (0 = ignore)"),
     fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input carries no timestamps "
                                                            "(default: a nominal 30 Hz, with a warning)"),
     frames: Optional[str] = typer.Option(None, "--frames", help="A:B: only input frames A (inclusive) to B "
                                                                "(exclusive); either side may be left out"),
-    stride: int = typer.Option(1, "--stride", help="keep every N-th input frame"),
+    stride: int = typer.Option(_D.stride, "--stride", help="keep every N-th input frame"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth (TUM, KITTI, EuRoC CSV); "
                                                          "default: INPUT/groundtruth.txt"),
-    gt_format: str = typer.Option("auto", "--gt-format", help="auto | tum | kitti | euroc"),
-    fov_deg: float = typer.Option(45.0, "--fov-deg", help="no calibration file: horizontal field-of-view "
+    gt_format: str = typer.Option(_D.gt_format, "--gt-format", help="auto | tum | kitti | euroc"),
+    fov_deg: float = typer.Option(_D.fov_deg, "--fov-deg", help="no calibration file: horizontal field-of-view "
                                   "guess, the self-calibration's start and its fallback"),
     no_self_calib: bool = typer.Option(False, "--no-self-calib", help="no calibration file: use the "
                                        "--fov-deg guess as it is (no self-calibration)"),

@@ -7,6 +7,9 @@ from typing import Optional
 import typer
 
 from tomgs_cli.common import cli_errors, print_result
+from tomgs_recon.stages.map import MapConfig, MapStageConfig
+
+_D = MapStageConfig()
 
 
 def _two_point(text: str | None) -> tuple[float, float, float, float] | None:
@@ -23,39 +26,45 @@ def _two_point(text: str | None) -> tuple[float, float, float, float] | None:
 @cli_errors
 def command(
     ws: Path = typer.Argument(..., help="workspace folder"),
-    backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
-    iterations: Optional[int] = typer.Option(None, "--iterations", help="optimisation iterations per new keyframe (default 30, at 1/--coarse resolution)"),
-    init_iterations: Optional[int] = typer.Option(None, "--init-iterations", help="iterations on the first keyframe (default 200)"),
-    final_iterations: Optional[int] = typer.Option(None, "--final-iterations", help="refinement iterations over all keyframes (default 1000)"),
-    coarse: Optional[int] = typer.Option(None, "--coarse", help="keyframe iterations render at 1/N resolution (default 2; 1 = full size)"),
-    max_gaussians: Optional[int] = typer.Option(None, "--max-gaussians", help="cap on the number of Gaussians (default 300000)"),
+    backend: str = typer.Option(_D.mapper.backend, "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
+    iterations: Optional[int] = typer.Option(None, "--iterations", help="optimisation iterations per new keyframe (at 1/--coarse resolution)",
+                                             show_default=str(_D.mapper.iters_per_keyframe)),
+    init_iterations: Optional[int] = typer.Option(None, "--init-iterations", help="iterations on the first keyframe",
+                                                  show_default=str(_D.mapper.init_iterations)),
+    final_iterations: Optional[int] = typer.Option(None, "--final-iterations", help="refinement iterations over all keyframes",
+                                                   show_default=str(_D.mapper.final_iterations)),
+    coarse: Optional[int] = typer.Option(None, "--coarse", help="keyframe iterations render at 1/N resolution (1 = full size)",
+                                         show_default=str(_D.mapper.coarse_factor)),
+    max_gaussians: Optional[int] = typer.Option(None, "--max-gaussians", help="cap on the number of Gaussians",
+                                                show_default=str(_D.mapper.strategy.max_gaussians)),
     no_prior: bool = typer.Option(False, "--no-prior", help="ignore WS/priors (proxy depth = tracked depth, high-error pixels masked)"),
     no_covis: bool = typer.Option(False, "--no-covis-filter", help="keep every tracker keyframe"),
     no_appearance: bool = typer.Option(False, "--no-appearance",
                                        help="no per-keyframe appearance fields (the map alone fits every frame's tone)"),
     support_gap: Optional[int] = typer.Option(None, "--support-gap",
                                               help="add tracked non-keyframes as photometric-only views so that mapping "
-                                                   "views are at most N frames apart (0 = tracker keyframes only)"),
-    target: str = typer.Option("enhanced", "--target", help="what the map fits: enhanced (8-bit frames) | "
+                                                   "views are at most N frames apart (0 = tracker keyframes only)",
+                                              show_default=str(_D.support_gap)),
+    target: str = typer.Option(_D.target, "--target", help="what the map fits: enhanced (8-bit frames) | "
                                "radiometric (NUC-corrected counts; 14/16-bit input) | auto (radiometric for 14/16-bit)"),
-    appearance_model: str = typer.Option("grid", "--appearance", help="per-frame terms of an enhanced map: grid "
+    appearance_model: str = typer.Option(_D.mapper.appearance.model, "--appearance", help="per-frame terms of an enhanced map: grid "
                                          "(16-px gain/bias fields per frame: best 8-bit renders, but the map alone "
                                          "matches no frame) | global (one gain and offset per frame); radiometric "
                                          "maps always use global"),
     sensor_field: Optional[int] = typer.Option(None, "--sensor-field", help="radiometric: cells (px) of the "
-                                               "camera-fixed gain/offset field shared by all frames (default 32; 0 = none)"),
+                                               "camera-fixed gain/offset field shared by all frames (0 = none)",
+                                               show_default=str(_D.sensor_field_px)),
     kelvin_per_count: Optional[float] = typer.Option(None, "--kelvin-per-count", help="linear temperature "
                                                      "calibration, K per count (e.g. FLIR TLinear 0.01)"),
-    kelvin_offset: float = typer.Option(0.0, "--kelvin-offset", help="kelvin at 0 counts (with --kelvin-per-count)"),
+    kelvin_offset: float = typer.Option(_D.kelvin_offset, "--kelvin-offset", help="kelvin at 0 counts (with --kelvin-per-count)"),
     two_point: Optional[str] = typer.Option(None, "--two-point", help="calibration from two known temperatures: "
                                             "COUNTS_A:KELVIN_A,COUNTS_B:KELVIN_B"),
-    seed: int = typer.Option(0, "--seed", help="random seed"),
+    seed: int = typer.Option(_D.mapper.seed, "--seed", help="random seed"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date (discards a checkpoint)"),
 ) -> None:
     """Proxy depth + Gaussian map with the tracked poses fixed -> WS/proxy_depth, WS/map/splats.ply."""
     from tomgs_formats.workspace import Workspace
-    from tomgs_recon.stages.map import MapConfig
-    from tomgs_recon.stages.map import MapStageConfig, run
+    from tomgs_recon.stages.map import run
 
     mc = MapConfig(backend=backend, seed=seed, covis_filter=not no_covis)
     if iterations is not None:
@@ -65,23 +74,15 @@ def command(
     if final_iterations is not None:
         mc.final_iterations = final_iterations
     if coarse is not None:
-        if coarse < 1:
-            raise ValueError(f"--coarse {coarse}: must be >= 1")
         mc.coarse_factor = coarse
     mc.appearance.enabled = not no_appearance
-    if appearance_model not in ("global", "grid"):
-        raise ValueError(f"--appearance {appearance_model!r}: choose global or grid")
     mc.appearance.model = appearance_model
     if max_gaussians is not None:
         mc.strategy.max_gaussians = max_gaussians
     cfg = MapStageConfig(use_prior=not no_prior, mapper=mc, target=target, kelvin_per_count=kelvin_per_count,
                          kelvin_offset=kelvin_offset, two_point=_two_point(two_point))
     if sensor_field is not None:
-        if sensor_field < 0:
-            raise ValueError(f"--sensor-field {sensor_field}: must be >= 0")
         cfg.sensor_field_px = sensor_field
     if support_gap is not None:
-        if support_gap < 0:
-            raise ValueError(f"--support-gap {support_gap}: must be >= 0")
         cfg.support_gap = support_gap
     print_result(run(Workspace(ws), cfg, force=force))

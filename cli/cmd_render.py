@@ -7,6 +7,7 @@ from typing import Optional
 import typer
 
 from tomgs_cli.common import cli_errors, print_result
+from tomgs_recon.stages.render import RenderConfig as _D
 
 
 @cli_errors
@@ -14,13 +15,13 @@ def command(
     ws: Path = typer.Argument(..., help="workspace folder"),
     poses: Optional[Path] = typer.Option(None, "--poses", help="TUM file or COLMAP model folder to render instead of the held-out frames"),
     out: Optional[Path] = typer.Option(None, "--out", help="output folder for --poses renders"),
-    every: int = typer.Option(5, "--every", help="held-out protocol: every N-th frame not used for mapping"),
+    every: int = typer.Option(_D.every, "--every", help="held-out protocol: every N-th frame not used for mapping"),
     video: bool = typer.Option(False, "--video", help="also write an MP4 flythrough along the trajectory"),
-    backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
-    appearance: bool = typer.Option(True, "--appearance/--no-appearance",
+    backend: str = typer.Option(_D.backend, "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
+    appearance: bool = typer.Option(_D.appearance, "--appearance/--no-appearance",
                                     help="held-out renders with the keyframe appearance interpolated in time "
                                          "(canonical renders go to WS/renders/canonical/)"),
-    colormap: str = typer.Option("inferno", "--colormap", help="radiometric previews: gray | inferno | ironbow | "
+    colormap: str = typer.Option(_D.colormap, "--colormap", help="radiometric previews: gray | inferno | ironbow | "
                                  "magma | plasma | viridis | turbo"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
     overwrite: bool = typer.Option(False, "--overwrite", help="--out: replace a folder tomgs did not write "
@@ -28,9 +29,9 @@ def command(
 ) -> None:
     """Render gray + depth from the map -> WS/renders/ (held-out frames) or --out."""
     from tomgs_formats.workspace import Workspace
-    from tomgs_recon.stages.render import RenderConfig, run
+    from tomgs_recon.stages.render import run
 
-    cfg = RenderConfig(every=every, poses=str(poses) if poses else None, out=str(out) if out else None,
+    cfg = _D(every=every, poses=str(poses) if poses else None, out=str(out) if out else None,
                        video=video, backend=backend, appearance=appearance, overwrite=overwrite,
                        colormap=colormap)
     print_result(run(Workspace(ws), cfg, force=force))

@@ -7,6 +7,11 @@ from typing import Optional
 import typer
 
 from tomgs_cli.common import cli_errors, console
+from tomgs_recon.stages.enhance import EnhanceConfig
+from tomgs_recon.stages.ingest import IngestConfig
+from tomgs_recon.stages.pipeline import PipelineConfig
+from tomgs_recon.stages.render import RenderConfig
+from tomgs_recon.stages.track import TrackConfig
 
 
 @cli_errors
@@ -16,21 +21,21 @@ def command(
     ws: Path = typer.Argument(..., help="workspace folder"),
     calib: Optional[Path] = typer.Option(None, "--calib", help="calibration file (default: found in INPUT)"),
     topic: Optional[str] = typer.Option(None, "--topic", help="bag image topic"),
-    resize: str = typer.Option("320x256", "--resize", help="working resolution WxH"),
+    resize: str = typer.Option(IngestConfig.resize, "--resize", help="working resolution WxH"),
     fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input has no timestamps "
                                                            "(default: a nominal 30 Hz, with a warning)"),
     frames: Optional[str] = typer.Option(None, "--frames", help="A:B: only input frames A to B (exclusive)"),
-    stride: int = typer.Option(1, "--stride", help="keep every N-th input frame"),
-    fov_deg: float = typer.Option(45.0, "--fov-deg", help="no calibration file: horizontal field-of-view "
+    stride: int = typer.Option(IngestConfig.stride, "--stride", help="keep every N-th input frame"),
+    fov_deg: float = typer.Option(IngestConfig.fov_deg, "--fov-deg", help="no calibration file: horizontal field-of-view "
                                   "guess, the self-calibration's start and its fallback"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory for ATE"),
-    enhance_method: str = typer.Option("fieldscale", "--enhance", help="16->8 bit method"),
-    depth_model: str = typer.Option("auto", "--depth", help="auto | none | external | depth-anything-v2 | zoedepth | metric3d"),
+    enhance_method: str = typer.Option(EnhanceConfig.method, "--enhance", help="16->8 bit method"),
+    depth_model: str = typer.Option(PipelineConfig.depth_model, "--depth", help="auto | none | external | depth-anything-v2 | zoedepth | metric3d"),
     depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="local weights for --depth"),
-    operator: str = typer.Option("flow", "--operator", help="tracker update operator: flow | droid"),
-    track_method: str = typer.Option("auto", "--track-method", help="posing: auto | flow | sfm (see tomgs track --method)"),
+    operator: str = typer.Option(TrackConfig().tracker.operator, "--operator", help="tracker update operator: flow | droid"),
+    track_method: str = typer.Option(TrackConfig.method, "--track-method", help="posing: auto | flow | sfm (see tomgs track --method)"),
     droid_weights: Optional[Path] = typer.Option(None, "--droid-weights", help="droid.pth for --operator droid"),
-    backend: str = typer.Option("auto", "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
+    backend: str = typer.Option(RenderConfig.backend, "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
     iterations: Optional[int] = typer.Option(None, "--iterations", help="mapping iterations per keyframe"),
     mesh: bool = typer.Option(False, "--mesh", help="also extract a TSDF mesh"),
     force: bool = typer.Option(False, "--force", help="redo every stage"),
@@ -39,7 +44,7 @@ def command(
     from rich.table import Table
 
     from tomgs_formats.workspace import Workspace
-    from tomgs_recon.stages.pipeline import PipelineConfig, headline, run_pipeline, summary_rows
+    from tomgs_recon.stages.pipeline import headline, run_pipeline, summary_rows
 
     ov: dict[str, dict] = {
         "ingest": {"calib": str(calib) if calib else None, "topic": topic, "resize": resize, "fps": fps,

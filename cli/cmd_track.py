@@ -7,25 +7,30 @@ from typing import Optional
 import typer
 
 from tomgs_cli.common import cli_errors, print_result
+from tomgs_recon.stages.track import TrackConfig
+
+_D = TrackConfig()
 
 
 @cli_errors
 def command(
     ws: Path = typer.Argument(..., help="workspace folder"),
-    operator: str = typer.Option("flow", "--operator", help="update operator: flow (default) | droid"),
+    operator: str = typer.Option(_D.tracker.operator, "--operator", help="update operator: flow (checkpoint-free) | droid"),
     weights: Optional[Path] = typer.Option(None, "--weights", help="droid.pth for --operator droid"),
-    device: str = typer.Option("cpu", "--device", help="cpu | cuda (droid operator)"),
+    device: str = typer.Option(_D.tracker.device, "--device", help="cpu | cuda (droid operator)"),
     no_prior: bool = typer.Option(False, "--no-prior", help="ignore WS/priors (no DSO layer)"),
-    tracking_image: str = typer.Option("local", "--tracking-image",
-                                       help="what the tracker sees: local (normalised raw frames, default) "
+    tracking_image: str = typer.Option(_D.tracking_image, "--tracking-image",
+                                       help="what the tracker sees: local (normalised raw frames) "
                                             "| enhanced (the 8-bit enhanced frames)"),
     filter_thresh: Optional[float] = typer.Option(None, "--filter-thresh",
-                                                  help="motion filter threshold, grid px at DROID size (2.4)"),
+                                                  help="motion filter threshold, grid px at DROID size",
+                                                  show_default=str(_D.tracker.frontend.filter_thresh)),
     keyframe_thresh: Optional[float] = typer.Option(None, "--keyframe-thresh",
-                                                    help="redundant-keyframe threshold (4.0)"),
+                                                    help="redundant-keyframe threshold",
+                                                    show_default=str(_D.tracker.frontend.keyframe_thresh)),
     no_backend: bool = typer.Option(False, "--no-backend", help="skip the final global BA"),
     text: bool = typer.Option(False, "--text", help="write the COLMAP model as text"),
-    method: str = typer.Option("auto", "--method", help="auto (sfm for photo sets, flow for video, sfm when "
+    method: str = typer.Option(_D.method, "--method", help="auto (sfm for photo sets, flow for video, sfm when "
                                "flow loses many frames) | flow | sfm (pycolmap SfM on the enhanced frames)"),
     from_colmap: Optional[Path] = typer.Option(None, "--from-colmap", help="import poses from a COLMAP model "
                                                "folder (images matched by name) instead of tracking"),
@@ -35,7 +40,7 @@ def command(
 ) -> None:
     """TIO odometry: factor graph + dense BA + DSO -> WS/tracking (trajectory.txt, sparse/0, depth/)."""
     from tomgs_formats.workspace import Workspace
-    from tomgs_recon.stages.track import TrackConfig, run
+    from tomgs_recon.stages.track import run
 
     cfg = TrackConfig(text=text, tracking_image=tracking_image, method=method,
                       from_colmap=str(from_colmap) if from_colmap else None,

@@ -26,7 +26,7 @@ def _backend():
 def _sequence(n=16, w=80, h=64):
     from tomgs_recon.simulate.sequence import SimConfig, simulate_sequence
     from tomgs_recon.simulate.sensor import SensorConfig
-    # the session-1 sensor (116 mK) these bounds were set on: at the default 50 mK the first
+    # a 116 mK sensor, the one these bounds are set for: at the default 50 mK the first
     # losses start lower and the full-size ratio is 0.66, not below 0.6
     s = simulate_sequence(SimConfig(frames=n, width=w, height=h, seed=0,
                                     sensor=SensorConfig(temporal_sigma=2.0, row_noise_sigma=0.6)))

@@ -71,7 +71,7 @@ def test_kelvin_conversion_and_two_point_calibration():
     with pytest.raises(InputError, match="two-point"):
         calibration(MapStageConfig(two_point=(7000, 300, 7000, 300)))
     with pytest.raises(InputError, match="kelvin-per-count"):
-        calibration(MapStageConfig(kelvin_per_count=0.0))
+        MapStageConfig(kelvin_per_count=0.0).check()
 
 
 def test_gain_offset_fit_and_colormaps():

@@ -327,7 +327,7 @@ def test_committed_sample_is_what_its_readme_says():
     params = json.loads((root / "sim.json").read_text())["params"]["sim"]
     assert (params["scene"], params["width"], params["height"], params["seed"]) == ("room", 320, 256, 0)
     # the first frames do not depend on the sequence length: regenerate three with the recorded
-    # sensor (the sample keeps the session-1 noise, 116 mK; README says so) and compare bits
+    # sensor (the sample keeps its 116 mK noise; README says so) and compare bits
     sensor = params["sensor"]
     assert "NETD 116 mK" in readme and (sensor["temporal_sigma"], sensor["row_noise_sigma"]) == (2.0, 0.6)
     sensor["ffc_frames"] = tuple(sensor["ffc_frames"])

@@ -40,8 +40,8 @@ class SensorConfig:
     Temporal noise (white 0.86 + row 0.26 counts = NETD 50 mK, see :attr:`netd_mk`) follows the
     FLIR Boson datasheet ("as low as < 40 mK", < 50 mK for most configurations) and the bundled
     real frames: ``bench/sensor_noise.py`` measures noise / scene range 0.0033 on them at
-    320x256 and 0.0039 here (the session-1 defaults, white 2.0 + row 0.6 counts = 116 mK, gave
-    0.0079: 2.4x noisier than the real camera). :meth:`with_netd` rescales both for another core.
+    320x256 and 0.0039 here (the noisier 116 mK core of ``samples/``, white 2.0 + row 0.6 counts,
+    gives 0.0079: 2.4x noisier than the real camera). :meth:`with_netd` rescales both for another core.
     """
 
     counts_per_kelvin: float = 18.0

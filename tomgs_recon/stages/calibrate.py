@@ -28,6 +28,7 @@ from tomgs_recon.enhance.dropout import dropout_reason
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.tracking.self_calibration import (SelfCalibConfig, SelfCalibration, guess, select_frames,
                                                    self_calibrate)
+from tomgs_recon.stages import checks
 
 SOURCE = "self-calibration"
 
@@ -39,6 +40,12 @@ class CalibrateConfig:
     model: str = "RADIAL"       # RADIAL (f, k1, k2) | SIMPLE_RADIAL (f, k1); principal point fixed
     max_frames: int = 40        # evenly strided subset of at most this many frames
     fov_deg: float | None = None  # start (horizontal field of view); default: the current camera.json focal
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("model", self.model, ("RADIAL", "SIMPLE_RADIAL"))
+        checks.at_least("max_frames", self.max_frames, 2)
+        checks.within("fov_deg", self.fov_deg, 1.0, 179.0, allow_none=True)
 
 
 def calibration_of(sc: SelfCalibration) -> Calibration:
@@ -101,6 +108,7 @@ def _subset(ws: Workspace, frames, max_frames: int):
 
 def run(ws: Workspace, cfg: CalibrateConfig | None = None, force: bool = False) -> StageResult:
     cfg = cfg or CalibrateConfig()
+    cfg.check()
     ws = ws if isinstance(ws, Workspace) else Workspace(ws)
     # camera.json and raw/ are both read and rewritten here, so they cannot be fingerprinted inputs:
     # the stage is up to date while the ingest that made them is unchanged (a new ingest resets them)

@@ -38,6 +38,7 @@ from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.depth.base import LocalWeights, build_backend, resolve_model
 from tomgs_recon.depth.external import match_maps, prepare_map, resolve_kind, resolve_scale
 from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.stages import checks
 
 _console = Console(stderr=True)
 
@@ -56,6 +57,17 @@ class DepthConfig:
     input_size: int | None = None      # transformers: processor target size (DA-V2 518); None = model's own
     preview: bool = True               # colour-mapped NNNNNN.png beside every map
     resize_priors: bool = False        # external only: also stretch maps of another aspect ratio
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("prior_kind", self.prior_kind, ("depth", "disparity"), allow_none=True)
+        if self.device != "cpu" and not self.device.startswith("cuda"):
+            raise InputError(f"--device {self.device!r}: expected cpu or cuda")
+        checks.at_least("batch", self.batch, 1)
+        checks.at_least("input_size", self.input_size, 1, allow_none=True)
+        if self.model != "external" and (self.from_dir is not None or self.prior_kind is not None
+                                         or self.scale is not None):
+            raise InputError(f"--from/--prior-kind/--scale only apply to --model external (got --model {self.model})")
 
 
 def check_prior_size(path: Path, shape: tuple[int, int], cam, resize: bool) -> None:
@@ -186,6 +198,7 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
 
 def run(ws: Workspace, cfg: DepthConfig, force: bool = False) -> StageResult:
     ws = ws if isinstance(ws, Workspace) else Workspace(ws)
+    cfg.check()
     inputs: list[Path] = [ws.frames_json, ws.camera_json]
     model = cfg.model
     if model == "none":
@@ -211,8 +224,6 @@ def run(ws: Workspace, cfg: DepthConfig, force: bool = False) -> StageResult:
                          work=work_ext, force=force)
 
     spec = resolve_model(model)              # unknown names fail here, before any loading
-    if cfg.batch < 1:
-        raise InputError(f"--batch {cfg.batch}: must be >= 1")
     frames, cam = _load_frames(ws)
     if not ws.enhanced_dir.is_dir():
         raise MissingArtifactError(f"{ws.enhanced_dir}: missing (run `tomgs enhance` first)")

@@ -40,6 +40,7 @@ from tomgs_recon.enhance.baselines import to_three_channel
 from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
 from tomgs_recon.enhance.quality import contact_sheet, frame_figures, sequence_figures
 from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.stages import checks
 
 _console = Console(stderr=True)
 
@@ -60,6 +61,13 @@ class EnhanceConfig:
     sheet_columns: int = 4       # frames shown per method in the contact sheet
     nuc: bool = True             # scene-based removal of residual fixed-pattern noise (nuc.py)
     nuc_sigma: float = 4.0       # px, high-pass scale of the pattern estimate
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("method", self.method, METHODS)
+        checks.at_least("window", self.window, 1)
+        checks.at_least("report_frames", self.report_frames, 1)
+        checks.at_least("sheet_columns", self.sheet_columns, 1)
 
     def options(self) -> EnhanceOptions:
         return EnhanceOptions(t_les=self.t_les, iterations=self.iterations, gamma=self.gamma,
@@ -153,8 +161,7 @@ def _report(raw: RawFrames, cfg: EnhanceConfig, sheet_png: Path, sheet_name: str
 
 def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
     ws = Workspace(ws) if not isinstance(ws, Workspace) else ws
-    if cfg.method not in METHODS:
-        raise InputError(f"--method {cfg.method!r}: unknown (choose from {', '.join(METHODS)})")
+    cfg.check()
     if not ws.raw_dir.is_dir():
         raise MissingArtifactError(f"{ws.raw_dir}: missing (run `tomgs ingest` first)")
     frames = read_frames(ws)

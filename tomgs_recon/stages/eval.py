@@ -37,6 +37,7 @@ from tomgs_recon.evaluation.ate import ate
 from tomgs_recon.evaluation.image_metrics import psnr, ssim
 from tomgs_recon.evaluation.lpips import AlexLPIPS, lpips_distance, lpips_from_states
 from tomgs_recon.geometry.align import associate
+from tomgs_recon.stages import checks
 
 
 @dataclass
@@ -48,6 +49,12 @@ class EvalConfig:
     lpips: bool = True               # compute LPIPS when its weights are present locally
     sheet_frames: int = 6            # rows of the contact sheet
     gt_temperature: str | None = None  # folder of ground-truth temperature images (kelvin .npy per frame)
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("gt_format", self.gt_format, ("auto", "tum", "kitti", "euroc"))
+        checks.positive("max_time_diff", self.max_time_diff)
+        checks.at_least("sheet_frames", self.sheet_frames, 0)
 
 
 def _gt_path(ws: Workspace, cfg: EvalConfig) -> Path | None:
@@ -249,6 +256,7 @@ def markdown_table(figs: dict) -> str:
 
 
 def run(ws: Workspace, cfg: EvalConfig, force: bool = False) -> StageResult:
+    cfg.check()
     gt = cfg.gt or (str(ws.gt_trajectory) if ws.gt_trajectory.exists() else None)
     inputs = [ws.trajectory_txt, ws.renders_dir, ws.enhanced_dir] + ([Path(gt)] if gt else [])
     if ws.radiometry_json.exists():

@@ -32,6 +32,10 @@ from tomgs_formats.splat_ply import read_splat_ply, write_splat_ply
 from tomgs_formats.workspace import Workspace, atomic_dir
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.stages.common import load_trajectory
+from tomgs_recon.stages import checks
+
+
+EXPORT_KINDS = ("colmap", "ply", "traj")
 
 
 @dataclass
@@ -45,6 +49,17 @@ class ExportConfig:
     min_opacity: float = 0.5       # colmap: Gaussians below this opacity are not exported as points
     include_frozen: bool = False   # colmap: also export flat-field (repeated) frames
     overwrite: bool = False        # replace an OUT that tomgs did not write (never a workspace)
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        from tomgs_recon.mapping.radiometry import COLORMAPS
+        if self.kind not in EXPORT_KINDS:
+            raise InputError(f"unknown export kind {self.kind!r} (colmap|ply|traj)")
+        checks.one_of("layout", self.layout, ("dc", "full"))
+        checks.one_of("colormap", self.colormap, COLORMAPS)
+        checks.one_of("--format", self.traj_format, ("tum", "kitti"))
+        checks.at_least("max_points", self.max_points, 0)
+        checks.within("min_opacity", self.min_opacity, 0.0, 1.0)
 
 
 def _map_points(ws: Workspace, cfg: ExportConfig) -> tuple[np.ndarray, np.ndarray] | None:
@@ -92,12 +107,8 @@ def export_ply(ws: Workspace, cfg: ExportConfig) -> dict:
     if not ws.splats_ply.exists():
         raise MissingArtifactError(f"{ws.splats_ply}: missing (run `tomgs map` first)")
     check_output_file(cfg.out, cfg.overwrite)
-    from tomgs_recon.mapping.radiometry import COLORMAPS, colormap
+    from tomgs_recon.mapping.radiometry import colormap
 
-    if cfg.layout not in ("dc", "full"):
-        raise InputError(f"--layout {cfg.layout!r}: choose dc or full")
-    if cfg.colormap not in COLORMAPS:
-        raise InputError(f"--colormap {cfg.colormap!r}: choose from {', '.join(COLORMAPS)}")
     d = read_splat_ply(ws.splats_ply)
     rgb = None if cfg.colormap == "gray" else colormap(d["gray"], cfg.colormap)
     write_splat_ply(cfg.out, d["means"], d["quats"], d["log_scales"], d["opacity_logits"], d["gray"],
@@ -126,9 +137,8 @@ def export_traj(ws: Workspace, cfg: ExportConfig) -> dict:
 def run(ws: Workspace, cfg: ExportConfig) -> StageResult:
     import time
 
+    cfg.check()
     fns = {"colmap": export_colmap, "ply": export_ply, "traj": export_traj}
-    if cfg.kind not in fns:
-        raise InputError(f"unknown export kind {cfg.kind!r} (colmap|ply|traj)")
     t0 = time.perf_counter()
     figs = fns[cfg.kind](ws, cfg)
     return StageResult(f"export {cfg.kind}", figs, skipped=False, seconds=time.perf_counter() - t0)

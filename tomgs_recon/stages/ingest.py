@@ -40,6 +40,7 @@ from tomgs_formats.outputs import check_workspace_root
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.enhance.dropout import dropout_reason
 from tomgs_recon.errors import InputError
+from tomgs_recon.stages import checks
 
 _console = Console(stderr=True)
 GT_NAMES = ("groundtruth.txt", "groundtruth.csv", "gt.txt", "poses_thermal.txt")  # + RRXIO *_gt.csv
@@ -61,6 +62,13 @@ class IngestConfig:
     self_calibrate: bool = True  # no calibration file: estimate focal + radial distortion from the frames
     fov_deg: float = 45.0        # no calibration file: horizontal field-of-view guess (self-calibration's
                                  # start; used as the camera when self-calibration fails or is off)
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.at_least("stride", self.stride, 1)
+        checks.positive("fps", self.fps, allow_none=True)
+        checks.one_of("gt_format", self.gt_format, ("auto", "tum", "kitti", "euroc"))
+        checks.within("fov_deg", self.fov_deg, 1.0, 179.0)
 
 
 def parse_resize(spec: str | None, native: tuple[int, int]) -> tuple[int, int]:
@@ -281,6 +289,7 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
 
 
 def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
+    cfg.check()
     inp = Path(cfg.input)
     if not inp.exists():
         raise InputError(f"{inp}: input not found")

@@ -63,6 +63,7 @@ from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_p
 from tomgs_recon.mapping.radiometry import fit_normalisation, two_point_calibration
 from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout
 from tomgs_recon.stages.progress import progress_bar
+from tomgs_recon.stages import checks
 
 CHECKPOINT_VERSION = 2  # npz + JSON layout (tomgs_formats.checkpoint)
 _log = logging.getLogger("tomgs")
@@ -91,6 +92,16 @@ class MapStageConfig:
     progress: bool = True
     mapper: MapConfig = field(default_factory=MapConfig)
     proxy: ProxyDepthConfig = field(default_factory=ProxyDepthConfig)
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("target", self.target, ("auto", "radiometric", "enhanced"))
+        checks.at_least("support_gap", self.support_gap, 0)
+        checks.at_least("holdout_every", self.holdout_every, 0)
+        checks.at_least("--sensor-field", self.sensor_field_px, 0)
+        checks.positive("kelvin_per_count", self.kelvin_per_count, allow_none=True)
+        checks.one_of("--appearance", self.mapper.appearance.model, ("global", "grid"))
+        checks.at_least("--coarse", self.mapper.coarse_factor, 1)
 
 
 def radiometric_mapper_config(mc: MapConfig, sensor_field_px: int = 32) -> MapConfig:
@@ -127,8 +138,6 @@ def calibration(cfg: "MapStageConfig") -> tuple[float | None, float]:
             return two_point_calibration(*cfg.two_point)
         except ValueError as e:
             raise InputError(f"--two-point {cfg.two_point}: {e}") from e
-    if cfg.kelvin_per_count is not None and not (np.isfinite(cfg.kelvin_per_count) and cfg.kelvin_per_count > 0):
-        raise InputError(f"--kelvin-per-count {cfg.kelvin_per_count}: must be a finite value > 0")
     return cfg.kelvin_per_count, float(cfg.kelvin_offset)
 
 
@@ -201,6 +210,7 @@ def _loss_curve_png(path: Path, log: dict) -> None:
 
 def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -> StageResult:
     cfg = cfg or MapStageConfig()
+    cfg.check()
     params = asdict(cfg)
     params.pop("progress")
     inputs = [ws.frames_json, ws.camera_json, ws.raw_dir, ws.enhanced_dir, ws.tracking_dir, ws.mask_png]
@@ -230,8 +240,6 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             raise InputError(f"{ws.trajectory_txt}: no pose for mapping frame {unposed[0]}")
         kind = _prior_kind(ws) if cfg.use_prior else None
         # --- what the map fits: NUC-corrected counts (14/16-bit input) or the enhanced frames ------
-        if cfg.target not in ("auto", "radiometric", "enhanced"):
-            raise InputError(f"--target {cfg.target!r}: choose auto, radiometric or enhanced")
         first = next((f for f in frames if not f.no_info), frames[0])
         deep = ws.raw_dir.is_dir() and read_raw(ws, first).dtype == np.uint16
         target = ("radiometric" if deep else "enhanced") if cfg.target == "auto" else cfg.target

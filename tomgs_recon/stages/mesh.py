@@ -18,6 +18,7 @@ from tomgs_recon.mesh.cleanup import CleanupConfig, clean_mesh, gaussian_normals
 from tomgs_recon.mesh.tsdf import Mesh, TSDFConfig, fuse_tsdf
 from tomgs_recon.stages.common import load_splats, load_trajectory, mapping_frame_indices
 from tomgs_recon.stages.render import render_views
+from tomgs_recon.stages import checks
 
 
 @dataclass
@@ -28,6 +29,11 @@ class MeshConfig:
     poisson: bool = False
     poisson_depth: int = 9
     backend: str = "auto"
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.within("min_alpha", self.min_alpha, 0.0, 1.0)
+        checks.at_least("poisson_depth", self.poisson_depth, 1)
 
 
 def trim_to_points(mesh: Mesh, points: np.ndarray, factor: float = 3.0) -> Mesh:
@@ -48,6 +54,7 @@ def trim_to_points(mesh: Mesh, points: np.ndarray, factor: float = 3.0) -> Mesh:
 
 
 def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
+    cfg.check()
     inputs = [ws.splats_ply, ws.trajectory_txt, ws.camera_json, ws.keyframes_json]
 
     def work() -> dict:

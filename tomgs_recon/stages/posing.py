@@ -163,10 +163,6 @@ def track_with_method(ws: Workspace, cfg, flow_work) -> dict:
     writes the flow tracker)."""
     from tomgs_recon.stages.track import _load
 
-    if cfg.method not in METHODS:
-        raise InputError(f"--method {cfg.method!r}: unknown (choose from {', '.join(METHODS)})")
-    if cfg.from_colmap and cfg.from_tum:
-        raise InputError("--from-colmap and --from-tum: give one of them")
     imported = cfg.from_colmap or cfg.from_tum
     if cfg.method == "flow" and not imported:
         figs = flow_work()

@@ -45,6 +45,7 @@ from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
 from tomgs_recon.mapping.appearance import apply_appearance, apply_sensor_field, interpolate_grids
 from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
+from tomgs_recon.stages import checks
 
 
 RENDER_MARKER = ".tomgs-render.json"  # marks a --out folder that tomgs render wrote
@@ -62,6 +63,13 @@ class RenderConfig:
     bg: float = 0.0                # background gray
     appearance: bool = True        # held-out renders with the keyframe appearance interpolated in time
     colormap: str = "inferno"      # radiometric previews: gray | inferno | ironbow | magma | plasma | viridis | turbo
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        from tomgs_recon.mapping.radiometry import COLORMAPS
+        checks.at_least("every", self.every, 0)
+        checks.positive("video_fps", self.video_fps)
+        checks.one_of("colormap", self.colormap, COLORMAPS)
 
 
 def _u8(gray: torch.Tensor) -> np.ndarray:
@@ -190,6 +198,7 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
     from rich.progress import Progress
 
+    cfg.check()
     custom = Path(cfg.poses) if cfg.poses else None
     out_dir = Path(cfg.out) if cfg.out else (ws.renders_custom_dir if custom else ws.renders_dir)
     if cfg.out:  # a user-named folder: never replace what tomgs did not write

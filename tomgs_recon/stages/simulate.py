@@ -35,6 +35,7 @@ from tomgs_formats.workspace import atomic_dir, frame_stem, write_text_atomic
 from tomgs_recon.errors import InputError
 from tomgs_recon.simulate import SimConfig, SimSequence, simulate_sequence
 from tomgs_recon.simulate.sensor import SensorConfig
+from tomgs_recon.stages import checks
 
 PRIOR_FORMATS = ("npy", "png16")
 PNG16_LEVELS = 2000.0   # png16 priors: stored value of the largest disparity is at most this
@@ -51,6 +52,11 @@ class SimulateConfig:
     depth_preview: bool = False      # colour PNG beside each depth .npy
     temperature: bool = False        # write per-pixel ground-truth temperature (kelvin, float32 .npy)
     command: str = ""                # the command line, recorded in README.md
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("prior_format", self.prior_format, PRIOR_FORMATS)
+        checks.at_least("depth_every", self.depth_every, 1)
 
 
 def png16_scale(max_value: float, levels: float = PNG16_LEVELS) -> float:
@@ -75,10 +81,7 @@ def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = Fals
     if isinstance(cfg, SimConfig):
         cfg = SimulateConfig(sim=cfg)
     out = Path(out_dir)
-    if cfg.prior_format not in PRIOR_FORMATS:
-        raise InputError(f"--prior-format {cfg.prior_format!r}: choose from {', '.join(PRIOR_FORMATS)}")
-    if cfg.depth_every < 1:
-        raise InputError(f"--depth-every {cfg.depth_every}: must be >= 1")
+    cfg.check()
     params = _params(cfg)
     check_output_dir(out, SIM_MARKER)  # never a workspace, nor a folder tomgs did not write
     if out.exists():

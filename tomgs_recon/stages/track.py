@@ -46,6 +46,7 @@ from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.tracking.sfm import MethodChoice, SfmConfig
 from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
 from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_images
+from tomgs_recon.stages import checks
 
 
 @dataclass
@@ -65,6 +66,16 @@ class TrackConfig:
     from_tum: str | None = None       # import poses from this TUM file (matched by timestamp)
     sfm: SfmConfig = field(default_factory=SfmConfig)
     choice: MethodChoice = field(default_factory=MethodChoice)  # --method auto thresholds
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        from tomgs_recon.stages.posing import METHODS
+        checks.one_of("tracking_image", self.tracking_image, TRACKING_IMAGES)
+        checks.one_of("method", self.method, METHODS)
+        checks.one_of("operator", self.tracker.operator, ("flow", "droid"))
+        checks.at_least("point_stride", self.point_stride, 1)
+        if self.from_colmap and self.from_tum:
+            raise InputError("--from-colmap and --from-tum: give one of them")
 
 
 TRACKING_IMAGES = ("local", "enhanced")
@@ -146,9 +157,7 @@ def keyframe_points(result: TrackResult, camera, images: np.ndarray, stride: int
 def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> StageResult:
     cfg = cfg or TrackConfig()
     ws = ws if isinstance(ws, Workspace) else Workspace(ws)
-    if cfg.tracking_image not in TRACKING_IMAGES:
-        raise InputError(f"--tracking-image {cfg.tracking_image!r}: unknown "
-                         f"(choose from {', '.join(TRACKING_IMAGES)})")
+    cfg.check()
     inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir]
     if cfg.tracking_image == "local":
         inputs.append(ws.raw_dir)

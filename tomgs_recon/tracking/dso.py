@@ -58,8 +58,8 @@ class DSOConfig:
     sequence_bad_fraction: float = 0.5  # more fitted keyframes bad than this: layer off for the sequence
     sequence_min_fits: int = 4  # ... judged once this many keyframes have been fitted
     alternate: bool = False     # True: the DSO step replaces every other DBA update (paper); False: it
-                                # follows the DBA update. Replacing halves the pose updates: aggressive
-                                # seed 2 of the project bench 0.70 -> 1.10 % ATE with the prior unused
+                                # follows the DBA update (replacing halves the pose updates and raises
+                                # ATE: bench/RESULTS.md "Parameter notes")
 
     @classmethod
     def paper(cls) -> "DSOConfig":

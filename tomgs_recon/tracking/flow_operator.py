@@ -40,9 +40,7 @@ class FlowOperatorConfig:
     presmooth: float = 1.0          # px: Gaussian blur of the frames before DIS (sensor noise)
     highpass_sigma: float = 5.0     # px: DIS sees I - G_sigma * I (0 = off). Removes the camera-fixed
                                     # low frequencies (vignetting bowl, smooth drift) that pull the
-                                    # flow towards zero: on simulated 320x256 sequences the pooled
-                                    # flow/GT ratio goes 0.95 -> 0.99 and the error 3.9 -> 1.2 px
-                                    # at 39 px motion (project measurement, sigma 4-8 all similar)
+                                    # flow towards zero (bench/RESULTS.md "Parameter notes")
     highpass_gain: float = 2.0      # gray-level gain of the high-passed frame around 128 (8-bit range)
     warp_init: bool = True          # warp I_j by the reprojection and estimate the residual flow
                                     # (else: DIS started from the reprojection flow)
@@ -54,9 +52,7 @@ class FlowOperatorConfig:
     border: int = 2                 # px: targets closer than this to the border get weight 0
     global_init: bool = True        # phase-correlation translation as an alternative DIS start (see
                                     # DenseFlow.shifted_init): DIS alone fails beyond ~20-25 px at
-                                    # 320x256 (median end-point error 28 px at 28 px motion), with it
-                                    # the error stays 0.8-2.9 px up to ~90 px (simulated aggressive
-                                    # motion, project measurement)
+                                    # 320x256 (bench/RESULTS.md "Parameter notes")
     global_min_response: float = 0.1  # phase-correlation peak below this: no alternative start
     global_min_shift: float = 3.0   # px: a residual global shift below this is left to DIS
     threads: int = 2                # edges estimated concurrently (Python threads, one DIS
