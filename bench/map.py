@@ -28,6 +28,7 @@ import torch
 
 from tomgs_formats.appearance import AppearanceGrids, write_appearance
 from tomgs_formats.images import write_png
+from tomgs_formats.mapdocs import write_train_log
 from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_recon.evaluation.image_metrics import psnr, ssim
 from tomgs_recon.evaluation.plots import contact_sheet, loss_curve
@@ -335,7 +336,7 @@ def main() -> None:
     if a.out:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
-        (a.out / "train_log.json").write_text(json.dumps(log, default=float))
+        write_train_log(a.out / "train_log.json", log)
         write_splat_ply(a.out / "splats.ply", **model.to_ply_arrays())
         if app is not None:
             write_appearance(a.out / "appearance.npz", AppearanceGrids(app[log["keyframes_used"]], np.asarray(app_frames),

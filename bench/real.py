@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from tomgs_formats.calibration import find_calibration, read_calibration
+from tomgs_formats.frames import read_camera_original
 from tomgs_formats.manifest import Manifest
 from tomgs_formats.workspace import Workspace
 from tomgs_recon.errors import TomgsError
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
     print(f"input {a.data} ({ing['frames']} frames {ing['input_size']} -> {ing['size']}); ingest {t_ing:.1f} s, "
           f"enhance {t_enh:.1f} s")
     if "calibration" in ing:
-        cam = json.loads(base.camera_json.read_text())["original"]["self_calibration"]
+        cam = read_camera_original(base)["self_calibration"]
         err = f", {100 * (cam['focal_px'] / f_file - 1):+.2f} % vs the calibration file's {f_file:.1f} px" \
             if f_file else ""
         print(f"self-calibration: {ing['calibration']}{err}")

@@ -63,7 +63,7 @@ def command(
     if gt:
         ov["eval"] = {"gt": str(gt)}
     cfg = PipelineConfig(input=str(input), mesh=mesh, depth_model=depth_model, overrides=ov, force=force)
-    results = run_pipeline(Workspace(ws), cfg, console=console)
+    results = run_pipeline(Workspace(ws), cfg)
     table = Table(title=f"tomgs run: {ws}")
     for col in ("stage", "time", "key figures"):
         table.add_column(col)

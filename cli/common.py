@@ -58,7 +58,10 @@ def cli_errors(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        from tomgs_cli.progress import install as install_progress
+
         install_warning_handler()
+        install_progress()
         try:
             return fn(*args, **kwargs)
         except (typer.Exit, typer.Abort, SystemExit):

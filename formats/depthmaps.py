@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tomgs_formats.fileio import read_npy
 from tomgs_formats.images import write_png
 from tomgs_formats.workspace import atomic_file
 from tomgs_recon.errors import InputError
@@ -30,10 +31,7 @@ def write_depth(path: str | Path, depth: np.ndarray, preview: bool = True) -> No
 
 def read_depth(path: str | Path) -> np.ndarray:
     path = Path(path)
-    try:
-        arr = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: unreadable depth map ({e})") from e
+    arr = read_npy(path, "unreadable depth map")
     if arr.ndim != 2:
         raise InputError(f"{path}: depth map must be 2-D, got shape {arr.shape}")
     return arr.astype(np.float32, copy=False)

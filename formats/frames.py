@@ -21,10 +21,10 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
+from tomgs_formats.fileio import read_json
 from tomgs_formats.images import read_image
 from tomgs_formats.workspace import Workspace, write_text_atomic
 from tomgs_recon.errors import InputError, MissingArtifactError
@@ -121,7 +121,8 @@ def read_camera(ws: Workspace) -> PinholeCamera:
 
 
 def read_camera_original(ws: Workspace) -> dict:
-    return json.loads(Path(ws.camera_json).read_text()).get("original", {})
+    """The calibration as ingest read it (``camera.json["original"]``, incl. ``self_calibration``)."""
+    return read_json(ws.camera_json, "malformed camera file").get("original", {})
 
 
 def read_raw(ws: Workspace, record: FrameRecord) -> np.ndarray:

@@ -22,8 +22,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tomgs_formats.fileio import read_doc
 from tomgs_formats.workspace import Workspace, write_text_atomic
-from tomgs_recon.errors import InputError, MissingArtifactError
 
 
 @dataclass
@@ -105,14 +105,10 @@ def _keyframe(d: dict) -> Keyframe:
 def read_keyframes(ws: Workspace) -> KeyframesDoc:
     """``WS/tracking/keyframes.json``; ``MissingArtifactError`` when absent, ``InputError`` naming the
     file when malformed."""
-    p = ws.keyframes_json
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: missing (run `tomgs track` first)")
-    try:
-        d = json.loads(p.read_text())
+    def parse(d: dict) -> KeyframesDoc:
         others = d.get("other_keyframes")
         fc = d.get("frame_component")
-        doc = KeyframesDoc(
+        return KeyframesDoc(
             keyframes=[_keyframe(k) for k in d["keyframes"]],
             failures=[(int(r["first"]), int(r["last"]), str(r.get("reason", ""))) for r in d.get("failures", [])],
             restarts=[int(f) for f in d.get("restarts", [])],
@@ -121,6 +117,4 @@ def read_keyframes(ws: Workspace) -> KeyframesDoc:
             frame_component=None if fc is None else [int(c) for c in fc],
             other_keyframes=None if others is None else [_keyframe(k) for k in others],
             method=d.get("method"), method_reason=d.get("method_reason"))
-    except (KeyError, TypeError, ValueError, AttributeError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: malformed keyframes file ({e})") from e
-    return doc
+    return read_doc(ws.keyframes_json, "keyframes file", parse, missing="run `tomgs track` first")

@@ -18,8 +18,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tomgs_formats.fileio import read_doc
 from tomgs_formats.workspace import Workspace, write_text_atomic
-from tomgs_recon.errors import InputError
 
 
 @dataclass
@@ -38,15 +38,8 @@ def write_map_frames(ws: Workspace, doc: MapFrames) -> None:
 
 def read_map_frames(ws: Workspace) -> MapFrames | None:
     """The mapping views, or None when the map stage has not written them."""
-    p = ws.map_frames_json
-    if not p.exists():
-        return None
-    try:
-        d = json.loads(p.read_text())
-        return MapFrames([int(i) for i in d["frames"]], [int(i) for i in d.get("dropped", [])],
-                         [int(i) for i in d.get("support", [])])
-    except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: malformed mapping frame list ({e})") from e
+    return read_doc(ws.map_frames_json, "mapping frame list", lambda d: MapFrames(
+        [int(i) for i in d["frames"]], [int(i) for i in d.get("dropped", [])], [int(i) for i in d.get("support", [])]))
 
 
 @dataclass
@@ -81,15 +74,10 @@ def write_train_log(path: str | Path, log: TrainLog | dict) -> None:
 
 def read_train_log(ws: Workspace) -> TrainLog | None:
     """The map stage's train log, or None when the map stage has not written one."""
-    p = ws.train_log_json
-    if not p.exists():
-        return None
-    try:
-        d = json.loads(p.read_text())
+    def parse(d: dict) -> TrainLog:
         stage = {k: d.pop(k) for k in TrainLog.STAGE_KEYS if k in d}
         return TrainLog(d, **stage)
-    except (TypeError, AttributeError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: malformed train log ({e})") from e
+    return read_doc(ws.train_log_json, "train log", parse)
 
 
 def write_proxy_depth_meta(path: str | Path, prior_kind: str | None, fits: list[dict]) -> None:

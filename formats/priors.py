@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tomgs_formats.fileio import read_json
 from tomgs_formats.workspace import Workspace, atomic_file, frame_stem, write_text_atomic
 from tomgs_recon.errors import InputError, MissingWeightsError
 
@@ -201,10 +202,7 @@ def read_external_meta(folder: str | Path) -> dict | None:
     p = Path(folder) / EXTERNAL_META
     if not p.is_file():
         return None
-    try:
-        d = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: unreadable meta file ({e})") from e
+    d = read_json(p, "unreadable meta file")
     if not isinstance(d, dict):
         raise InputError(f"{p}: meta file must hold a JSON object")
     if "kind" in d and d["kind"] not in PRIOR_KINDS:
@@ -238,10 +236,7 @@ def read_priors_meta(ws: Workspace) -> dict | None:
     p = ws.priors_meta_json
     if not p.exists():
         return None
-    try:
-        d = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: unreadable priors meta ({e})") from e
+    d = read_json(p, "unreadable priors meta")
     if d.get("kind") not in PRIOR_KINDS or not isinstance(d.get("metric"), bool):
         raise InputError(f"{p}: priors meta lacks kind depth|disparity or boolean metric")
     return d

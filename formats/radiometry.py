@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tomgs_formats.fileio import read_npy
 from tomgs_formats.workspace import atomic_file, write_text_atomic
 from tomgs_recon.errors import InputError
 
@@ -67,10 +68,7 @@ def write_float_image(path: str | Path, arr: np.ndarray) -> None:
 
 def read_float_image(path: str | Path) -> np.ndarray:
     path = Path(path)
-    try:
-        a = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: not a float image ({e})") from e
+    a = read_npy(path, "not a float image")
     if a.ndim != 2 or not np.issubdtype(a.dtype, np.floating):
         raise InputError(f"{path}: expected a 2-D float array, got {a.dtype} {a.shape}")
     return a.astype(np.float32)

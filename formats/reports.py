@@ -12,8 +12,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from tomgs_formats.fileio import read_doc
 from tomgs_formats.workspace import EvalFolder, Workspace, write_text_atomic
-from tomgs_recon.errors import InputError, MissingArtifactError
 
 
 def write_enhance_report(path: str | Path, report: dict) -> None:
@@ -22,36 +22,17 @@ def write_enhance_report(path: str | Path, report: dict) -> None:
 
 def read_enhance_report(ws: Workspace) -> dict:
     """The report of ``tomgs enhance --report``; errors name the file when missing or malformed."""
-    p = ws.enhance_report_json
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: missing (run `tomgs enhance --report`)")
-    try:
-        rep = json.loads(p.read_text())
+    def parse(rep: dict) -> dict:
         if not isinstance(rep.get("methods"), dict):
             raise TypeError("no 'methods' object")
         return rep
-    except (TypeError, AttributeError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: malformed enhance report ({e})") from e
+    return read_doc(ws.enhance_report_json, "enhance report", parse, missing="run `tomgs enhance --report`")
 
 
 def write_metrics(out: EvalFolder, figures: dict, table_md: str) -> None:
     """``eval/metrics.json`` (every figure) and ``eval/metrics.md`` (the summary table)."""
     write_text_atomic(out.metrics_json, json.dumps(figures, indent=2))
     write_text_atomic(out.metrics_md, table_md)
-
-
-def read_metrics(ws: Workspace) -> dict:
-    """``WS/eval/metrics.json``; errors name the file when missing or malformed."""
-    p = ws.metrics_json
-    if not p.exists():
-        raise MissingArtifactError(f"{p}: missing (run `tomgs eval` first)")
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{p}: malformed metrics ({e})") from e
-    if not isinstance(d, dict):
-        raise InputError(f"{p}: metrics must be a JSON object")
-    return d
 
 
 def write_csv(path: str | Path, header: list[str], rows: list[list[str]]) -> None:

@@ -1,6 +1,7 @@
 """The room table of docs/ARCHITECTURE.md, checked on the code's imports (module level and inside
-functions alike): cores never import formats, rich, typer, the CLI or the stage runners; the CLI
-never imports a core; formats imports only the few tomgs_recon modules the table allows."""
+functions alike): cores never import formats, rich, typer, the CLI or the stage runners; stage
+runners import no UI library and read/write no file by hand (formats does); the CLI never imports a
+core; formats imports only the few tomgs_recon modules the table allows."""
 from __future__ import annotations
 
 import ast
@@ -38,6 +39,16 @@ def test_cores_import_no_files_ui_or_stages(core):
     forbidden = ("tomgs_formats", "tomgs_cli", "tomgs_recon.stages") + UI
     bad = {str(p.relative_to(ROOT)): _bad(_imports(p), forbidden) for p in _files(f"tomgs_recon/{core}")}
     assert not {k: v for k, v in bad.items() if v}
+
+
+def test_stage_runners_draw_and_print_nothing():
+    """Runners report progress and warnings through stages/progress.py callbacks; the CLI renders them."""
+    bad = {str(p.relative_to(ROOT)): _bad(_imports(p), UI) for p in _files("tomgs_recon/stages")}
+    assert not {k: v for k, v in bad.items() if v}
+    calls = {str(p.relative_to(ROOT)): [n.lineno for n in ast.walk(ast.parse(p.read_text()))
+                                        if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)
+                                        and n.func.id == "print"] for p in _files("tomgs_recon/stages")}
+    assert not {k: v for k, v in calls.items() if v}
 
 
 def test_cli_imports_no_core():

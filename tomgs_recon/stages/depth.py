@@ -24,8 +24,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from tomgs_formats.depthmaps import write_depth
 from tomgs_formats.frames import read_camera, read_enhanced, read_frames
@@ -39,8 +37,8 @@ from tomgs_recon.depth.base import LocalWeights, build_backend, resolve_model
 from tomgs_recon.depth.external import match_maps, prepare_map, resolve_kind, resolve_scale
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar
 
-_console = Console(stderr=True)
 
 
 @dataclass
@@ -103,9 +101,6 @@ def _load_frames(ws: Workspace):
     return frames, cam
 
 
-def _progress() -> Progress:
-    return Progress(TextColumn("[bold]depth[/bold] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeRemainingColumn(), console=_console, transient=True)
 
 
 def _map_stats(maps: list[np.ndarray]) -> dict:
@@ -123,8 +118,7 @@ def _run_network(ws: Workspace, cfg: DepthConfig, backend, frames, cam, out: Pat
     samples: list[np.ndarray] = []
     t_net = 0.0
     t0 = time.perf_counter()
-    with _progress() as prog:
-        task = prog.add_task(backend.info.model, total=n)
+    with progress_bar(f"depth {backend.info.model}") as bar:
         for s in range(0, n, bs):
             chunk = frames[s:s + bs]
             batch = np.stack([read_enhanced(ws, f.index, (cam.height, cam.width)) for f in chunk])
@@ -138,7 +132,7 @@ def _run_network(ws: Workspace, cfg: DepthConfig, backend, frames, cam, out: Pat
                 write_depth(out / f"{frame_stem(f.index)}.npy", m, preview=cfg.preview)
                 if len(samples) < 64:
                     samples.append(m)
-            prog.advance(task, len(chunk))
+            bar(s + len(chunk), n, "")
     info = backend.info
     meta = {"model": info.model, "model_id": info.model_id, "model_type": info.model_type,
             "kind": info.kind, "metric": bool(info.metric), "weights": info.weights,
@@ -167,9 +161,8 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
     resized_from: set[tuple[int, int]] = set()
     samples: list[np.ndarray] = []
     t0 = time.perf_counter()
-    with _progress() as prog:
-        task = prog.add_task(f"import {src.name}", total=len(frames))
-        for f, p in zip(frames, paths):
+    with progress_bar(f"depth import {src.name}") as bar:
+        for i, (f, p) in enumerate(zip(frames, paths)):
             raw = read_prior_map(p, scale)
             if raw.shape != (cam.height, cam.width):
                 check_prior_size(p, raw.shape, cam, cfg.resize_priors)
@@ -183,7 +176,7 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
             write_depth(out / f"{frame_stem(f.index)}.npy", m, preview=cfg.preview)
             if len(samples) < 64:
                 samples.append(m)
-            prog.advance(task)
+            bar(i + 1, len(frames), "")
     meta = {"model": "external", "model_id": str(src.resolve()), "model_type": "external", "kind": kind,
             "metric": bool(metric), "weights": str(src.resolve()), "weights_sha1": "", "frames": len(frames),
             "width": cam.width, "height": cam.height, "scale": scale,

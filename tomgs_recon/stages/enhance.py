@@ -27,8 +27,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.progress import Progress
 
 from tomgs_formats.frames import FLAG_DROPOUT, FLAG_FROZEN, FLAG_GAP_BEFORE, FrameRecord, read_frames, write_frames
 from tomgs_formats.images import read_image, write_png
@@ -41,8 +39,8 @@ from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_p
 from tomgs_recon.enhance.quality import contact_sheet, frame_figures, sequence_figures
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar
 
-_console = Console(stderr=True)
 
 
 @dataclass
@@ -186,9 +184,7 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
         conv_s = 0.0
         figs: list[dict] = []
         means: list[float] = []
-        with atomic_dir(ws.enhanced_dir) as tmp, Progress(console=_console, transient=True,
-                                                         disable=not _console.is_terminal) as bar:
-            task = bar.add_task(f"enhance ({cfg.method})", total=n)
+        with atomic_dir(ws.enhanced_dir) as tmp, progress_bar(f"enhance {cfg.method}") as bar:
             it = iter_enhance(raw, cfg.method, cfg.options(), skip=dead)
             for k, f in enumerate(frames):
                 raw[k]  # read outside the timed conversion
@@ -199,7 +195,7 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
                     figs.append(frame_figures(img))
                     means.append(float(img.mean()))
                 write_png(Path(tmp) / f"{frame_stem(f.index)}.png", to_three_channel(img) if cfg.three_channel else img)
-                bar.advance(task)
+                bar(k + 1, n, "")
             sheet = ws.enhance_report_sheet_png.relative_to(ws.enhanced_dir)
             report = _report(raw, cfg, Path(tmp) / sheet, str(sheet), dead) if cfg.report else None
             if report is not None:

@@ -26,8 +26,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from rich.console import Console
-from rich.progress import Progress
 
 from tomgs_formats import trajectory as traj_io
 from tomgs_formats.bags import find_bag
@@ -41,8 +39,8 @@ from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.enhance.dropout import dropout_reason
 from tomgs_recon.errors import InputError
 from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar, warn
 
-_console = Console(stderr=True)
 GT_NAMES = ("groundtruth.txt", "groundtruth.csv", "gt.txt", "poses_thermal.txt")  # + RRXIO *_gt.csv
 
 
@@ -131,7 +129,7 @@ def resolve_groundtruth(cfg: IngestConfig) -> Path | None:
 
 def _warn(msg: str, notes: list[str]) -> None:
     notes.append(msg)
-    _console.print(f"[yellow]warning:[/yellow] {msg}", highlight=False, soft_wrap=True)
+    warn(msg)
 
 
 def _resize(img: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np.ndarray:
@@ -231,9 +229,7 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
     dead: list[tuple[int, str, str]] = []   # (frame, source, reason) of dead frames
     first = (first_img.shape, first_img.dtype, first_src)
     t_gt = T_wc = None
-    with atomic_dir(ws.raw_dir) as tmp, Progress(console=_console, transient=True,
-                                                   disable=not _console.is_terminal) as bar:
-        task = bar.add_task("ingest", total=len(seq))
+    with atomic_dir(ws.raw_dir) as tmp, progress_bar("ingest") as bar:
         for i, (t, src, img) in enumerate(itertools.chain([head], frames)):
             _check_frame(i, t, src, img, first, records[-1].timestamp if records else None, seq.where)
             name = f"{frame_stem(i)}.png"
@@ -242,7 +238,7 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
             if why is not None:
                 dead.append((i, src, why))
             records.append(FrameRecord(i, name, float(t), src, [FLAG_DROPOUT] if why else []))
-            bar.advance(task)
+            bar(i + 1, len(seq), "")
         _check_dropout(records, dead, seq.where, notes)
         if gt is not None:
             t_gt, T_wc = gt

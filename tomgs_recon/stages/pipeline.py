@@ -18,6 +18,7 @@ from tomgs_formats.lock import workspace_lock
 from tomgs_formats.manifest import StageResult
 from tomgs_formats.outputs import check_workspace_root
 from tomgs_formats.workspace import Workspace
+from tomgs_recon.stages.progress import progress_bar
 
 STAGE_ORDER = ("ingest", "enhance", "depth", "track", "map", "render", "eval", "mesh")
 
@@ -88,28 +89,21 @@ def default_overrides(cfg: PipelineConfig) -> dict[str, dict]:
     return out
 
 
-def run_pipeline(ws: Workspace, cfg: PipelineConfig, console=None) -> list[StageResult]:
+def run_pipeline(ws: Workspace, cfg: PipelineConfig) -> list[StageResult]:
     """Run every stage in order; returns their results (skipped ones included)."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
     check_workspace_root(ws.root)  # before the lock file makes a new folder non-empty
     stages = [s for s in STAGE_ORDER if s != "mesh" or cfg.mesh]
     over = default_overrides(cfg)
     results: list[StageResult] = []
-    with workspace_lock(ws.root, "run"), \
-            Progress(TextColumn("[bold]tomgs run[/bold] {task.description}"), BarColumn(),
-                  TextColumn("{task.completed}/{task.total} stages"), TimeElapsedColumn(),
-                  console=console, transient=False) as prog:
-        task = prog.add_task("", total=len(stages))
-        for name in stages:
-            prog.update(task, description=name)
+    with workspace_lock(ws.root, "run"), progress_bar("tomgs run") as bar:
+        for k, name in enumerate(stages):
+            bar(k, len(stages), name)
             scfg = make_config(name, **over.get(name, {}))
             t0 = time.perf_counter()
             res = stage_module(name).run(ws, scfg, force=cfg.force)
             res.seconds = res.seconds or (time.perf_counter() - t0)
             results.append(res)
-            prog.advance(task)
-        prog.update(task, description="done")
+        bar(len(stages), len(stages), "done")
     return results
 
 

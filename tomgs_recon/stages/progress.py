@@ -1,33 +1,51 @@
-"""The progress display of the stage runners: cores report through a plain callback, this draws it.
+"""Progress and warnings of the stage runners, as callbacks: runners never draw or print.
 
 Cores take ``progress: Callable[[int, int, str], None] | None`` and call it with (units done,
 units planned, a short status such as the Gaussian count); they never import rich. A stage runner
-opens :func:`progress_bar` and hands the callback to the core.
+opens :func:`progress_bar` and hands the callback to the core; warnings go to :func:`warn` (the
+``tomgs`` logger). What the user sees is decided by the front end: the CLI installs one renderer
+with :func:`set_renderer` (``tomgs_cli.progress``) and a logging handler for the warnings; without
+one (library use, tests) the bars are silent.
 """
 from __future__ import annotations
 
 import contextlib
+import logging
 from typing import Callable, Iterator
 
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
 ProgressFn = Callable[[int, int, str], None]
-_console = Console(stderr=True)
+Renderer = Callable[[str], "tuple[ProgressFn, Callable[[], None]]"]
+"""``renderer(label) -> (update(done, total, info), close())``: opens one bar."""
+
+_renderer: Renderer | None = None
+_log = logging.getLogger("tomgs")
+
+
+def set_renderer(renderer: Renderer | None) -> Renderer | None:
+    """Install the function that opens a progress bar (None: no bars); returns the previous one."""
+    global _renderer
+    prev, _renderer = _renderer, renderer
+    return prev
+
+
+def _quiet(done: int, total: int, info: str = "") -> None:
+    return None
 
 
 @contextlib.contextmanager
-def progress_bar(label: str, enabled: bool = True) -> Iterator[ProgressFn | None]:
-    """Yield a progress callback drawing one bar ``label  ███  done/total  status  elapsed  eta``
-    on stderr (None when ``enabled`` is false: the core then reports nothing)."""
-    if not enabled:
-        yield None
+def progress_bar(label: str, enabled: bool = True) -> Iterator[ProgressFn]:
+    """Yield a progress callback ``update(done, total, info="")`` for one bar named ``label``,
+    drawn by the installed renderer (a no-op when none is installed or ``enabled`` is false)."""
+    if not enabled or _renderer is None:
+        yield _quiet
         return
-    with Progress(TextColumn(f"[bold]{label}[/bold]"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                  console=_console, transient=False) as prog:
-        task = prog.add_task(label, total=None, info="")
-
-        def update(done: int, total: int, info: str = "") -> None:
-            prog.update(task, completed=done, total=total, info=info)
+    update, close = _renderer(label)
+    try:
         yield update
+    finally:
+        close()
+
+
+def warn(message: str) -> None:
+    """Report a warning to the user (the CLI prints ``warning: <message>``)."""
+    _log.warning(message)

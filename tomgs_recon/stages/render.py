@@ -46,6 +46,7 @@ from tomgs_recon.mapping.appearance import apply_appearance, apply_sensor_field,
 from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
 from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar
 
 
 RENDER_MARKER = ".tomgs-render.json"  # marks a --out folder that tomgs render wrote
@@ -196,8 +197,6 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: float) -> None:
 
 
 def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
-    from rich.progress import Progress
-
     cfg.check()
     custom = Path(cfg.poses) if cfg.poses else None
     out_dir = Path(cfg.out) if cfg.out else (ws.renders_custom_dir if custom else ws.renders_dir)
@@ -247,20 +246,20 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
             return {"views": len(stems), "gaussians": int(splats["means"].shape[0]), "target": target,
                     "appearance": app is not None and cfg.appearance, "calibrated": rad.calibrated,
                     "ms_per_view": 1000.0 * dt / max(1, len(stems)), "out": str(out_dir)}
-        with atomic_dir(out_dir) as tmp, Progress(transient=True) as prog:
-            task = prog.add_task("render", total=len(stems))
+        with atomic_dir(out_dir) as tmp, progress_bar("render") as bar:
             dst = RenderFolder(tmp)
             dst.depth_dir.mkdir()
             if cfg.out:
                 write_marker(tmp, RENDER_MARKER, {"kind": "render", "workspace": str(ws.root.resolve())})
             if grids is not None:
                 dst.canonical_dir.mkdir()
-            for stem, (g, d, a, c) in zip(stems, render_views(splats, T_cw, cam, backend, cfg.bg, grids)):
+            for k, (stem, (g, d, a, c)) in enumerate(zip(stems, render_views(splats, T_cw, cam, backend, cfg.bg,
+                                                                                grids))):
                 write_png(dst.view(stem), g)
                 if c is not None:
                     write_png(dst.canonical(stem), c)
                 write_depth(dst.depth(stem), np.where(a > 0.5, d, 0.0))
-                prog.advance(task)
+                bar(k + 1, len(stems), "")
             if cfg.video:
                 _, T_all = load_trajectory(ws)
                 posed = [i for i in range(len(T_all)) if np.isfinite(T_all[i]).all()]  # SfM may leave some out

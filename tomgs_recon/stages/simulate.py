@@ -21,7 +21,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from tomgs_formats.calibration import Calibration, write_calibration
 from tomgs_formats.depthmaps import write_depth
@@ -36,6 +35,7 @@ from tomgs_recon.errors import InputError
 from tomgs_recon.simulate import SimConfig, SimSequence, simulate_sequence
 from tomgs_recon.simulate.sensor import SensorConfig
 from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar
 
 PRIOR_FORMATS = ("npy", "png16")
 PNG16_LEVELS = 2000.0   # png16 priors: stored value of the largest disparity is at most this
@@ -70,11 +70,6 @@ def png16_scale(max_value: float, levels: float = PNG16_LEVELS) -> float:
     return float(max(c for c in cands if c <= target))
 
 
-def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeRemainingColumn(), transient=True)
-
-
 def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = False) -> StageResult:
     """Simulate ``cfg.sim`` and write the sequence folder ``out_dir`` atomically (a bare
     :class:`SimConfig` is accepted and written with the default file options)."""
@@ -95,10 +90,9 @@ def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = Fals
             raise InputError(f"{out}: folder exists and is not a simulated sequence (no {SIM_MARKER}); "
                              "choose a new OUT")
     t0 = time.perf_counter()
-    with _progress() as prog:
-        task = prog.add_task("simulate: render", total=cfg.sim.frames)
+    with progress_bar("simulate render") as bar:
         sim = replace(cfg.sim, keep_temperature=True) if cfg.temperature else cfg.sim
-        seq = simulate_sequence(sim, progress=lambda i: prog.update(task, completed=i + 1))
+        seq = simulate_sequence(sim, progress=lambda i: bar(i + 1, cfg.sim.frames, ""))
     t_render = time.perf_counter() - t0
     with atomic_dir(out) as tmp:
         write_sequence(tmp, seq, cfg)
@@ -134,8 +128,7 @@ def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
     n = len(seq.raw)
     cam = seq.camera
     scale = png16_scale(float(seq.prior_disp.max())) if cfg.prior_format == "png16" else None
-    with _progress() as prog:
-        task = prog.add_task("simulate: write", total=n)
+    with progress_bar("simulate write") as bar:
         for i in range(n):
             stem = frame_stem(i)
             write_png(root / "thermal" / f"{stem}.png", seq.raw[i])
@@ -148,7 +141,7 @@ def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
             else:
                 q = np.clip(np.rint(seq.prior_disp[i] * scale), 1, 65535).astype(np.uint16)
                 write_png(root / "prior" / f"{stem}.png", q)
-            prog.update(task, completed=i + 1)
+            bar(i + 1, n, "")
     meta = {"model": "simulated", "kind": "disparity", "metric": False, "format": cfg.prior_format,
             "weights_sha1": None,
             "note": "simulated relative-depth network: per-frame affine (scale, shift) of blurred, noisy "

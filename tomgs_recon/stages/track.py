@@ -31,7 +31,6 @@ import logging
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tomgs_formats.colmap import write_colmap_model
 from tomgs_formats.depthmaps import write_depth
@@ -47,6 +46,7 @@ from tomgs_recon.tracking.sfm import MethodChoice, SfmConfig
 from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
 from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_images
 from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar, warn
 
 
 @dataclass
@@ -177,13 +177,11 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
         prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.tracker.use_prior else None
         ts = np.array([f.timestamp for f in frames])
         frozen = np.array([f.no_info for f in frames])  # frozen or dropout: interpolated only
-        with Progress(TextColumn("track {task.fields[phase]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TimeElapsedColumn(), transient=True) as prog:
-            task = prog.add_task("track", total=len(frames), phase="frontend")
+        with progress_bar("track") as bar:
             seen = images if cfg.tracking_image == "enhanced" else \
                 tracking_frames(ws, frames, cfg, mask, images.shape[1:])
             res = track_sequence(seen, camera, ts, frozen, prior, mask, cfg.tracker,
-                                 progress=lambda ph, i, n: prog.update(task, completed=i, phase=ph))
+                                 progress=lambda ph, i, n: bar(i, n, ph))
         names = [f"{frame_stem(f.index)}.png" for f in frames]
         n = len(frames)
         fcomp = np.zeros(n, np.int64) if res.frame_component is None else res.frame_component
@@ -223,23 +221,16 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
         figs = dict(res.figures)
         figs["points3D"] = int(len(xyz))
         if res.failures:
-            from rich.console import Console
-            console = Console(stderr=True)
             for a, b, r in res.failures:
-                console.print(f"[yellow]track: tracking failure in frames {a}-{b}: {r} "
-                              "(poses there are interpolated)[/yellow]", highlight=False)
+                warn(f"track: tracking failure in frames {a}-{b}: {r} (poses there are interpolated)")
             for ln in res.figures.get("links", []):
-                console.print(f"[yellow]track: the segment restarted before frame {ln['frame']} was "
-                              f"relocalised against keyframe {ln['to_frame']} ({ln['inliers']} PnP inliers) "
-                              "and optimised with the earlier frames[/yellow]", highlight=False)
+                warn(f"track: the segment restarted before frame {ln['frame']} was relocalised against "
+                     f"keyframe {ln['to_frame']} ({ln['inliers']} PnP inliers) and optimised with the earlier frames")
         if n_comp > 1:
-            from rich.console import Console
-            Console(stderr=True).print(
-                f"[yellow]track: the sequence splits into {n_comp} components that could not be "
-                f"linked; trajectory.txt and sparse/0 hold the main one ({comps[0]['frames']} of {n} "
-                "frames), the others are in " + ", ".join(c["trajectory"] for c in comps[1:])
-                + " (each with its own origin and scale); "
-                f"{int((fcomp < 0).sum())} frames between them are not posed[/yellow]", highlight=False)
+            warn(f"track: the sequence splits into {n_comp} components that could not be linked; "
+                 f"trajectory.txt and sparse/0 hold the main one ({comps[0]['frames']} of {n} frames), the others "
+                 "are in " + ", ".join(c["trajectory"] for c in comps[1:]) + " (each with its own origin and "
+                 f"scale); {int((fcomp < 0).sum())} frames between them are not posed")
         return figs
 
     return run_stage(ws, "track", asdict(cfg), inputs=inputs, outputs=outputs, work=work, force=force)
