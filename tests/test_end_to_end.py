@@ -145,7 +145,8 @@ def test_export_ply_passes_supersplat_rules(done_ws, tmp_path):
         assert len(info["props"]) == nprops + len(extra) and sorted(info["props"][nprops:]) == extra
         assert info["n"] == PlyData.read(str(p))["vertex"].count == len(graphdeco_style_load(p, sh)["xyz"])
     r = CliRunner().invoke(app, ["export", str(done_ws.root), "traj", str(tmp_path / "t.kitti"), "--format", "kitti"])
-    assert r.exit_code == 0 and np.loadtxt(tmp_path / "t.kitti").shape == (36, 12)
+    assert r.exit_code == 0, r.output
+    assert np.loadtxt(tmp_path / "t.kitti").shape == (36, 12)
 
 
 def test_killed_mapping_resumes_and_completes(done_ws, tmp_path):

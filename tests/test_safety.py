@@ -347,8 +347,7 @@ def test_unexpected_failure_is_one_line_and_debug_shows_traceback(ws_copy, monke
 
     def broken(ws, cfg):
         raise ZeroDivisionError("boom")
-    monkeypatch.setattr(export, "export_traj", broken)
-    monkeypatch.setitem(export.run.__globals__, "export_traj", broken)
+    monkeypatch.setattr(export, "export_traj", broken)   # run() looks it up in the module at call time
     line = one_error_line(cli("export", ws_copy.root, "traj", ws_copy.root.parent / "t.txt"))
     assert "ZeroDivisionError: boom" in line and "--debug" in line
     r = cli("--debug", "export", ws_copy.root, "traj", ws_copy.root.parent / "t.txt")
