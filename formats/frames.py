@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -125,14 +126,20 @@ def read_camera_original(ws: Workspace) -> dict:
     return read_json(ws.camera_json, "malformed camera file").get("original", {})
 
 
-def read_raw(ws: Workspace, record: FrameRecord) -> np.ndarray:
-    """The ingested raw frame of ``record`` (2-D uint16 or uint8) from ``WS/raw``, by index or,
-    failing that, by its recorded name."""
+def raw_path(ws: Workspace, record: FrameRecord) -> Path:
+    """The file of ``record``'s ingested raw frame in ``WS/raw``: by index or, failing that, by its
+    recorded name; ``MissingArtifactError`` when neither exists."""
     p = ws.raw_frame(record.index)
     if not p.exists() and record.name and (ws.raw_dir / record.name).exists():
         p = ws.raw_dir / record.name
     if not p.exists():
         raise MissingArtifactError(f"{p}: raw frame {record.index} missing (rerun `tomgs ingest`)")
+    return p
+
+
+def read_raw(ws: Workspace, record: FrameRecord) -> np.ndarray:
+    """The ingested raw frame of ``record`` (2-D uint16 or uint8, :func:`raw_path`)."""
+    p = raw_path(ws, record)
     im = read_image(p)
     if im.ndim != 2:
         raise InputError(f"{p}: raw frames must be single-channel, got shape {im.shape}")

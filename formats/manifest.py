@@ -35,7 +35,6 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
-FINGERPRINT_CACHE = ".tomgs-fingerprints.json"
 
 
 class FingerprintCache:
@@ -218,7 +217,7 @@ def run_stage(
     outputs = [Path(p) for p in outputs]
     with workspace_lock(ws.root, name):
         clean_stale_tmp(ws.root)
-        cache = FingerprintCache(ws.root / FINGERPRINT_CACHE)
+        cache = FingerprintCache(ws.fingerprint_cache_json)
         in_fp = {_rel(ws, p): fingerprint_path(p, cache) for p in inputs}
         fp = stage_fingerprint(params, in_fp)
         man = Manifest(ws)

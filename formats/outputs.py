@@ -19,6 +19,7 @@ import json
 import os
 from pathlib import Path
 
+from tomgs_formats.workspace import FINGERPRINT_CACHE
 from tomgs_recon.errors import InputError
 
 WORKSPACE_MARKERS = ("manifest.json", "frames.json")
@@ -29,7 +30,7 @@ WORKSPACE_ENTRIES = ("frames.json", "camera.json", "raw", "mask.png", "manifest.
                      "renders_custom")
 SIGNATURE = b"written by tomgs"  # in the header line of the TUM files tomgs writes (PLY headers stay
 # exactly graphdeco's, which strict loaders expect, so an existing PLY needs --overwrite)
-_HOUSEKEEPING = (".tomgs.lock", ".tomgs.lock.json", ".tomgs-fingerprints.json")
+_HOUSEKEEPING = (".tomgs.lock", ".tomgs.lock.json", FINGERPRINT_CACHE)
 
 
 def is_workspace(path: str | os.PathLike) -> bool:

@@ -34,6 +34,7 @@ from typing import Iterator
 import numpy as np
 
 FRAME_NAME_DIGITS = 6
+FINGERPRINT_CACHE = ".tomgs-fingerprints.json"
 
 
 def frame_stem(index: int) -> str:
@@ -165,6 +166,11 @@ class Workspace:
     @property
     def manifest_json(self) -> Path:
         return self.root / "manifest.json"
+
+    @property
+    def fingerprint_cache_json(self) -> Path:
+        """Content fingerprints of the inputs, keyed by size, mtime and inode (``tomgs_formats.manifest``)."""
+        return self.root / FINGERPRINT_CACHE
 
     @property
     def gt_trajectory(self) -> Path:

@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tomgs_formats.frames import FLAG_DROPOUT, FLAG_FROZEN, FLAG_GAP_BEFORE, FrameRecord, read_frames, write_frames
+from tomgs_formats.frames import (FLAG_DROPOUT, FLAG_FROZEN, FLAG_GAP_BEFORE, FrameRecord, raw_path, read_frames,
+                                  write_frames)
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.reports import write_enhance_report
@@ -100,15 +101,7 @@ class RawFrames:
 
 
 def _raw_paths(ws: Workspace, frames: list[FrameRecord]) -> list[Path]:
-    paths = []
-    for f in frames:
-        p = ws.raw_frame(f.index)
-        if not p.exists() and f.name and (ws.raw_dir / f.name).exists():
-            p = ws.raw_dir / f.name
-        if not p.exists():
-            raise MissingArtifactError(f"{p}: raw frame {f.index} missing (rerun `tomgs ingest`)")
-        paths.append(p)
-    return paths
+    return [raw_path(ws, f) for f in frames]
 
 
 def _frames_digest(frames: list[FrameRecord]) -> str:

@@ -47,7 +47,7 @@ from tomgs_formats.frames import read_camera, read_enhanced, read_frames, read_r
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.keyframes import read_keyframes
 from tomgs_formats.mapdocs import MapFrames, TrainLog, write_map_frames, write_proxy_depth_meta, write_train_log
-from tomgs_formats.manifest import (FINGERPRINT_CACHE, FingerprintCache, StageResult, fingerprint_path,
+from tomgs_formats.manifest import (FingerprintCache, StageResult, fingerprint_path,
                                    run_stage, stage_fingerprint)
 from tomgs_formats.priors import read_priors_meta
 from tomgs_formats.radiometry import write_float_image, write_radiometry
@@ -287,7 +287,7 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         # --- mapping with resume ------------------------------------------------------------
         ws.map_dir.mkdir(parents=True, exist_ok=True)
         clean_stale_tmp(ws.map_dir)
-        cache = FingerprintCache(ws.root / FINGERPRINT_CACHE)   # run_stage just hashed these inputs
+        cache = FingerprintCache(ws.fingerprint_cache_json)   # run_stage just hashed these inputs
         key = stage_fingerprint(params, {str(p): fingerprint_path(p, cache) for p in inputs})
         resume = None
         ck = ws.map_checkpoint
