@@ -350,8 +350,9 @@ class Workspace:
     def enhanced_frame(self, index: int) -> Path:
         return self.enhanced_dir / f"{frame_stem(index)}.png"
 
-    def prior_frame(self, index: int) -> Path:
-        return self.priors_dir / f"{frame_stem(index)}.npy"
+    def prior_frame(self, index: int, folder: Path | None = None) -> Path:
+        """Frame ``index``'s depth prior in ``priors/`` (or ``folder``, a temporary one)."""
+        return Path(folder or self.priors_dir) / f"{frame_stem(index)}.npy"
 
 
 # ------------------------------------------------------------------------------------------

@@ -129,7 +129,7 @@ def _run_network(ws: Workspace, cfg: DepthConfig, backend, frames, cam, out: Pat
                 raise InputError(f"{backend.info.model}: bad prediction for frames {chunk[0].index}.."
                                  f"{chunk[-1].index} (shape {maps.shape}, finite {np.isfinite(maps).all()})")
             for f, m in zip(chunk, maps):
-                write_depth(out / f"{frame_stem(f.index)}.npy", m, preview=cfg.preview)
+                write_depth(ws.prior_frame(f.index, out), m, preview=cfg.preview)
                 if len(samples) < 64:
                     samples.append(m)
             bar(s + len(chunk), n, "")
@@ -139,7 +139,7 @@ def _run_network(ws: Workspace, cfg: DepthConfig, backend, frames, cam, out: Pat
             "weights_sha1": info.weights_sha1, "frames": n, "width": cam.width, "height": cam.height,
             "input_size": list(info.input_size) if info.input_size else None, "device": cfg.device,
             "stems": [frame_stem(f.index) for f in frames], **({"extra": info.extra} if info.extra else {})}
-    write_priors_meta(out / "meta.json", meta)
+    write_priors_meta(out / ws.priors_meta_json.name, meta)
     total = time.perf_counter() - t0
     return {"model": info.model, "kind": info.kind, "metric": bool(info.metric), "frames": n,
             "frames_per_s": round(n / max(t_net, 1e-9), 3), "total_frames_per_s": round(n / max(total, 1e-9), 3),
@@ -173,7 +173,7 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
                 resized_from.add(raw.shape)
             m, bad = prepare_map(raw, cam.width, cam.height)
             n_bad += bad
-            write_depth(out / f"{frame_stem(f.index)}.npy", m, preview=cfg.preview)
+            write_depth(ws.prior_frame(f.index, out), m, preview=cfg.preview)
             if len(samples) < 64:
                 samples.append(m)
             bar(i + 1, len(frames), "")
@@ -182,7 +182,7 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
             "width": cam.width, "height": cam.height, "scale": scale,
             "resized_from": sorted([list(s) for s in resized_from]),
             "sources": [p.name for p in paths], "stems": [frame_stem(f.index) for f in frames]}
-    write_priors_meta(out / "meta.json", meta)
+    write_priors_meta(out / ws.priors_meta_json.name, meta)
     dt = time.perf_counter() - t0
     return {"model": "external", "kind": kind, "metric": bool(metric), "frames": len(frames),
             "frames_per_s": round(len(frames) / max(dt, 1e-9), 3), "invalid_input_px": n_bad,

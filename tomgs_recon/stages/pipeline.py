@@ -12,11 +12,11 @@ import importlib
 import time
 import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from tomgs_formats.lock import workspace_lock
 from tomgs_formats.manifest import StageResult
 from tomgs_formats.outputs import check_workspace_root
+from tomgs_formats.sequence import SequenceFolder
 from tomgs_formats.workspace import Workspace
 from tomgs_recon.stages.progress import progress_bar
 
@@ -76,7 +76,7 @@ def default_overrides(cfg: PipelineConfig) -> dict[str, dict]:
     out: dict[str, dict] = {s: {} for s in STAGE_ORDER}
     out["ingest"]["input"] = cfg.input
     model = cfg.depth_model
-    prior_dir = Path(cfg.input) / "prior"
+    prior_dir = SequenceFolder(cfg.input).prior_dir
     if model == "auto":
         model = "external" if prior_dir.is_dir() else "none"
     out["depth"]["model"] = model
