@@ -100,6 +100,17 @@ def test_artifacts_are_read_and_written_only_through_formats(folder):
     assert not {k: v for k, v in bad.items() if v}
 
 
+# pycolmap's pipeline reads files, so SfM passes the frames through a private temporary folder
+# (docs/ARCHITECTURE.md, "SfM and self-calibration": the one exception)
+CORE_FILE_IO_EXCEPTIONS = {"tomgs_recon/tracking/sfm.py"}
+
+
+@pytest.mark.parametrize("core", CORES)
+def test_cores_read_and_write_no_files(core):
+    bad = {str(p.relative_to(ROOT)): _file_io(p) for p in _files(f"tomgs_recon/{core}")}
+    assert not {k: v for k, v in bad.items() if v and k not in CORE_FILE_IO_EXCEPTIONS}
+
+
 def test_file_io_checker_sees_hand_written_reads(tmp_path):
     f = tmp_path / "m.py"
     f.write_text("import json\ndef g(p):\n    d = json.loads(p.read_text())\n    open(p)\n")
