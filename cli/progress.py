@@ -6,7 +6,7 @@ the renderer the CLI installs for them. Bars opened while another is running (a 
 """
 from __future__ import annotations
 
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from tomgs_cli.common import console
 from tomgs_recon.stages.progress import set_renderer
@@ -19,7 +19,7 @@ def _bar(label: str):
     global _live, _open
     if _live is None:
         _live = Progress(TextColumn("[bold]{task.fields[label]}[/bold]"), BarColumn(),
-                         TextColumn("{task.completed}/{task.total}"), TextColumn("{task.fields[info]}"),
+                         MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                          TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
                          disable=not console.is_terminal)
         _live.start()
