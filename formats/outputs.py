@@ -19,6 +19,7 @@ import json
 import os
 from pathlib import Path
 
+from tomgs_formats.workspace import FINGERPRINT_CACHE
 from tomgs_recon.errors import InputError
 
 WORKSPACE_MARKERS = ("manifest.json", "frames.json")
@@ -29,7 +30,7 @@ WORKSPACE_ENTRIES = ("frames.json", "camera.json", "raw", "mask.png", "manifest.
                      "renders_custom")
 SIGNATURE = b"written by tomgs"  # in the header line of the TUM files tomgs writes (PLY headers stay
 # exactly graphdeco's, which strict loaders expect, so an existing PLY needs --overwrite)
-_HOUSEKEEPING = (".tomgs.lock", ".tomgs.lock.json", ".tomgs-fingerprints.json")
+_HOUSEKEEPING = (".tomgs.lock", ".tomgs.lock.json", FINGERPRINT_CACHE)
 
 
 def is_workspace(path: str | os.PathLike) -> bool:
@@ -123,6 +124,18 @@ def written_by_tomgs(path: Path) -> bool:
 def write_marker(folder: str | os.PathLike, marker: str, info: dict) -> None:
     """Record in ``folder`` that tomgs wrote it (what and from where)."""
     (Path(folder) / marker).write_text(json.dumps(info, indent=1, default=str) + "\n")
+
+
+def read_marker(folder: str | os.PathLike, marker: str) -> dict | None:
+    """What :func:`write_marker` recorded in ``folder`` (``{}`` when unreadable), or None when absent."""
+    p = Path(folder) / marker
+    if not p.is_file():
+        return None
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+    return d if isinstance(d, dict) else {}
 
 
 def check_workspace_root(root: str | os.PathLike) -> None:

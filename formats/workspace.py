@@ -31,12 +31,110 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
+
 FRAME_NAME_DIGITS = 6
+FINGERPRINT_CACHE = ".tomgs-fingerprints.json"
 
 
 def frame_stem(index: int) -> str:
     """File stem of frame ``index`` in every per-frame folder (``000042``)."""
     return f"{index:0{FRAME_NAME_DIGITS}d}"
+
+
+def _stem(view: int | str) -> str:
+    return frame_stem(view) if isinstance(view, (int, np.integer)) else str(view)
+
+
+@dataclass(frozen=True)
+class RenderFolder:
+    """Layout of a render folder (``WS/renders``, ``WS/renders_custom`` or ``tomgs render --out DIR``,
+    or the temporary folder that becomes one). Views are frame indices or file stems."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    def view(self, view: int | str) -> Path:
+        """The 8-bit render (``NNNNNN.png``)."""
+        return self.root / f"{_stem(view)}.png"
+
+    @property
+    def canonical_dir(self) -> Path:
+        """The map alone, without the per-frame appearance."""
+        return self.root / "canonical"
+
+    def canonical(self, view: int | str) -> Path:
+        return self.canonical_dir / f"{_stem(view)}.png"
+
+    @property
+    def depth_dir(self) -> Path:
+        return self.root / "depth"
+
+    def depth(self, view: int | str) -> Path:
+        return self.depth_dir / f"{_stem(view)}.npy"
+
+    @property
+    def radiometric_dir(self) -> Path:
+        """Radiometric renders: 16-bit counts, ``_kelvin.npy`` when calibrated, ``preview/``."""
+        return self.root / "radiometric"
+
+    def radiometric(self, view: int | str) -> Path:
+        return self.radiometric_dir / f"{_stem(view)}.png"
+
+    def kelvin(self, view: int | str) -> Path:
+        return self.radiometric_dir / f"{_stem(view)}_kelvin.npy"
+
+    @property
+    def preview_dir(self) -> Path:
+        return self.radiometric_dir / "preview"
+
+    def preview(self, view: int | str) -> Path:
+        return self.preview_dir / f"{_stem(view)}.png"
+
+    @property
+    def flythrough_mp4(self) -> Path:
+        return self.root / "flythrough.mp4"
+
+
+@dataclass(frozen=True)
+class EvalFolder:
+    """Layout of ``WS/eval`` (or the temporary folder that becomes it)."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def metrics_json(self) -> Path:
+        return self.root / "metrics.json"
+
+    @property
+    def metrics_md(self) -> Path:
+        return self.root / "metrics.md"
+
+    @property
+    def per_frame_csv(self) -> Path:
+        """Per held-out view: psnr, ssim, ... (one row per render)."""
+        return self.root / "per_frame.csv"
+
+    @property
+    def contact_sheet_png(self) -> Path:
+        return self.root / "contact_sheet.png"
+
+    @property
+    def ate_per_frame_csv(self) -> Path:
+        return self.root / "ate_per_frame.csv"
+
+    @property
+    def trajectory_top_png(self) -> Path:
+        return self.root / "trajectory_top.png"
+
+    @property
+    def ate_over_time_png(self) -> Path:
+        return self.root / "ate_over_time.png"
 
 
 @dataclass(frozen=True)
@@ -70,6 +168,11 @@ class Workspace:
         return self.root / "manifest.json"
 
     @property
+    def fingerprint_cache_json(self) -> Path:
+        """Content fingerprints of the inputs, keyed by size, mtime and inode (``tomgs_formats.manifest``)."""
+        return self.root / FINGERPRINT_CACHE
+
+    @property
     def gt_trajectory(self) -> Path:
         """Ground truth copied in by ingest/simulate when the input carries one (TUM)."""
         return self.root / "groundtruth.txt"
@@ -82,6 +185,11 @@ class Workspace:
     @property
     def enhance_report_json(self) -> Path:
         return self.enhanced_dir / "report.json"
+
+    @property
+    def enhance_report_sheet_png(self) -> Path:
+        """The report's contact sheet (in a subfolder, so ``enhanced/*.png`` are frames only)."""
+        return self.enhanced_dir / "report" / "contact_sheet.png"
 
     # --- depth ----------------------------------------------------------------------------
     @property
@@ -123,10 +231,30 @@ class Workspace:
     def tracking_depth_dir(self) -> Path:
         return self.tracking_dir / "depth"
 
+    def tracking_depth(self, index: int, folder: Path | None = None) -> Path:
+        """Keyframe ``index``'s z-depth (``.npy``) in ``tracking/depth/`` (or ``folder``, a temporary one)."""
+        return Path(folder or self.tracking_depth_dir) / f"{frame_stem(index)}.npy"
+
+    def tracking_valid(self, index: int, folder: Path | None = None) -> Path:
+        """Keyframe ``index``'s multi-view-consistency mask (PNG, 255 = consistent)."""
+        return Path(folder or self.tracking_depth_dir) / f"{frame_stem(index)}_valid.png"
+
     # --- map ------------------------------------------------------------------------------
     @property
     def proxy_depth_dir(self) -> Path:
         return self.root / "proxy_depth"
+
+    @property
+    def proxy_depth_meta_json(self) -> Path:
+        """The per-keyframe prior fits of the proxy depth (``tomgs_formats.mapdocs``)."""
+        return self.proxy_depth_dir / "meta.json"
+
+    def proxy_depth(self, index: int, folder: Path | None = None) -> Path:
+        """Keyframe ``index``'s proxy depth (``.npy``) in ``proxy_depth/`` (or ``folder``)."""
+        return Path(folder or self.proxy_depth_dir) / f"{frame_stem(index)}.npy"
+
+    def proxy_valid(self, index: int, folder: Path | None = None) -> Path:
+        return Path(folder or self.proxy_depth_dir) / f"{frame_stem(index)}_valid.png"
 
     @property
     def map_dir(self) -> Path:
@@ -157,7 +285,7 @@ class Workspace:
 
     @property
     def renders_radiometric_dir(self) -> Path:
-        return self.renders_dir / "radiometric"
+        return self.renders.radiometric_dir
 
     @property
     def map_frames_json(self) -> Path:
@@ -178,16 +306,29 @@ class Workspace:
         return self.root / "renders"
 
     @property
+    def renders(self) -> RenderFolder:
+        return RenderFolder(self.renders_dir)
+
+    @property
+    def renders_custom_dir(self) -> Path:
+        """Renders at poses from a file (``tomgs render --poses``)."""
+        return self.root / "renders_custom"
+
+    @property
     def renders_depth_dir(self) -> Path:
-        return self.renders_dir / "depth"
+        return self.renders.depth_dir
 
     @property
     def eval_dir(self) -> Path:
         return self.root / "eval"
 
     @property
+    def eval(self) -> EvalFolder:
+        return EvalFolder(self.eval_dir)
+
+    @property
     def metrics_json(self) -> Path:
-        return self.eval_dir / "metrics.json"
+        return self.eval.metrics_json
 
     @property
     def mesh_dir(self) -> Path:
@@ -197,6 +338,11 @@ class Workspace:
     def mesh_ply(self) -> Path:
         return self.mesh_dir / "mesh.ply"
 
+    @property
+    def mesh_poisson_ply(self) -> Path:
+        """Screened-Poisson surface from the Gaussian centres (``tomgs mesh --poisson``)."""
+        return self.mesh_dir / "mesh_poisson.ply"
+
     # --- per-frame helpers ----------------------------------------------------------------
     def raw_frame(self, index: int) -> Path:
         return self.raw_dir / f"{frame_stem(index)}.png"
@@ -204,8 +350,9 @@ class Workspace:
     def enhanced_frame(self, index: int) -> Path:
         return self.enhanced_dir / f"{frame_stem(index)}.png"
 
-    def prior_frame(self, index: int) -> Path:
-        return self.priors_dir / f"{frame_stem(index)}.npy"
+    def prior_frame(self, index: int, folder: Path | None = None) -> Path:
+        """Frame ``index``'s depth prior in ``priors/`` (or ``folder``, a temporary one)."""
+        return Path(folder or self.priors_dir) / f"{frame_stem(index)}.npy"
 
 
 # ------------------------------------------------------------------------------------------

@@ -24,11 +24,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from tomgs_formats.depthmaps import write_depth
-from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.frames import read_camera, read_enhanced, read_frames
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.priors import (EXTERNAL_META, files_sha1, find_hf_snapshot, hf_weight_files, list_prior_maps,
                                   read_external_meta, read_hf_config, read_prior_map, resolve_hf_weights,
@@ -38,9 +36,9 @@ from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.depth.base import LocalWeights, build_backend, resolve_model
 from tomgs_recon.depth.external import match_maps, prepare_map, resolve_kind, resolve_scale
 from tomgs_recon.errors import InputError, MissingArtifactError
-from tomgs_recon.stages.common import read_enhanced
+from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar
 
-_console = Console(stderr=True)
 
 
 @dataclass
@@ -57,6 +55,17 @@ class DepthConfig:
     input_size: int | None = None      # transformers: processor target size (DA-V2 518); None = model's own
     preview: bool = True               # colour-mapped NNNNNN.png beside every map
     resize_priors: bool = False        # external only: also stretch maps of another aspect ratio
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("prior_kind", self.prior_kind, ("depth", "disparity"), allow_none=True)
+        if self.device != "cpu" and not self.device.startswith("cuda"):
+            raise InputError(f"--device {self.device!r}: expected cpu or cuda")
+        checks.at_least("batch", self.batch, 1)
+        checks.at_least("input_size", self.input_size, 1, allow_none=True)
+        if self.model != "external" and (self.from_dir is not None or self.prior_kind is not None
+                                         or self.scale is not None):
+            raise InputError(f"--from/--prior-kind/--scale only apply to --model external (got --model {self.model})")
 
 
 def check_prior_size(path: Path, shape: tuple[int, int], cam, resize: bool) -> None:
@@ -92,17 +101,6 @@ def _load_frames(ws: Workspace):
     return frames, cam
 
 
-def _read_enhanced(ws: Workspace, index: int, width: int, height: int) -> np.ndarray:
-    img = read_enhanced(ws, index)
-    if img.shape != (height, width):
-        raise InputError(f"{ws.enhanced_frame(index)}: {img.shape[1]}x{img.shape[0]}, expected the working "
-                         f"resolution {width}x{height} (camera.json)")
-    return img
-
-
-def _progress() -> Progress:
-    return Progress(TextColumn("[bold]depth[/bold] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeRemainingColumn(), console=_console, transient=True)
 
 
 def _map_stats(maps: list[np.ndarray]) -> dict:
@@ -120,11 +118,10 @@ def _run_network(ws: Workspace, cfg: DepthConfig, backend, frames, cam, out: Pat
     samples: list[np.ndarray] = []
     t_net = 0.0
     t0 = time.perf_counter()
-    with _progress() as prog:
-        task = prog.add_task(backend.info.model, total=n)
+    with progress_bar(f"depth {backend.info.model}") as bar:
         for s in range(0, n, bs):
             chunk = frames[s:s + bs]
-            batch = np.stack([_read_enhanced(ws, f.index, cam.width, cam.height) for f in chunk])
+            batch = np.stack([read_enhanced(ws, f.index, (cam.height, cam.width)) for f in chunk])
             t1 = time.perf_counter()
             maps = backend.predict(batch)
             t_net += time.perf_counter() - t1
@@ -132,17 +129,17 @@ def _run_network(ws: Workspace, cfg: DepthConfig, backend, frames, cam, out: Pat
                 raise InputError(f"{backend.info.model}: bad prediction for frames {chunk[0].index}.."
                                  f"{chunk[-1].index} (shape {maps.shape}, finite {np.isfinite(maps).all()})")
             for f, m in zip(chunk, maps):
-                write_depth(out / f"{frame_stem(f.index)}.npy", m, preview=cfg.preview)
+                write_depth(ws.prior_frame(f.index, out), m, preview=cfg.preview)
                 if len(samples) < 64:
                     samples.append(m)
-            prog.advance(task, len(chunk))
+            bar(s + len(chunk), n, "")
     info = backend.info
     meta = {"model": info.model, "model_id": info.model_id, "model_type": info.model_type,
             "kind": info.kind, "metric": bool(info.metric), "weights": info.weights,
             "weights_sha1": info.weights_sha1, "frames": n, "width": cam.width, "height": cam.height,
             "input_size": list(info.input_size) if info.input_size else None, "device": cfg.device,
             "stems": [frame_stem(f.index) for f in frames], **({"extra": info.extra} if info.extra else {})}
-    write_priors_meta(out / "meta.json", meta)
+    write_priors_meta(out / ws.priors_meta_json.name, meta)
     total = time.perf_counter() - t0
     return {"model": info.model, "kind": info.kind, "metric": bool(info.metric), "frames": n,
             "frames_per_s": round(n / max(t_net, 1e-9), 3), "total_frames_per_s": round(n / max(total, 1e-9), 3),
@@ -164,9 +161,8 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
     resized_from: set[tuple[int, int]] = set()
     samples: list[np.ndarray] = []
     t0 = time.perf_counter()
-    with _progress() as prog:
-        task = prog.add_task(f"import {src.name}", total=len(frames))
-        for f, p in zip(frames, paths):
+    with progress_bar(f"depth import {src.name}") as bar:
+        for i, (f, p) in enumerate(zip(frames, paths)):
             raw = read_prior_map(p, scale)
             if raw.shape != (cam.height, cam.width):
                 check_prior_size(p, raw.shape, cam, cfg.resize_priors)
@@ -177,16 +173,16 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
                 resized_from.add(raw.shape)
             m, bad = prepare_map(raw, cam.width, cam.height)
             n_bad += bad
-            write_depth(out / f"{frame_stem(f.index)}.npy", m, preview=cfg.preview)
+            write_depth(ws.prior_frame(f.index, out), m, preview=cfg.preview)
             if len(samples) < 64:
                 samples.append(m)
-            prog.advance(task)
+            bar(i + 1, len(frames), "")
     meta = {"model": "external", "model_id": str(src.resolve()), "model_type": "external", "kind": kind,
             "metric": bool(metric), "weights": str(src.resolve()), "weights_sha1": "", "frames": len(frames),
             "width": cam.width, "height": cam.height, "scale": scale,
             "resized_from": sorted([list(s) for s in resized_from]),
             "sources": [p.name for p in paths], "stems": [frame_stem(f.index) for f in frames]}
-    write_priors_meta(out / "meta.json", meta)
+    write_priors_meta(out / ws.priors_meta_json.name, meta)
     dt = time.perf_counter() - t0
     return {"model": "external", "kind": kind, "metric": bool(metric), "frames": len(frames),
             "frames_per_s": round(len(frames) / max(dt, 1e-9), 3), "invalid_input_px": n_bad,
@@ -195,6 +191,7 @@ def _run_external(ws: Workspace, cfg: DepthConfig, frames, cam, out: Path) -> di
 
 def run(ws: Workspace, cfg: DepthConfig, force: bool = False) -> StageResult:
     ws = ws if isinstance(ws, Workspace) else Workspace(ws)
+    cfg.check()
     inputs: list[Path] = [ws.frames_json, ws.camera_json]
     model = cfg.model
     if model == "none":
@@ -220,8 +217,6 @@ def run(ws: Workspace, cfg: DepthConfig, force: bool = False) -> StageResult:
                          work=work_ext, force=force)
 
     spec = resolve_model(model)              # unknown names fail here, before any loading
-    if cfg.batch < 1:
-        raise InputError(f"--batch {cfg.batch}: must be >= 1")
     frames, cam = _load_frames(ws)
     if not ws.enhanced_dir.is_dir():
         raise MissingArtifactError(f"{ws.enhanced_dir}: missing (run `tomgs enhance` first)")

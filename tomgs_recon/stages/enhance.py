@@ -27,21 +27,21 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.progress import Progress
 
-from tomgs_formats.frames import FLAG_DROPOUT, FLAG_FROZEN, FLAG_GAP_BEFORE, FrameRecord, read_frames, write_frames
+from tomgs_formats.frames import (FLAG_DROPOUT, FLAG_FROZEN, FLAG_GAP_BEFORE, FrameRecord, raw_path, read_frames,
+                                  write_frames)
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.manifest import StageResult, run_stage
-from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
+from tomgs_formats.reports import write_enhance_report
+from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.enhance import METHODS, EnhanceOptions, detect_frozen, iter_enhance
 from tomgs_recon.enhance.baselines import to_three_channel
 from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
 from tomgs_recon.enhance.quality import contact_sheet, frame_figures, sequence_figures
 from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar
 
-_console = Console(stderr=True)
-REPORT_SHEET = Path("report") / "contact_sheet.png"   # relative to WS/enhanced (kept out of *.png)
 
 
 @dataclass
@@ -60,6 +60,13 @@ class EnhanceConfig:
     sheet_columns: int = 4       # frames shown per method in the contact sheet
     nuc: bool = True             # scene-based removal of residual fixed-pattern noise (nuc.py)
     nuc_sigma: float = 4.0       # px, high-pass scale of the pattern estimate
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("method", self.method, METHODS)
+        checks.at_least("window", self.window, 1)
+        checks.at_least("report_frames", self.report_frames, 1)
+        checks.at_least("sheet_columns", self.sheet_columns, 1)
 
     def options(self) -> EnhanceOptions:
         return EnhanceOptions(t_les=self.t_les, iterations=self.iterations, gamma=self.gamma,
@@ -94,15 +101,7 @@ class RawFrames:
 
 
 def _raw_paths(ws: Workspace, frames: list[FrameRecord]) -> list[Path]:
-    paths = []
-    for f in frames:
-        p = ws.raw_frame(f.index)
-        if not p.exists() and f.name and (ws.raw_dir / f.name).exists():
-            p = ws.raw_dir / f.name
-        if not p.exists():
-            raise MissingArtifactError(f"{p}: raw frame {f.index} missing (rerun `tomgs ingest`)")
-        paths.append(p)
-    return paths
+    return [raw_path(ws, f) for f in frames]
 
 
 def _frames_digest(frames: list[FrameRecord]) -> str:
@@ -125,7 +124,7 @@ def _update_flags(ws: Workspace, frames: list[FrameRecord], frozen: np.ndarray, 
     return changed
 
 
-def _report(raw: RawFrames, cfg: EnhanceConfig, out_dir: Path, dead: np.ndarray) -> dict:
+def _report(raw: RawFrames, cfg: EnhanceConfig, sheet_png: Path, sheet_name: str, dead: np.ndarray) -> dict:
     """Every method on a contiguous clip: figures per method + a contact sheet."""
     n = len(raw)
     m = min(n, cfg.report_frames)
@@ -144,17 +143,16 @@ def _report(raw: RawFrames, cfg: EnhanceConfig, out_dir: Path, dead: np.ndarray)
         figures[label] = {**sequence_figures(out), "ms_per_frame": ms}
         rows[label] = [out[c] for c in cols]
     sheet = contact_sheet(rows)
-    (out_dir / REPORT_SHEET.parent).mkdir(parents=True, exist_ok=True)
-    write_png(out_dir / REPORT_SHEET, sheet)
+    sheet_png.parent.mkdir(parents=True, exist_ok=True)
+    write_png(sheet_png, sheet)
     return {"frames": [start, start + m], "sheet_frames": [int(start + c) for c in cols],
-            "sheet": str(REPORT_SHEET), "methods": figures,
+            "sheet": sheet_name, "methods": figures,
             "options": {k: v for k, v in asdict(cfg).items() if k not in ("report",)}}
 
 
 def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
     ws = Workspace(ws) if not isinstance(ws, Workspace) else ws
-    if cfg.method not in METHODS:
-        raise InputError(f"--method {cfg.method!r}: unknown (choose from {', '.join(METHODS)})")
+    cfg.check()
     if not ws.raw_dir.is_dir():
         raise MissingArtifactError(f"{ws.raw_dir}: missing (run `tomgs ingest` first)")
     frames = read_frames(ws)
@@ -179,9 +177,7 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
         conv_s = 0.0
         figs: list[dict] = []
         means: list[float] = []
-        with atomic_dir(ws.enhanced_dir) as tmp, Progress(console=_console, transient=True,
-                                                         disable=not _console.is_terminal) as bar:
-            task = bar.add_task(f"enhance ({cfg.method})", total=n)
+        with atomic_dir(ws.enhanced_dir) as tmp, progress_bar(f"enhance {cfg.method}") as bar:
             it = iter_enhance(raw, cfg.method, cfg.options(), skip=dead)
             for k, f in enumerate(frames):
                 raw[k]  # read outside the timed conversion
@@ -192,11 +188,12 @@ def run(ws: Workspace, cfg: EnhanceConfig, force: bool = False) -> StageResult:
                     figs.append(frame_figures(img))
                     means.append(float(img.mean()))
                 write_png(Path(tmp) / f"{frame_stem(f.index)}.png", to_three_channel(img) if cfg.three_channel else img)
-                bar.advance(task)
-            report = _report(raw, cfg, Path(tmp), dead) if cfg.report else None
+                bar(k + 1, n, "")
+            sheet = ws.enhance_report_sheet_png.relative_to(ws.enhanced_dir)
+            report = _report(raw, cfg, Path(tmp) / sheet, str(sheet), dead) if cfg.report else None
             if report is not None:
                 report["run"] = {"method": cfg.method, "frames": n}
-                write_text_atomic(Path(tmp) / ws.enhance_report_json.name, json.dumps(report, indent=1))
+                write_enhance_report(Path(tmp) / ws.enhance_report_json.name, report)
         _update_flags(ws, frames, frozen, gap)
         out = {
             "frames": n,

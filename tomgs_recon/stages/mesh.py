@@ -18,6 +18,7 @@ from tomgs_recon.mesh.cleanup import CleanupConfig, clean_mesh, gaussian_normals
 from tomgs_recon.mesh.tsdf import Mesh, TSDFConfig, fuse_tsdf
 from tomgs_recon.stages.common import load_splats, load_trajectory, mapping_frame_indices
 from tomgs_recon.stages.render import render_views
+from tomgs_recon.stages import checks
 
 
 @dataclass
@@ -28,6 +29,11 @@ class MeshConfig:
     poisson: bool = False
     poisson_depth: int = 9
     backend: str = "auto"
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.within("min_alpha", self.min_alpha, 0.0, 1.0)
+        checks.at_least("poisson_depth", self.poisson_depth, 1)
 
 
 def trim_to_points(mesh: Mesh, points: np.ndarray, factor: float = 3.0) -> Mesh:
@@ -48,6 +54,7 @@ def trim_to_points(mesh: Mesh, points: np.ndarray, factor: float = 3.0) -> Mesh:
 
 
 def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
+    cfg.check()
     inputs = [ws.splats_ply, ws.trajectory_txt, ws.camera_json, ws.keyframes_json]
 
     def work() -> dict:
@@ -70,7 +77,7 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
         figs = {"views": len(idx), "tsdf_vertices": raw_v, "tsdf_faces": raw_f,
                 "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
         with atomic_dir(ws.mesh_dir) as out:
-            write_mesh_ply(out / "mesh.ply", mesh.vertices, mesh.faces, mesh.colors)
+            write_mesh_ply(out / ws.mesh_ply.name, mesh.vertices, mesh.faces, mesh.colors)
             if cfg.poisson:
                 means = splats["means"].cpu().numpy().astype(np.float64)
                 keep = splats["opacities"].cpu().numpy() > 0.3
@@ -78,7 +85,7 @@ def run(ws: Workspace, cfg: MeshConfig, force: bool = False) -> StageResult:
                                      means[keep], invert_pose(T_cw)[:, :3, 3])
                 pm = trim_to_points(poisson_mesh(means[keep], n, cfg.poisson_depth), means[keep])
                 pm = clean_mesh(pm, cfg.cleanup)
-                write_mesh_ply(out / "mesh_poisson.ply", pm.vertices, pm.faces, None)
+                write_mesh_ply(out / ws.mesh_poisson_ply.name, pm.vertices, pm.faces, None)
                 figs.update(poisson_vertices=int(len(pm.vertices)), poisson_faces=int(len(pm.faces)))
         return figs
 

@@ -16,13 +16,11 @@ The whole folder is written inside :func:`atomic_dir`, so a killed run leaves no
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from tomgs_formats.calibration import Calibration, write_calibration
 from tomgs_formats.depthmaps import write_depth
@@ -30,15 +28,18 @@ from tomgs_formats.images import write_png
 from tomgs_formats.radiometry import write_float_image
 from tomgs_formats.manifest import StageResult
 from tomgs_formats.trajectory import write_tum
-from tomgs_formats.outputs import check_output_dir
-from tomgs_formats.workspace import atomic_dir, frame_stem, write_text_atomic
+from tomgs_formats.outputs import check_output_dir, read_marker, write_marker
+from tomgs_formats.priors import write_external_meta
+from tomgs_formats.sequence import SIM_MARKER, SequenceFolder
+from tomgs_formats.workspace import atomic_dir, write_text_atomic
 from tomgs_recon.errors import InputError
 from tomgs_recon.simulate import SimConfig, SimSequence, simulate_sequence
 from tomgs_recon.simulate.sensor import SensorConfig
+from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar
 
 PRIOR_FORMATS = ("npy", "png16")
 PNG16_LEVELS = 2000.0   # png16 priors: stored value of the largest disparity is at most this
-SIM_MARKER = "sim.json"
 
 
 @dataclass
@@ -52,6 +53,11 @@ class SimulateConfig:
     temperature: bool = False        # write per-pixel ground-truth temperature (kelvin, float32 .npy)
     command: str = ""                # the command line, recorded in README.md
 
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        checks.one_of("prior_format", self.prior_format, PRIOR_FORMATS)
+        checks.at_least("depth_every", self.depth_every, 1)
+
 
 def png16_scale(max_value: float, levels: float = PNG16_LEVELS) -> float:
     """Round scale (1, 2 or 5 x 10^k) with ``max_value * scale <= levels``: disparity is stored
@@ -64,42 +70,29 @@ def png16_scale(max_value: float, levels: float = PNG16_LEVELS) -> float:
     return float(max(c for c in cands if c <= target))
 
 
-def _progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeRemainingColumn(), transient=True)
-
-
 def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = False) -> StageResult:
     """Simulate ``cfg.sim`` and write the sequence folder ``out_dir`` atomically (a bare
     :class:`SimConfig` is accepted and written with the default file options)."""
     if isinstance(cfg, SimConfig):
         cfg = SimulateConfig(sim=cfg)
     out = Path(out_dir)
-    if cfg.prior_format not in PRIOR_FORMATS:
-        raise InputError(f"--prior-format {cfg.prior_format!r}: choose from {', '.join(PRIOR_FORMATS)}")
-    if cfg.depth_every < 1:
-        raise InputError(f"--depth-every {cfg.depth_every}: must be >= 1")
+    cfg.check()
     params = _params(cfg)
     check_output_dir(out, SIM_MARKER)  # never a workspace, nor a folder tomgs did not write
     if out.exists():
         if not out.is_dir():
             raise InputError(f"{out}: exists and is not a folder")
-        marker = out / SIM_MARKER
-        if marker.exists():
-            try:
-                prev = json.loads(marker.read_text())
-            except json.JSONDecodeError:
-                prev = {}
+        prev = read_marker(out, SIM_MARKER)
+        if prev is not None:
             if not force and prev.get("params") == params:
                 return StageResult("simulate", dict(prev.get("figures", {})), skipped=True)
         elif any(out.iterdir()):
             raise InputError(f"{out}: folder exists and is not a simulated sequence (no {SIM_MARKER}); "
                              "choose a new OUT")
     t0 = time.perf_counter()
-    with _progress() as prog:
-        task = prog.add_task("simulate: render", total=cfg.sim.frames)
+    with progress_bar("simulate render") as bar:
         sim = replace(cfg.sim, keep_temperature=True) if cfg.temperature else cfg.sim
-        seq = simulate_sequence(sim, progress=lambda i: prog.update(task, completed=i + 1))
+        seq = simulate_sequence(sim, progress=lambda i: bar(i + 1, cfg.sim.frames, ""))
     t_render = time.perf_counter() - t0
     with atomic_dir(out) as tmp:
         write_sequence(tmp, seq, cfg)
@@ -111,7 +104,7 @@ def run(out_dir: str | Path, cfg: SimulateConfig | SimConfig, force: bool = Fals
             kpc = 1.0 / cfg.sim.sensor.counts_per_kelvin
             figures["kelvin_per_count"] = round(kpc, 6)
             figures["kelvin_offset"] = round(293.15 - cfg.sim.sensor.offset_counts * kpc, 4)
-        write_text_atomic(tmp / SIM_MARKER, json.dumps({"params": params, "figures": figures}, indent=1) + "\n")
+        write_marker(tmp, SIM_MARKER, {"params": params, "figures": figures})
     return StageResult("simulate", figures, skipped=False, seconds=time.perf_counter() - t0)
 
 
@@ -119,7 +112,15 @@ def _params(cfg: SimulateConfig) -> dict:
     d = asdict(cfg)
     d.pop("command", None)
     d["sim"].pop("workers", None)      # thread count never changes the output
-    return json.loads(json.dumps(d))   # tuples -> lists, so it compares equal to the JSON round trip
+    return _as_json(d)   # tuples -> lists, so it compares equal to what the marker reads back
+
+
+def _as_json(v):
+    if isinstance(v, dict):
+        return {str(k): _as_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_as_json(x) for x in v]
+    return v
 
 
 def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
@@ -127,21 +128,20 @@ def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
     n = len(seq.raw)
     cam = seq.camera
     scale = png16_scale(float(seq.prior_disp.max())) if cfg.prior_format == "png16" else None
-    with _progress() as prog:
-        task = prog.add_task("simulate: write", total=n)
+    out = SequenceFolder(root)
+    with progress_bar("simulate write") as bar:
         for i in range(n):
-            stem = frame_stem(i)
-            write_png(root / "thermal" / f"{stem}.png", seq.raw[i])
+            write_png(out.thermal(i), seq.raw[i])
             if cfg.temperature and seq.temperature is not None:   # ground truth in kelvin
-                write_float_image(root / "temperature" / f"{stem}.npy", seq.temperature[i] + 273.15)
+                write_float_image(out.temperature(i), seq.temperature[i] + 273.15)
             if i % cfg.depth_every == 0:
-                write_depth(root / "depth" / f"{stem}.npy", seq.depth[i], preview=cfg.depth_preview)
+                write_depth(out.depth(i), seq.depth[i], preview=cfg.depth_preview)
             if scale is None:   # float32 .npy (the depth-map writer; values are disparity here)
-                write_depth(root / "prior" / f"{stem}.npy", seq.prior_disp[i], preview=False)
+                write_depth(out.prior(i), seq.prior_disp[i], preview=False)
             else:
                 q = np.clip(np.rint(seq.prior_disp[i] * scale), 1, 65535).astype(np.uint16)
-                write_png(root / "prior" / f"{stem}.png", q)
-            prog.update(task, completed=i + 1)
+                write_png(out.prior(i, ".png"), q)
+            bar(i + 1, n, "")
     meta = {"model": "simulated", "kind": "disparity", "metric": False, "format": cfg.prior_format,
             "weights_sha1": None,
             "note": "simulated relative-depth network: per-frame affine (scale, shift) of blurred, noisy "
@@ -149,18 +149,18 @@ def write_sequence(root: Path, seq: SimSequence, cfg: SimulateConfig) -> None:
     if scale is not None:
         meta["scale"] = scale
         meta["value"] = "disparity = png / scale"
-    write_text_atomic(root / "prior" / "meta.json", json.dumps(meta, indent=1) + "\n")
-    write_text_atomic(root / "times.txt", "".join(f"{t:.9f}\n" for t in seq.timestamps))
+    write_external_meta(out.prior_dir, meta)
+    write_text_atomic(out.times_txt, "".join(f"{t:.9f}\n" for t in seq.timestamps))
     k = seq.distortion
-    write_calibration(root / "calib.yaml", Calibration(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+    write_calibration(out.calib_yaml, Calibration(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                                                        "radtan", [float(x) for x in k]))
-    write_tum(root / "groundtruth.txt", seq.timestamps, seq.T_wc)
+    write_tum(out.groundtruth_txt, seq.timestamps, seq.T_wc)
     lines = ["# FFC bursts (0-based, inclusive): first_frozen last_frozen; a frozen frame repeats the "
              "frame before first_frozen"]
     lines += [f"{a} {b}" for a, b in seq.ffc_events]
-    write_text_atomic(root / "ffc.txt", "\n".join(lines) + "\n")
-    write_text_atomic(root / "README.md", readme_text(seq, cfg))
-    write_text_atomic(root / "LICENSE", "Synthetic data generated by tomgs (no real sensor data). "
+    write_text_atomic(out.ffc_txt, "\n".join(lines) + "\n")
+    write_text_atomic(out.readme_md, readme_text(seq, cfg))
+    write_text_atomic(out.license, "Synthetic data generated by tomgs (no real sensor data). "
                                         "Released under the MIT license of the tomgs project.\n")
 
 

@@ -27,36 +27,33 @@ Reads ``WS/raw/``, ``WS/enhanced/``, ``WS/frames.json`` (timestamps, frozen flag
 """
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from tomgs_formats.colmap import write_colmap_model
 from tomgs_formats.depthmaps import write_depth
-from tomgs_formats.frames import read_camera, read_frames
+from tomgs_formats.frames import read_camera, read_enhanced, read_frames, read_raw
 from tomgs_formats.images import read_image, write_png
+from tomgs_formats.keyframes import Keyframe, KeyframesDoc, write_keyframes
 from tomgs_formats.manifest import StageResult, run_stage
 from tomgs_formats.priors import read_priors
 from tomgs_formats.trajectory import write_tum
-from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem, write_text_atomic
-from tomgs_recon.stages.common import read_enhanced, read_raw
+from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.tracking.sfm import MethodChoice, SfmConfig
 from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
 from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_images
+from tomgs_recon.stages import checks
+from tomgs_recon.stages.progress import progress_bar, warn
 
 
 @dataclass
 class TrackConfig:
-    """``tomgs track`` options; the algorithm's parameters are in ``tracker``."""
+    """``tomgs track`` options; the algorithm's parameters (operator, weights, device, use_prior, ...)
+    are in ``tracker``."""
 
-    operator: str = "flow"            # flow (default, checkpoint-free) | droid
-    weights: str | None = None        # droid.pth for --operator droid
-    device: str = "cpu"               # droid operator device
-    use_prior: bool = True            # DSO layer when WS/priors exists
     point_stride: int = 4             # subsample keyframe depth every N pixels for points3D
     text: bool = False                # COLMAP text instead of binary
     tracking_image: str = "local"     # local (normalised raw counts) | enhanced (the 8-bit enhanced frames)
@@ -69,6 +66,16 @@ class TrackConfig:
     from_tum: str | None = None       # import poses from this TUM file (matched by timestamp)
     sfm: SfmConfig = field(default_factory=SfmConfig)
     choice: MethodChoice = field(default_factory=MethodChoice)  # --method auto thresholds
+
+    def check(self) -> None:
+        """Raise ``InputError`` naming the first option with an invalid value."""
+        from tomgs_recon.stages.posing import METHODS
+        checks.one_of("tracking_image", self.tracking_image, TRACKING_IMAGES)
+        checks.one_of("method", self.method, METHODS)
+        checks.one_of("operator", self.tracker.operator, ("flow", "droid"))
+        checks.at_least("point_stride", self.point_stride, 1)
+        if self.from_colmap and self.from_tum:
+            raise InputError("--from-colmap and --from-tum: give one of them")
 
 
 TRACKING_IMAGES = ("local", "enhanced")
@@ -150,12 +157,7 @@ def keyframe_points(result: TrackResult, camera, images: np.ndarray, stride: int
 def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> StageResult:
     cfg = cfg or TrackConfig()
     ws = ws if isinstance(ws, Workspace) else Workspace(ws)
-    tcfg = cfg.tracker
-    tcfg.operator, tcfg.weights, tcfg.device = cfg.operator, cfg.weights, cfg.device
-    tcfg.use_prior = cfg.use_prior
-    if cfg.tracking_image not in TRACKING_IMAGES:
-        raise InputError(f"--tracking-image {cfg.tracking_image!r}: unknown "
-                         f"(choose from {', '.join(TRACKING_IMAGES)})")
+    cfg.check()
     inputs = [ws.frames_json, ws.camera_json, ws.enhanced_dir]
     if cfg.tracking_image == "local":
         inputs.append(ws.raw_dir)
@@ -172,16 +174,14 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
 
     def flow_work() -> dict:
         frames, camera, images, mask = _load(ws)
-        prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.use_prior else None
+        prior = _load_prior(ws, len(frames), images.shape[1:]) if cfg.tracker.use_prior else None
         ts = np.array([f.timestamp for f in frames])
         frozen = np.array([f.no_info for f in frames])  # frozen or dropout: interpolated only
-        with Progress(TextColumn("track {task.fields[phase]}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TimeElapsedColumn(), transient=True) as prog:
-            task = prog.add_task("track", total=len(frames), phase="frontend")
+        with progress_bar("track") as bar:
             seen = images if cfg.tracking_image == "enhanced" else \
                 tracking_frames(ws, frames, cfg, mask, images.shape[1:])
-            res = track_sequence(seen, camera, ts, frozen, prior, mask, tcfg,
-                                 progress=lambda ph, i, n: prog.update(task, completed=i, phase=ph))
+            res = track_sequence(seen, camera, ts, frozen, prior, mask, cfg.tracker,
+                                 progress=lambda ph, i, n: bar(i, n, ph))
         names = [f"{frame_stem(f.index)}.png" for f in frames]
         n = len(frames)
         fcomp = np.zeros(n, np.int64) if res.frame_component is None else res.frame_component
@@ -209,41 +209,28 @@ def run(ws: Workspace, cfg: TrackConfig | None = None, force: bool = False) -> S
             ddir.mkdir()
             kfs, others = [], []
             for k, f in enumerate(res.keyframes.tolist()):
-                stem = frame_stem(f)
-                write_depth(ddir / f"{stem}.npy", res.kf_depth[k])
-                write_png(ddir / f"{stem}_valid.png", (res.kf_valid[k] * 255).astype(np.uint8))
+                write_depth(ws.tracking_depth(f, ddir), res.kf_depth[k])
+                write_png(ws.tracking_valid(f, ddir), (res.kf_valid[k] * 255).astype(np.uint8))
                 (kfs if kcomp[k] == 0 else others).append(
-                    {"index": int(f), "name": names[f], "timestamp": float(ts[f]), "component": int(kcomp[k]),
-                     "consistent_fraction": round(float(res.kf_valid[k].mean()), 4)})
-            doc = {"keyframes": kfs, "failures": [{"first": a, "last": b, "reason": r}
-                                                  for a, b, r in res.failures],
-                   "restarts": list(res.figures.get("restarts", [])),
-                   "links": list(res.figures.get("links", [])),
-                   "components": comps, "frame_component": [int(c) for c in fcomp],
-                   "other_keyframes": others,
-                   "unregistered": [int(i) for i in np.flatnonzero(fcomp != 0)],
-                   "working_camera": camera.to_dict()}
-            write_text_atomic(tmp / ws.keyframes_json.name, json.dumps(doc, indent=1))
+                    Keyframe(int(f), names[f], float(ts[f]), float(res.kf_valid[k].mean()), int(kcomp[k])))
+            write_keyframes(tmp / ws.keyframes_json.name, KeyframesDoc(
+                kfs, list(res.failures), list(res.figures.get("restarts", [])),
+                [int(i) for i in np.flatnonzero(fcomp != 0)], camera.to_dict(),
+                links=list(res.figures.get("links", [])), components=comps, frame_component=list(fcomp),
+                other_keyframes=others))
         figs = dict(res.figures)
         figs["points3D"] = int(len(xyz))
         if res.failures:
-            from rich.console import Console
-            console = Console(stderr=True)
             for a, b, r in res.failures:
-                console.print(f"[yellow]track: tracking failure in frames {a}-{b}: {r} "
-                              "(poses there are interpolated)[/yellow]", highlight=False)
+                warn(f"track: tracking failure in frames {a}-{b}: {r} (poses there are interpolated)")
             for ln in res.figures.get("links", []):
-                console.print(f"[yellow]track: the segment restarted before frame {ln['frame']} was "
-                              f"relocalised against keyframe {ln['to_frame']} ({ln['inliers']} PnP inliers) "
-                              "and optimised with the earlier frames[/yellow]", highlight=False)
+                warn(f"track: the segment restarted before frame {ln['frame']} was relocalised against "
+                     f"keyframe {ln['to_frame']} ({ln['inliers']} PnP inliers) and optimised with the earlier frames")
         if n_comp > 1:
-            from rich.console import Console
-            Console(stderr=True).print(
-                f"[yellow]track: the sequence splits into {n_comp} components that could not be "
-                f"linked; trajectory.txt and sparse/0 hold the main one ({comps[0]['frames']} of {n} "
-                "frames), the others are in " + ", ".join(c["trajectory"] for c in comps[1:])
-                + " (each with its own origin and scale); "
-                f"{int((fcomp < 0).sum())} frames between them are not posed[/yellow]", highlight=False)
+            warn(f"track: the sequence splits into {n_comp} components that could not be linked; "
+                 f"trajectory.txt and sparse/0 hold the main one ({comps[0]['frames']} of {n} frames), the others "
+                 "are in " + ", ".join(c["trajectory"] for c in comps[1:]) + " (each with its own origin and "
+                 f"scale); {int((fcomp < 0).sum())} frames between them are not posed")
         return figs
 
     return run_stage(ws, "track", asdict(cfg), inputs=inputs, outputs=outputs, work=work, force=force)
