@@ -16,7 +16,7 @@ class MapConfig:
     backend: str = "auto"            # rasterizer backend: auto | cpu | torch | gsplat
     init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
     iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
-    #   at 1/coarse_factor resolution (each ~3x cheaper than full size at 320x256)
+    #   at 1/coarse_factor resolution
     final_coarse_per_view: float = 20.0  # refinement iterations at 1/coarse_factor per mapping input
     #   (tracker keyframes and support views), before the full-size ones: each costs ~0.45 of a
     #   full-size one, and the map alone gains about as much from it (bench/RESULTS.md, mapping speed)
@@ -43,24 +43,19 @@ class MapConfig:
     densify_every: int = 100         # AbsGS densify/prune interval 100 (MonoGS 150)
     densify_from: int = 50           # first densify after this many iterations
     final_densify_fraction: float = 0.0  # densify/prune during this first part of the refinement
-    #   (MonoGS's colour refinement does not densify). bench/map.py 240 frames: 0.5 + 600 its
-    #   24.3 dB, 105k Gaussians, 452 s; 0 + 1000 its 25.4 dB, 69k Gaussians, 592 s (load ~3)
-    coarse_factor: int = 2           # >1: the per-keyframe iterations render at 1/f resolution
-    #   (images INTER_AREA, proxy depth nearest); the refinement always renders full size.
-    #   bench/map.py --frames 40: f=2 with 2x the iterations 27.9 dB held-out in 50 s of keyframe
-    #   mapping vs f=1 27.7 dB in 81 s
+    #   (MonoGS's colour refinement does not densify; bench/RESULTS.md, parameter notes)
+    coarse_factor: int = 2           # >1: the per-keyframe iterations and the coarse refinement render
+    #   at 1/f resolution (images INTER_AREA, proxy depth nearest; bench/RESULTS.md, parameter notes)
     visibility_depth_tol: float = 0.1  # occlusion test for visible sets: z <= depth·(1 + tol)
     lr_means: float = 1.6e-4         # × extent, decays ×0.01 (graphdeco/MonoGS 1.6e-4 -> 1.6e-6)
     lr_log_scales: float = 5e-3      # graphdeco/gsplat 5e-3 (MonoGS 0.006)
     lr_opacity: float = 0.05         # graphdeco/MonoGS 0.05
     lr_quats: float = 1e-3           # graphdeco/MonoGS 1e-3
     lr_gray: float = 5e-3            # f_dc 0.0025 in SH units ≈ 7e-4 in gray; ×7 for short schedules
-    #   (0.01 / 0.025 fitted each view's noise: held-out PSNR -0.4 / -0.7 dB on bench/map.py --frames 40;
-    #   decaying it and the opacity/scale/rotation rates to x0.1 over the refinement: 28.39 dB on the
-    #   240-frame bench, no change)
-    torch_threads: int = 1           # torch intra-op threads while mapping (0 = leave as is). The
-    #   tensors are small and the rasterizer's numba kernels bring their own threads; on a shared
-    #   2-core CPU two OpenMP threads made SSIM forward+backward 40x slower (observed 0.84 s vs 0.02 s)
+    #   (larger rates fit each view's noise; bench/RESULTS.md, parameter notes)
+    torch_threads: int = 1           # torch intra-op threads while mapping (0 = leave as is): the
+    #   tensors are small and the numba kernels bring their own threads; torch's OpenMP pool spinning
+    #   beside them on 2 cores slows both (bench/RESULTS.md, parameter notes)
     bg: float = 0.0                  # background gray
     seed: int = 0
     loss: LossWeights = field(default_factory=LossWeights)
