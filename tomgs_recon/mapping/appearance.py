@@ -47,20 +47,17 @@ class AppearanceConfig:
     model: str = "grid"      # global: one gain and one offset per frame (sensor drift, flat-field
     #   steps; MonoGS-style exposure terms), the map alone stays a faithful image of every frame.
     #   grid: smooth per-frame fields of cell_px cells that also absorb an 8-bit frame's local tone
-    #   mapping: best held-out renders from enhanced frames (bench: 31.7 dB), but the map alone
-    #   (the PLY) matches no frame (22.5 dB, below a static map's 27.4 dB)
+    #   mapping: best held-out renders from enhanced frames, but the map alone (the PLY) matches no
+    #   frame (bench/RESULTS.md, parameter notes)
     cell_px: int = 16        # grid model: cell at full resolution. Fieldscale's fields and CLAHE tiles are
     #   bilinear over H/8 x W/8 patches (32x40 px at 320x256): cells of half that size can follow
-    #   them; finer cells would fit image content rather than tone. bench/map.py 240 frames:
-    #   32 px 28.29-28.39 dB held-out, 16 px 28.73 dB
+    #   them; finer cells would fit image content rather than tone
     lr: float = 2e-3         # Adam learning rate of the grid values
     global_lr: float = 1e-3  # Adam learning rate of the global model's values per frame. Adam's steps
-    #   are ~lr whatever the gradient, so lr sets their jitter: 1e-2 left held-out offsets wrong by up
-    #   to 16 counts (0.05) on bench/map.py --frames 40; new keyframes start from the previous one's
-    #   values, so slow drift needs no large steps
-    weight: float = 1.0      # weight of the identity prior (mean of a^2 + b^2) in the loss.
-    #   bench/map.py 240 frames, 32-px cells: 1 -> held-out 28.3 dB, the map alone 22.7 dB;
-    #   20 -> 27.0 / 25.8 dB (no appearance: 25.9-26.2 dB)
+    #   are ~lr whatever the gradient, so lr sets their jitter; new keyframes start from the previous
+    #   one's values, so slow drift needs no large steps
+    weight: float = 1.0      # weight of the identity prior (mean of a^2 + b^2) in the loss (a larger
+    #   weight trades held-out PSNR for the map alone; bench/RESULTS.md, parameter notes)
     sensor_field_px: int = 0  # >0: a camera-fixed field of these cells shared by every frame, for
     #   radiometric targets: gain and offset (residual flat-field shading, housing offset that the
     #   high-pass NUC leaves) and the shape of the offset drift, scaled per frame by one amplitude
