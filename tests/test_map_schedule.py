@@ -44,6 +44,7 @@ def test_map_alone_l1_ignores_a_global_gain_and_offset():
 def _mapper(**kw):
     img, depth, T_cw, cam, _ = _sequence(n=12, w=48, h=40)
     kf = [1, 3, 6, 8, 11]
+    kw.setdefault("final_per_view", 0.0)
     cfg = MapConfig(backend=_backend(), init_iterations=20, iters_per_keyframe=4, final_iterations=400,
                     final_coarse_iterations=0, densify_every=0, spawn_downsample_first=4,
                     spawn_downsample=8, appearance=AppearanceConfig(enabled=False), **kw)

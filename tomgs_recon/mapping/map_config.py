@@ -14,22 +14,23 @@ class MapConfig:
     so that a 240-frame 320x256 sequence maps in <= 10 min on 2 cores (the scaling is stated)."""
 
     backend: str = "auto"            # rasterizer backend: auto | cpu | torch | gsplat
-    init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
+    init_iterations: int = 100       # first keyframe (MonoGS 1050 at initialisation; ~1/10)
     iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
     #   at 1/coarse_factor resolution
-    final_coarse_per_view: float = 20.0  # refinement iterations at 1/coarse_factor per mapping input
+    final_coarse_per_view: float = 40.0  # refinement iterations at 1/coarse_factor per mapping input
     #   (tracker keyframes and support views), before the full-size ones: each costs ~0.45 of a
     #   full-size one, and the map alone gains about as much from it (bench/RESULTS.md, mapping speed)
-    final_coarse_iterations: int = 1000  # cap on the coarse refinement (0 = none)
-    final_per_view: float = 0.0      # full-size refinement iterations per mapping input (0 = the cap)
-    final_iterations: int = 1000     # cap on the full-size refinement over all keyframes
-    #   (MonoGS/Splat-SLAM 26000; ~1/26)
+    final_coarse_iterations: int = 1500  # cap on the coarse refinement (0 = none)
+    final_per_view: float = 14.0     # full-size refinement iterations per mapping input (0 = the cap)
+    final_iterations: int = 400      # cap on the full-size refinement over all keyframes
+    #   (MonoGS/Splat-SLAM 26000)
     plateau_window: int = 50         # iterations per window of the refinement's convergence test
     plateau_tol: float = 0.0         # end a refinement part when its map-alone L1 fell by less than this
     #   fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)
     window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
     views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
-    random_past: int = 1             # random older keyframes per iteration (MonoGS 2)
+    random_past: int = 0             # random older keyframes per iteration (MonoGS 2; the refinement
+    #   visits every view, and a third render per iteration bought nothing, bench/RESULTS.md)
     covis_filter: bool = True        # drop redundant tracker keyframes with MonoGS's keyframe test
     kf_overlap: float = 0.95         # IoU threshold (Splat-SLAM kf_overlap 0.95; MonoGS mono 0.9)
     kf_translation: float = 0.04     # × median depth (Splat-SLAM 0.04; MonoGS mono 0.08)
