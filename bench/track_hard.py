@@ -2,6 +2,8 @@
 
     python bench/track_hard.py [--size 320x256] [--frames 120] [--seeds 0 1 2] [--cases pan ...]
     python bench/track_hard.py --cases "room smooth" "room aggressive"    # the usual sequences
+    python bench/track_hard.py --seeds 0 1 2 3 4 5 6 7 8 --variants features   # worst case of 9
+    python bench/track_hard.py --cases pan --scenes room office corridor       # 3 scenes x seeds
 
 Cases (:data:`HARD_CASES`, simulated with ``tomgs_recon.simulate``): fast pans (yaw ~100 deg/s
 with bursts to 300 deg/s at 30 fps), forward driving at 6 m/s along the corridor with a moving
@@ -11,7 +13,10 @@ with the default tracker and with its sparse-feature layer off (no feature pose 
 verification, no relocalisation; ``no_feature_layer``) in the same process, on the locally
 normalised NUC-corrected raw frames (what ``tomgs track`` sees). Reports per case the mean and the
 worst ATE of the main component after Sim(3) alignment in % of the whole path, the fraction of
-frames in the main component (mean and worst), the most components and the slowest time per frame.
+frames in the main component (mean and worst), the most components, the slowest wall time per
+frame and the mean process CPU time per frame (all threads; less sensitive to other jobs on a shared
+machine than the wall time). ``--scenes`` replaces each case's scene (a case that needs its own
+scene, the corridor drive, keeps it); ``--variants`` picks the trackers.
 """
 from __future__ import annotations
 
@@ -51,6 +56,9 @@ def no_feature_layer() -> TrackerConfig:
     return cfg
 
 
+VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="320x256")
@@ -58,12 +66,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--cases", nargs="+", default=list(HARD_CASES), choices=list(CASES),
                     help="default: the hard cases; 'room smooth' and 'room aggressive' are the usual bench")
+    ap.add_argument("--scenes", nargs="+", default=None, choices=["room", "office", "corridor"],
+                    help="run each case in each of these scenes (default: the case's own scene)")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     args = ap.parse_args(argv)
     W, H = (int(v) for v in args.size.lower().split("x"))
     rows = []
     for name in args.cases:
-        over = CASES[name]
-        for seed in args.seeds:
+        own = CASES[name]
+        scenes = [own["scene"]] if args.scenes is None or own.get("motion") == "drive" else args.scenes
+        for scene, seed in ((sc, sd) for sc in scenes for sd in args.seeds):
+            over = {**own, "scene": scene}
             kw = dict(frames=args.frames, width=W, height=H, seed=seed, **over)
             if "blank" in over:
                 kw["blank"] = tuple(int(v * args.frames / 120) for v in over["blank"])
@@ -72,33 +85,40 @@ def main(argv=None) -> int:
             pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
             local = tracking_images([apply_fixed_pattern(r, pattern) for r in raw])
             full = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
-            for variant, cfg in (("features", TrackerConfig()), ("no features", no_feature_layer())):
-                t = time.perf_counter()
+            for variant in args.variants:
+                cfg = VARIANTS[variant]()
+                t, c = time.perf_counter(), time.process_time()
                 try:
                     res = track_sequence(local, seq.camera, seq.timestamps, seq.frozen, None, None, cfg)
                 except TrackingFailure as e:
-                    print(f"{name:13s} seed {seed} {variant:11s} tracking failed: {e}", flush=True)
-                    rows.append((name, variant, seed, float("nan"), 0.0, 0, (time.perf_counter() - t) / len(local)))
+                    print(f"{name:13s} {scene:8s} seed {seed} {variant:11s} tracking failed: {e}", flush=True)
+                    rows.append((name, variant, seed, float("nan"), 0.0, 0, (time.perf_counter() - t) / len(local),
+                                 (time.process_time() - c) / len(local)))
                     continue
                 dt = (time.perf_counter() - t) / len(local)
+                cpu = (time.process_time() - c) / len(local)
                 main_c = res.frame_component == 0
                 a = ate(camera_to_world(res.T_cw)[main_c, :3, 3], seq.T_wc[main_c, :3, 3])
                 pct = 100 * a.rmse / full
-                rows.append((name, variant, seed, pct, float(main_c.mean()), res.figures["components"], dt))
-                print(f"{name:13s} seed {seed} {variant:11s} ATE {pct:.2f} % of {full:.2f} m, main component "
+                rows.append((name, variant, seed, pct, float(main_c.mean()), res.figures["components"], dt, cpu))
+                print(f"{name:13s} {scene:8s} seed {seed} {variant:11s} ATE {pct:.2f} % of {full:.2f} m, main component "
                       f"{100 * main_c.mean():.0f} % of frames, {res.figures['components']} comp., restarts "
-                      f"{res.figures['restarts']}, links {len(res.figures['links'])}, {dt:.3f} s/frame", flush=True)
-    lines = [f"### Hard cases ({W}x{H}, {args.frames} frames, seeds {' '.join(map(str, args.seeds))})", "",
-             "| case | tracker | ATE % of path: mean | worst | main component: mean | worst | components (max) | s/frame (max) |",
-             "|---|---|---|---|---|---|---|---|"]
+                      f"{res.figures['restarts']}, links {len(res.figures['links'])}, {dt:.3f} s/frame ({cpu:.3f} CPU)",
+                      flush=True)
+    where = f", scenes {' '.join(args.scenes)}" if args.scenes else ""
+    lines = [f"### Hard cases ({W}x{H}, {args.frames} frames, seeds {' '.join(map(str, args.seeds))}{where})", "",
+             "| case | tracker | runs | ATE % of path: mean | worst | main component: mean | worst | components (max) "
+             "| s/frame (max) | CPU s/frame (mean) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name in args.cases:
-        for variant in ("features", "no features"):
+        for variant in args.variants:
             r = [x for x in rows if x[0] == name and x[1] == variant]
             pct = np.array([x[3] for x in r])
             worst = "failed" if np.isnan(pct).any() else f"{pct.max():.2f} %"
             mean = f"{np.nanmean(pct):.2f} %" if np.isfinite(pct).any() else "-"
-            lines.append(f"| {name} | {variant} | {mean} | {worst} | {100 * np.mean([x[4] for x in r]):.0f} % | "
-                         f"{100 * min(x[4] for x in r):.0f} % | {max(x[5] for x in r)} | {max(x[6] for x in r):.3f} |")
+            lines.append(f"| {name} | {variant} | {len(r)} | {mean} | {worst} | {100 * np.mean([x[4] for x in r]):.0f} % | "
+                         f"{100 * min(x[4] for x in r):.0f} % | {max(x[5] for x in r)} | {max(x[6] for x in r):.3f} | "
+                         f"{np.mean([x[7] for x in r]):.3f} |")
     print("\n".join(lines))
     return 0
 

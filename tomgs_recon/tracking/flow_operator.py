@@ -59,6 +59,8 @@ class FlowOperatorConfig:
                                     # motion, project measurement)
     global_min_response: float = 0.1  # phase-correlation peak below this: no alternative start
     global_min_shift: float = 3.0   # px: a residual global shift below this is left to DIS
+    motion_extrapolate: bool = True  # the motion filter's chained DIS start is also tried scaled
+                                    # by the frames since the keyframe (FlowOperator.frame_motion)
     threads: int = 2                # edges estimated concurrently (Python threads, one DIS
                                     # instance each; OpenCV releases the GIL). Results do not
                                     # depend on it: every edge's flow is computed on its own
@@ -436,10 +438,20 @@ class FlowOperator(UpdateOperator):
         averaged over textured pixels (the motion filter's distance). Consecutive calls against
         the same keyframe start from the previous call's flow, so growing motion is followed."""
         a = self.inputs[a_id]
+        b = self.engine.prepare(img_b)
         ref = getattr(self, "_motion_ref", None)
-        init = ref[1] if ref is not None and ref[0] == a_id else None
-        f = self.engine.robust_flow(a, self.engine.prepare(img_b), init)
+        n = getattr(self, "_motion_calls", 0) + 1 if ref is not None and ref[0] == a_id else 1
+        init = ref[1] if n > 1 else None
+        if init is not None and self.cfg.motion_extrapolate:
+            # the flow grows about linearly with the frames since the keyframe; DIS from the last
+            # flow alone loses fast expansion (forward driving: 1.2 grid px measured at 3.0 px
+            # real two frames after the keyframe, 1.9 at 19 px five frames later)
+            ext = init * np.float32(n / (n - 1))
+            if self.engine.photometric_error(a, b, ext) < self.engine.photometric_error(a, b, init):
+                init = ext
+        f = self.engine.robust_flow(a, b, init)
         self._motion_ref = (a_id, f)   # chained: the next frame starts from this flow
+        self._motion_calls = n
         self._motion_img = np.ascontiguousarray(img_b, dtype=np.uint8)
         self.flow_calls += 1
         g = self.grads[a_id]
