@@ -77,3 +77,60 @@ def test_components_are_written_apart_and_readers_see_the_main_one(ws, monkeypat
     _, T_gt = read_tum(ws.root / "groundtruth.txt")
     assert np.allclose(T1[:, :3, 3], 3.0 * T_gt[22:, :3, 3], atol=1e-4)
     assert np.allclose(T_wc[:, :3, 3], T_gt[:18, :3, 3], atol=1e-4)
+
+
+def _relinked_result(ws_, frames):
+    """A tracker result whose lost range (frames 12-20) was relocalised: one component of every
+    frame, the failures still listed."""
+    t, T_wc_gt = read_tum(ws_.root / "groundtruth.txt")
+    kfs = np.array([0, 6, 12, 21, 29])
+    kc, fc = frame_components(kfs, np.zeros(5, np.int64), frames)
+    cam = read_camera(ws_)
+    H, W = cam.height, cam.width
+    failed = list(range(13, 21))
+    return TrackResult(T_cw=invert_pose(T_wc_gt), keyframes=kfs, kf_depth=np.full((5, H, W), 2.0, np.float32),
+                       kf_valid=np.ones((5, H, W), bool),
+                       figures={"frames": frames, "restarts": [18], "components": 1,
+                                "links": [{"frame": 21, "to_frame": 12, "inliers": 40, "scale": 1.0, "rms": 0.1}],
+                                "failed_frames": len(failed), "main_component_frames": frames,
+                                "unposed_frames": 0},
+                       failures=[(12, 20, "only 1.0% confident pixels")], kf_component=kc, frame_component=fc)
+
+
+def _no_sfm(*a, **k):
+    raise AssertionError("sfm must not run")
+
+
+def test_auto_keeps_a_relinked_flow_result(ws, monkeypatch):
+    """8 of 30 frames (27 %) were in a lost range, but relocalisation re-linked them: auto keeps the
+    flow tracker's result (no SfM) and reports every frame registered."""
+    from tomgs_recon.stages import posing
+    monkeypatch.setattr(track_stage, "track_sequence", lambda *a, **k: _relinked_result(ws, N))
+    monkeypatch.setattr(posing, "sfm_poses", _no_sfm)
+    figs = track_stage.run(ws, track_stage.TrackConfig(method="auto"), force=True).figures
+    assert figs["method"] == "flow" and figs["failed_frames"] == 8
+    assert figs["registered"] == N and figs["registered_fraction"] == 1.0 and figs["main_fraction"] == 1.0
+
+
+def test_components_count_as_registered_and_auto_keeps_flow_when_sfm_poses_fewer(ws, monkeypatch):
+    """A split result (18 + 8 frames in two components, 4 unposed): 26 registered frames, 18 in the
+    main component; auto retries with SfM and keeps the flow result when SfM poses no more."""
+    from tomgs_recon.stages import posing
+    split = _split_result(ws, N)
+    split.figures.update({"frames": N, "failed_frames": 4, "main_component_frames": 18, "unposed_frames": 4})
+    monkeypatch.setattr(track_stage, "track_sequence", lambda *a, **k: split)
+    figs = track_stage.run(ws, track_stage.TrackConfig(method="flow"), force=True).figures
+    assert figs["registered"] == 26 and figs["main_component_frames"] == 18
+    assert abs(figs["registered_fraction"] - 26 / N) < 1e-3 and abs(figs["main_fraction"] - 0.6) < 1e-3
+    calls = []
+
+    def few(images, *a, **k):
+        calls.append(1)
+        T = np.full((len(images), 4, 4), np.nan)
+        T[:10] = np.eye(4)
+        return posing.PoseSet(T, np.zeros((0, 3)), np.zeros(0, np.uint8), [None] * len(images))
+    monkeypatch.setattr(posing, "sfm_poses", few)
+    figs = track_stage.run(ws, track_stage.TrackConfig(method="auto"), force=True).figures
+    assert calls and figs["method"] == "flow" and figs["sfm_registered"] == 10
+    assert "kept the flow result" in figs["method_reason"]
+    assert len(read_tum(ws.trajectory_txt)[0]) == 18          # the flow tracker's main component

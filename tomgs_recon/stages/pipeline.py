@@ -137,7 +137,10 @@ def headline(results: list[StageResult]) -> list[str]:
         reg = tr.get("registered", (n - tr.get("failed_frames", 0)) if n else None)
         how = tr.get("method", "flow") + (f" ({tr['method_reason']})" if tr.get("method_reason") else "")
         if n:
-            out.append(f"posed: {reg}/{n} frames ({100 * reg / n:.0f} %) by {how}")
+            main = tr.get("main_component_frames", reg)
+            split = (f"; {main} in the main component, which map, render and eval use"
+                     if main is not None and main != reg else "")
+            out.append(f"posed: {reg}/{n} frames ({100 * reg / n:.0f} %) by {how}{split}")
     ev = figs.get("eval", {})
     if isinstance(ev.get("psnr"), (int, float)):
         out.append(f"held-out: PSNR {ev['psnr']:.2f} dB, SSIM {ev.get('ssim', float('nan')):.3f} on "

@@ -1,6 +1,7 @@
 """Posing methods of ``tomgs track`` besides the flow tracker: ``--method sfm`` (pycolmap on the
-enhanced frames), ``--method auto`` (sfm for photo sets, flow for video, sfm again when the flow
-tracker loses many frames), and imported poses (``--from-colmap DIR``, ``--from-tum FILE``).
+enhanced frames), ``--method auto`` (sfm for photo sets, flow for video; sfm again when the flow
+tracker's main component misses many frames, kept only when it poses more frames than that
+component), and imported poses (``--from-colmap DIR``, ``--from-tum FILE``).
 
 They write the same ``WS/tracking/`` artifacts as the flow tracker:
 
@@ -171,9 +172,7 @@ def track_with_method(ws: Workspace, cfg, flow_work) -> dict:
         raise InputError("--from-colmap and --from-tum: give one of them")
     imported = cfg.from_colmap or cfg.from_tum
     if cfg.method == "flow" and not imported:
-        figs = flow_work()
-        lost = figs.get("failed_frames", 0) / max(1, figs.get("frames", 1))
-        return {"method": "flow", "registered_fraction": round(1.0 - lost, 4), **figs}
+        return {"method": "flow", **flow_coverage(flow_work())}
     frames, camera, images, mask = _load(ws)
     usable = ~np.array([f.no_info for f in frames])
     if imported:
@@ -184,18 +183,43 @@ def track_with_method(ws: Workspace, cfg, flow_work) -> dict:
     else:
         ts = np.array([f.timestamp for f in frames])
         method, reason = choose_method(ts[usable], images[usable], cfg.choice)
+    flow_figs = None
     if method == "flow":
         try:
-            figs = flow_work()
+            flow_figs = flow_coverage(flow_work())
         except TrackingFailure as e:
             reason = f"the flow tracker failed ({e}); retried with sfm"
         else:
-            lost = figs.get("failed_frames", 0) / max(1, len(frames))
-            if lost <= cfg.choice.fallback_lost_fraction:
-                return {"method": "flow", "method_reason": reason,
-                        "registered_fraction": round(1.0 - lost, 4), **figs}
-            reason = (f"the flow tracker lost {100 * lost:.0f} % of the frames "
-                      f"(> {100 * cfg.choice.fallback_lost_fraction:.0f} %); retried with sfm")
+            outside = 1.0 - flow_figs["main_fraction"]
+            if outside <= cfg.choice.fallback_lost_fraction:
+                return {"method": "flow", "method_reason": reason, **flow_figs}
+            reason = (f"the flow tracker's main component holds {100 * flow_figs['main_fraction']:.0f} % of "
+                      f"the frames (< {100 * (1 - cfg.choice.fallback_lost_fraction):.0f} %); retried with sfm")
         log.warning(f"track: {reason}")
-    pose = sfm_poses(images, camera, usable, mask, cfg.sfm)
+    try:
+        pose = sfm_poses(images, camera, usable, mask, cfg.sfm)
+    except TrackingFailure as e:
+        if flow_figs is None:
+            raise
+        log.warning(f"track: sfm failed ({e}); kept the flow result")
+        return {"method": "flow", "method_reason": f"{reason}; sfm failed ({e}): kept the flow result",
+                **flow_figs}
+    if flow_figs is not None and int(pose.posed.sum()) <= flow_figs["main_component_frames"]:
+        # the flow result (already written) poses more frames in one model: keep it
+        why = (f"{reason}; sfm posed {int(pose.posed.sum())} frames, not more than the flow tracker's "
+               f"main component ({flow_figs['main_component_frames']}): kept the flow result")
+        log.warning(f"track: {why}")
+        return {"method": "flow", "method_reason": why, "sfm_registered": int(pose.posed.sum()), **flow_figs}
     return write_tracking(ws, pose, frames, camera, "sfm", reason, cfg.text)
+
+
+def flow_coverage(figs: dict) -> dict:
+    """The flow tracker's figures with what it posed: ``registered`` counts the frames of every
+    component (each is a model of its own, as COLMAP's ``sparse/N``), ``main_component_frames``
+    those of the main one (what map, render and eval use); fractions of all frames. Frames of a
+    lost range that relocalisation re-linked are in a component; only the others are missing."""
+    n = max(1, int(figs.get("frames", 1)))
+    main = int(figs.get("main_component_frames", n - figs.get("failed_frames", 0)))
+    registered = n - int(figs.get("unposed_frames", 0)) if "unposed_frames" in figs else main
+    return {**figs, "registered": registered, "registered_fraction": round(registered / n, 4),
+            "main_component_frames": main, "main_fraction": round(main / n, 4)}

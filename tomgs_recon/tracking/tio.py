@@ -225,9 +225,12 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
     failed_frames = sorted({f for a, b, _ in failures for f in range(a + 1, b + 1)})
     if not torch.isfinite(T_cw).all():
         raise TrackingFailure("track: the optimisation diverged (non-finite poses)")
-    if len(failed_frames) > cfg.failure.max_failed_fraction * N:
-        rng = ", ".join(f"{a}-{b}" for a, b in _ranges(failed_frames)[:5])
-        raise TrackingFailure(f"track: lost tracking in {len(failed_frames)} of {N} frames "
+    # frames of a lost range that a relocalisation re-linked, or that belong to a component of
+    # their own, are posed: only the frames outside every component count as lost
+    lost = [f for f in failed_frames if frame_comp[f] < 0]
+    if len(lost) > cfg.failure.max_failed_fraction * N:
+        rng = ", ".join(f"{a}-{b}" for a, b in _ranges(lost)[:5])
+        raise TrackingFailure(f"track: lost tracking in {len(lost)} of {N} frames "
                               f"(frames {rng}): {failures[0][2]}")
 
     cons = graph.consistency().numpy() if graph.K >= 2 else np.zeros((graph.K, h, w), bool)
