@@ -25,3 +25,20 @@ def test_motion_filter_follows_forward_driving():
     chained = _measured(seq, local, False)
     assert ext[0] == chained[0]                              # the first frame has nothing to extrapolate
     assert ext[3] > 1.4 * chained[3], (ext, chained)         # 1.55 vs 0.92 grid px when written
+
+
+def test_driving_with_an_object_moving_along_tracks_in_one_component():
+    """Forward driving at 6 m/s with a warm box moving with the camera ~2 m ahead (frames 6-18 of
+    24): every frame tracked in one component, no restart. With the motion filter's chained start
+    alone, 11 of the 24 frames were lost and the run failed."""
+    from tomgs_recon.evaluation.ate import ate
+    from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
+    seq = simulate_sequence(SimConfig(frames=24, width=320, height=256, seed=0, scene="corridor", motion="drive",
+                                      moving_object=True))
+    local = tracking_images(list(seq.raw))
+    res = track_sequence(local, seq.camera, seq.timestamps, seq.frozen, None, None, TrackerConfig())
+    assert res.figures["restarts"] == [] and res.figures["components"] == 1
+    assert (res.frame_component == 0).all()
+    path = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
+    err = ate(camera_to_world(res.T_cw)[:, :3, 3], seq.T_wc[:, :3, 3]).rmse
+    assert err < 0.06 * path, 100 * err / path               # 3.3 % when written
