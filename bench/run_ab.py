@@ -1,10 +1,11 @@
 """End to end, old code against new: `tomgs run` of one input by two source trees, side by side.
 
-    python bench/run_ab.py [INPUT] --baseline REV [--repeats 1] [--keep DIR]
+    python bench/run_ab.py [INPUT] --baseline REV [--new REV] [--repeats 1] [--keep DIR]
 
 INPUT defaults to the bundled sample (``samples/room_smooth``). ``--baseline`` is a git revision
 of this repository (checked out into a temporary worktree, removed afterwards); the new code is
-the working tree. Each run is a fresh workspace in a temporary folder, run by this venv's Python
+the working tree, or ``--new REV`` checked out the same way (so that edits made while the bench
+runs cannot reach it). Each run is a fresh workspace in a temporary folder, run by this venv's Python
 with the tree first on ``sys.path``; runs alternate (baseline, new, baseline, ...) so that a
 change of machine load hits both. Printed per run: wall seconds, CPU seconds of the child process
 (both cores' time summed; the reliable figure on a shared machine), the map stage's seconds and
@@ -25,6 +26,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNNER = "import sys; from tomgs_cli.app import main; sys.argv = ['tomgs'] + sys.argv[1:]; main()"
+
+
+def _warm(tree: Path, inp: Path, ws: Path) -> None:
+    """A 12-frame run at 80x64, untimed: fills the tree's numba cache (compiled per source file)."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    subprocess.run([sys.executable, "-c", RUNNER, "run", str(inp), str(ws), "--frames", "0:12", "--resize", "80x64"],
+                   env=env, capture_output=True, text=True, check=False)
 
 
 def _run(tree: Path, inp: Path, ws: Path) -> dict:
@@ -50,16 +58,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("input", nargs="?", type=Path, default=ROOT / "samples" / "room_smooth")
     ap.add_argument("--baseline", required=True, help="git revision of the old code")
+    ap.add_argument("--new", default=None, help="git revision of the new code (default: the working tree)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--keep", type=Path, default=None, help="keep the workspaces under this folder")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="tomgs-ab-"))
     old = tmp / "baseline-tree"
-    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(old), a.baseline], check=True)
+    new = tmp / "new-tree" if a.new else ROOT
+    trees = [(old, a.baseline)] + ([(new, a.new)] if a.new else [])
+    for tree, rev in trees:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), rev], check=True)
+        for pkg, folder in (("tomgs_formats", "formats"), ("tomgs_cli", "cli")):
+            (tree / pkg).symlink_to(folder)   # the editable install maps these names to ROOT's folders
     rows = []
     try:
+        for name, tree in (("baseline", old), ("new", new)):
+            _warm(tree, a.input.resolve(), tmp / f"warm-{name}")
         for r in range(a.repeats):
-            for name, tree in (("baseline", old), ("new", ROOT)):
+            for name, tree in (("baseline", old), ("new", new)):
                 ws = (a.keep or tmp) / f"{name}-{r}"
                 if ws.exists():
                     shutil.rmtree(ws)
@@ -69,10 +85,11 @@ def main() -> None:
                       f"{res['gaussians']} Gaussians, {res['iterations']} iterations, held-out PSNR {res['psnr']:.2f} dB, "
                       f"PLY alone {res['psnr_ply']:.2f} dB, ATE {res['ate_pct']:.2f} %", flush=True)
     finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], check=False)
+        for tree, _ in trees:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
         if a.keep is None:
             shutil.rmtree(tmp, ignore_errors=True)
-    print(f"\n`tomgs run {a.input}`: baseline {a.baseline} vs the working tree "
+    print(f"\n`tomgs run {a.input}`: baseline {a.baseline} vs {a.new or 'the working tree'} "
           f"(load average at the end {os.getloadavg()[0]:.1f})")
     print("| code | wall s | CPU s | map s | Gaussians | held-out PSNR | PLY alone PSNR | ATE % |")
     print("|---|---|---|---|---|---|---|---|")
