@@ -6,7 +6,7 @@ INPUT defaults to the bundled sample (``samples/room_smooth``). ``--baseline`` i
 of this repository (checked out into a temporary worktree, removed afterwards); the new code is
 the working tree, or ``--new REV`` checked out the same way (so that edits made while the bench
 runs cannot reach it). Each run is a fresh workspace in a temporary folder, run by this venv's Python
-with the tree first on ``sys.path``; runs alternate (baseline, new, baseline, ...) so that a
+from the tree (its folder as the working directory, first on ``sys.path``); runs alternate (baseline, new, baseline, ...) so that a
 change of machine load hits both. Printed per run: wall seconds, CPU seconds of the child process
 (both cores' time summed; the reliable figure on a shared machine), the map stage's seconds and
 Gaussians, held-out PSNR and the PLY-alone PSNR from ``eval/metrics.json``, ATE in % of the path.
@@ -32,14 +32,14 @@ def _warm(tree: Path, inp: Path, ws: Path) -> None:
     """A 12-frame run at 80x64, untimed: fills the tree's numba cache (compiled per source file)."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     subprocess.run([sys.executable, "-c", RUNNER, "run", str(inp), str(ws), "--frames", "0:12", "--resize", "80x64"],
-                   env=env, capture_output=True, text=True, check=False)
+                   env=env, cwd=tree, capture_output=True, text=True, check=False)
 
 
 def _run(tree: Path, inp: Path, ws: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree))
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-c", RUNNER, "run", str(inp), str(ws)], env=env,
+    p = subprocess.run([sys.executable, "-c", RUNNER, "run", str(inp), str(ws)], env=env, cwd=tree,
                        capture_output=True, text=True)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
