@@ -46,28 +46,20 @@ class FrontendConfig:
     motion_damping: float = 0.5    # damped constant-velocity initialisation (DROID eval scripts 0.5)
     flow_init: bool = True         # when the motion-model guess of a new keyframe fails, retry
                                    # from a pose fitted to the motion filter's flow (operators that
-                                   # keep it; project addition) before the previous pose. As the
-                                   # first guess it was worse (aggressive seed 0: 1.10 -> 1.57 % of
-                                   # the path with 5 occluded frames)
+                                   # keep it; project addition) before the previous pose; as the
+                                   # first guess it was worse (bench/RESULTS.md, parameter notes)
     flow_init_iters: int = 8       # Gauss-Newton iterations of that fit
     reference_grid_width: int = 64  # thresholds are for DROID's 512-px-wide input (64 grid columns);
                                     # they scale by w / reference_grid_width (0 disables scaling)
     max_interval: int = 12         # frames: a frame this far after the last keyframe is a keyframe
                                    # candidate whatever its mean flow (0 = DROID: flow decides
-                                   # alone; the redundancy test below may still remove it). Forward
-                                   # motion keeps the mean flow small near the focus of expansion:
-                                   # simulated corridor, 26 frames without a keyframe. 320x256, 120
-                                   # frames, 30 Hz, seeds 0-2, ATE % of path, 0 -> 12: corridor
-                                   # smooth 1.15/1.11/0.63 -> 0.48/0.54/0.56, aggressive
-                                   # 0.54/1.73/0.56 -> 0.53/0.91/0.56, office smooth
-                                   # 0.56/0.96/0.47 -> 0.59/0.44/0.47, room smooth 0.42/0.49/0.56
-                                   # -> 0.43/0.53/0.56; aggressive room/office unchanged (8: room
-                                   # aggressive seed 0 1.48). Project bench
+                                   # alone; the redundancy test below may still remove it): forward
+                                   # motion keeps the mean flow small near the focus of expansion
+                                   # (bench/RESULTS.md, parameter notes)
     final_keyframe: bool = True    # the last informative frame becomes a keyframe candidate
                                    # whatever its motion (project addition): frames after the last
                                    # keyframe otherwise have a keyframe on one side only, and the
-                                   # filler extrapolates them (simulated corridor aggressive seed 1:
-                                   # the last 10 frames drifted to 0.2 m)
+                                   # filler extrapolates them
     ba: BAOptions = field(default_factory=BAOptions)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)  # essential-matrix start of
                                    # each segment's second keyframe (project addition, two_view.py)
@@ -106,7 +98,6 @@ class FailureConfig:
 @dataclass
 class FrontendResult:
     failures: list = field(default_factory=list)   # [(first_frame, last_frame, reason)]
-    frames_skipped_motion: int = 0
     restarts: list = field(default_factory=list)   # frames where a new segment was started
     two_view: list = field(default_factory=list)   # second keyframes started from the essential matrix
     feature_seeds: list = field(default_factory=list)  # keyframes whose accepted start was the feature pose
@@ -244,7 +235,6 @@ class Frontend:
         motion = g.op.frame_motion(g.slots[-1], image)
         long_gap = cfg.max_interval > 0 and t - g.frames[-1] >= cfg.max_interval
         if motion < cfg.filter_thresh * self.s and not force and not long_gap:
-            self.result.frames_skipped_motion += 1
             return "skip"
         n_match, reason = self._verify(t, image)
         if reason is not None:      # the image itself does not match: no start can help
