@@ -95,3 +95,30 @@ def test_calibrate_command_corrects_a_guess(sim_folder, tmp_path):
     assert (ws / "raw" / "000000.png").read_bytes() != raw0        # residual distortion removed from raw/
     res = runner.invoke(app, ["calibrate", str(ws)])                # up to date: skipped
     assert res.exit_code == 0 and "skipped" in res.output.lower(), res.output
+
+
+def test_feature_images_drop_the_camera_fixed_pattern():
+    """Column stripes that stay put while the scene moves are removed before SIFT (their matches
+    pull the self-calibrated focal length down), and the images ignore a per-frame gain/offset."""
+    from tomgs_recon.tracking.self_calibration import _feature_frames
+    rng = np.random.default_rng(3)
+    h, w = 96, 128
+    stripes = np.tile(rng.normal(0, 40, w), (h, 1))
+    import cv2
+    scenes = [cv2.GaussianBlur(rng.normal(0, 1, (h, w)), (0, 0), 2.0) * 400 for _ in range(24)]
+    frames = [np.clip(7000 + s + stripes, 0, 65535).astype(np.uint16) for s in scenes]
+    cfg = SelfCalibConfig()
+    local, _, figs = _feature_frames(frames, "local", w, None, cfg)
+    plain, _, _ = _feature_frames(frames, "clahe", w, None, cfg)
+    assert figs["nuc"] == "applied"
+
+    def stripe_share(imgs):  # variance of the column means common to all frames, relative to the frames'
+        a = np.stack([np.asarray(i, np.float32) for i in imgs])
+        return float(a.mean(axis=(0, 1)).var() / a.var(axis=(1, 2)).mean())
+
+    from tomgs_recon.tracking.sfm import feature_image
+    assert stripe_share([feature_image(f) for f in plain]) > 0.05
+    assert stripe_share(local) < 0.2 * stripe_share([feature_image(f) for f in plain])
+    bright, _, _ = _feature_frames([np.clip(1.2 * f.astype(np.float32) - 500, 0, 65535).astype(np.uint16)
+                                    for f in frames], "local", w, None, cfg)
+    assert np.abs(np.asarray(bright[5], np.int16) - np.asarray(local[5], np.int16)).mean() < 1.5

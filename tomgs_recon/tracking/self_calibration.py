@@ -8,18 +8,32 @@ SIMPLE_RADIAL 760.5 px), and the principal point held at the image centre (a sin
 rarely constrains it). The start is a field-of-view guess; when SfM registers too few frames, the
 guess itself is returned, marked as such.
 
+Feature images: the camera-fixed pattern (column stripes, pixel offsets) is removed first (the
+temporal median of the frames' high-pass, :mod:`tomgs_recon.enhance.nuc`), then SIFT runs on the
+tracker's locally normalised image (:mod:`tomgs_recon.tracking.tracking_image`), which is also
+unchanged by a per-frame AGC gain/offset. On simulated 240-frame walks the CLAHE images of the raw
+counts gave matches on the fixed pattern (matches that do not move with the scene pull the focal
+length down: -9 % with the sensor pattern, -0.7 % without it on the same walk) and half as many
+points; SfM then fell back to the guess on 4 of 18 walks and missed by up to 5 % elsewhere
+(bench/RESULTS.md). When SfM on these images registers too few frames, the CLAHE images are tried
+before giving up.
+
 Radial terms map to OpenCV ``radtan`` (k1, k2, p1 = p2 = 0): COLMAP's RADIAL model is the same
 polynomial in normalised coordinates.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
+from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
 from tomgs_recon.tracking.sfm import SfmConfig, run_sfm
+from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_image
+
+FEATURES = ("local", "clahe")
 
 
 @dataclass
@@ -34,6 +48,9 @@ class SelfCalibConfig:
     #   instead of DUNR's native 640 the focal came out 4 % high
     min_registered: float = 0.5       # SfM must register this share of the subset (and >= 5 frames)
     min_frame_std: float = 1.0        # counts: flatter frames (dead, lens cap) are left out of the subset
+    features: str = "local"           # local (fixed pattern removed, tracker's normalised image) | clahe
+    #   (CLAHE of the frames as they are); the other is tried when the first registers too few frames
+    nuc: bool = True                  # remove the camera-fixed pattern before the feature images
     sfm: SfmConfig = field(default_factory=lambda: SfmConfig(max_features=2048))  # 2048 SIFT features:
     #   matching ~4x cheaper than 4096; DUNR, 40 frames: focal 769.4 px (+0.3 %) vs 772.8 (+0.7 %)
 
@@ -115,12 +132,21 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     f0 = focal0 * s if focal0 else fov_focal(sw, cfg.fov_deg)
     # the resizing rule of geometry/camera.py: x -> (x + 0.5) s - 0.5
     params = [f0, (cx + 0.5) * s - 0.5, (cy + 0.5) * s - 0.5, 0.0] + ([0.0] if cfg.model == "RADIAL" else [])
-    res = run_sfm(frames, cfg.model, params, refine=True, cfg=cfg.sfm, mask=mask)
-    reg = [idx[k] for k in np.flatnonzero(res.registered)]
+    if cfg.features not in FEATURES:
+        raise ValueError(f"self-calibration features must be one of {FEATURES}, got {cfg.features!r}")
     need = max(5, int(math.ceil(cfg.min_registered * len(frames))))
-    figs = {**res.figures, "scale": round(s, 4), "fov_deg": cfg.fov_deg}
+    tried = []
+    for kind in (cfg.features,) + tuple(k for k in FEATURES if k != cfg.features):
+        imgs, sfm_cfg, extra = _feature_frames(frames, kind, sw, mask, cfg)
+        res = run_sfm(imgs, cfg.model, params, refine=True, cfg=sfm_cfg, mask=mask)
+        n_reg = int(res.registered.sum())
+        tried.append(f"{kind}: {n_reg}")
+        if n_reg >= need:
+            break
+    reg = [idx[k] for k in np.flatnonzero(res.registered)]
+    figs = {**res.figures, **extra, "features": kind, "tried": tried, "scale": round(s, 4), "fov_deg": cfg.fov_deg}
     if len(reg) < need:
-        g = guess(w, h, cfg.fov_deg, f"SfM registered {len(reg)} of {len(frames)} frames (need {need})", idx)
+        g = guess(w, h, cfg.fov_deg, f"SfM registered {'; '.join(tried)} of {len(frames)} frames (need {need})", idx)
         g.figures.update(figs)
         return g
     focal = float(res.params[0]) / s
@@ -128,3 +154,16 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     return SelfCalibration(w, h, focal, float(cx), float(cy), radial, "sfm",
                            float(res.reproj_error) / s, idx, reg,
                            figures={**figs, "fov_deg_estimated": round(math.degrees(2 * math.atan(0.5 * w / focal)), 2)})
+
+
+def _feature_frames(frames, kind: str, width: int, mask, cfg: SelfCalibConfig):
+    """(frames for :func:`run_sfm`, its config, figures) for feature images of ``kind``."""
+    if kind == "clahe":
+        return frames, cfg.sfm, {}
+    pattern, figs = estimate_fixed_pattern(frames, NUCConfig(enabled=cfg.nuc)) if cfg.nuc else (None, {})
+    k = width / 320.0  # the tracking image's scales are pixels at 320 px wide
+    tcfg = TrackingImageConfig()
+    tcfg = replace(tcfg, mean_sigma=tcfg.mean_sigma * k, contrast_sigma=tcfg.contrast_sigma * k)
+    imgs = [tracking_image(apply_fixed_pattern(np.asarray(f), pattern), tcfg, mask) for f in frames]
+    # already locally normalised: CLAHE on top would only raise the noise
+    return imgs, replace(cfg.sfm, clahe_clip=0.0), {"nuc": figs.get("nuc", "off")}
