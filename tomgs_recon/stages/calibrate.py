@@ -58,6 +58,8 @@ def calibration_record(sc: SelfCalibration) -> dict:
            "frames_used": sc.frames_used, "frames_registered": sc.registered, "summary": sc.summary()}
     if sc.reason:
         rec["reason"] = sc.reason
+    if sc.figures.get("tried"):
+        rec["feature_images"] = {"used": sc.figures.get("features"), "runs": sc.figures["tried"]}
     rec["start_fov_deg"] = sc.figures.get("fov_deg")
     if "fov_deg_estimated" in sc.figures:
         rec["fov_deg"] = sc.figures["fov_deg_estimated"]

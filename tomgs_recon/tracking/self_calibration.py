@@ -15,8 +15,10 @@ unchanged by a per-frame AGC gain/offset. On simulated 240-frame walks the CLAHE
 counts gave matches on the fixed pattern (matches that do not move with the scene pull the focal
 length down: -9 % with the sensor pattern, -0.7 % without it on the same walk) and half as many
 points; SfM then fell back to the guess on 4 of 18 walks and missed by up to 5 % elsewhere
-(bench/RESULTS.md). When SfM on these images registers too few frames, the CLAHE images are tried
-before giving up.
+(bench/RESULTS.md). Either kind of image alone sometimes converges to a wrong focal length with
+every frame registered (one walk: +57 % on the normalised images, -0.1 % on CLAHE; another -4.9 %
+on CLAHE, -0.7 % normalised), so by default both run and the estimate with the lower reprojection
+error among those that registered enough frames is kept (the other is recorded).
 
 Radial terms map to OpenCV ``radtan`` (k1, k2, p1 = p2 = 0): COLMAP's RADIAL model is the same
 polynomial in normalised coordinates.
@@ -48,8 +50,8 @@ class SelfCalibConfig:
     #   instead of DUNR's native 640 the focal came out 4 % high
     min_registered: float = 0.5       # SfM must register this share of the subset (and >= 5 frames)
     min_frame_std: float = 1.0        # counts: flatter frames (dead, lens cap) are left out of the subset
-    features: str = "local"           # local (fixed pattern removed, tracker's normalised image) | clahe
-    #   (CLAHE of the frames as they are); the other is tried when the first registers too few frames
+    features: str = "both"            # both | local (fixed pattern removed, tracker's normalised image) |
+    #   clahe (CLAHE of the frames as they are); one kind alone: the other is tried if it registers too few
     nuc: bool = True                  # remove the camera-fixed pattern before the feature images
     sfm: SfmConfig = field(default_factory=lambda: SfmConfig(max_features=2048))  # 2048 SIFT features:
     #   matching ~4x cheaper than 4096; DUNR, 40 frames: focal 769.4 px (+0.3 %) vs 772.8 (+0.7 %)
@@ -132,21 +134,27 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     f0 = focal0 * s if focal0 else fov_focal(sw, cfg.fov_deg)
     # the resizing rule of geometry/camera.py: x -> (x + 0.5) s - 0.5
     params = [f0, (cx + 0.5) * s - 0.5, (cy + 0.5) * s - 0.5, 0.0] + ([0.0] if cfg.model == "RADIAL" else [])
-    if cfg.features not in FEATURES:
-        raise ValueError(f"self-calibration features must be one of {FEATURES}, got {cfg.features!r}")
+    if cfg.features not in FEATURES + ("both",):
+        raise ValueError(f"self-calibration features must be both or one of {FEATURES}, got {cfg.features!r}")
     need = max(5, int(math.ceil(cfg.min_registered * len(frames))))
-    tried = []
-    for kind in (cfg.features,) + tuple(k for k in FEATURES if k != cfg.features):
+    order = FEATURES if cfg.features == "both" else (cfg.features,) + tuple(k for k in FEATURES if k != cfg.features)
+    runs = []
+    for kind in order:
         imgs, sfm_cfg, extra = _feature_frames(frames, kind, sw, mask, cfg)
         res = run_sfm(imgs, cfg.model, params, refine=True, cfg=sfm_cfg, mask=mask)
-        n_reg = int(res.registered.sum())
-        tried.append(f"{kind}: {n_reg}")
-        if n_reg >= need:
+        runs.append((kind, res, extra))
+        if cfg.features != "both" and int(res.registered.sum()) >= need:
             break
+    tried = {k: {"registered": int(r.registered.sum()), "focal_px": round(float(r.params[0]) / s, 2),
+                 "residual_px": round(float(r.reproj_error) / s, 4)} for k, r, _ in runs}
+    good = [run for run in runs if int(run[1].registered.sum()) >= need]
+    kind, res, extra = min(good, key=lambda run: run[1].reproj_error) if good else \
+        max(runs, key=lambda run: int(run[1].registered.sum()))
     reg = [idx[k] for k in np.flatnonzero(res.registered)]
     figs = {**res.figures, **extra, "features": kind, "tried": tried, "scale": round(s, 4), "fov_deg": cfg.fov_deg}
-    if len(reg) < need:
-        g = guess(w, h, cfg.fov_deg, f"SfM registered {'; '.join(tried)} of {len(frames)} frames (need {need})", idx)
+    if not good:
+        counts = ", ".join(f"{v['registered']} ({k} images)" for k, v in tried.items())
+        g = guess(w, h, cfg.fov_deg, f"SfM registered {counts} of {len(frames)} frames (need {need})", idx)
         g.figures.update(figs)
         return g
     focal = float(res.params[0]) / s
