@@ -43,11 +43,7 @@ def rescale_mean_disparity(graph: FactorGraph) -> float:
     s = float(graph.disps.mean())
     if not np.isfinite(s) or s <= 0:
         return 1.0
-    graph.disps = graph.disps / s
-    graph.poses = graph.poses.clone()
-    graph.poses[:, :3, 3] *= s
-    graph.theta = graph.theta / s
-    graph.gamma = graph.gamma / s
+    graph.rescale(s)
     return s
 
 
@@ -87,12 +83,7 @@ def global_ba(graph: FactorGraph, cfg: BackendConfig, progress=None,
         return {"backend_edges": 0}
     rescale_mean_disparity(graph)
     pairs = proximity_pairs(graph, cfg, components)
-    old = set(graph.edges) | set(graph.inactive)
-    graph.inactive = {}
-    graph.edges = []
-    graph.add_edges([(i, j) for i, j in pairs] + [(j, i) for i, j in pairs])
-    idx = {s: k for k, s in enumerate(graph.slots)}
-    graph.add_edges([(idx[a], idx[b]) for a, b in old if a in idx and b in idx])
+    graph.replace_edges([(i, j) for i, j in pairs] + [(j, i) for i, j in pairs])
     use_dso = graph.prior is not None
     info = None
     for steps in (cfg.steps1, cfg.steps2):

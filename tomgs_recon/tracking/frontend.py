@@ -25,7 +25,7 @@ import torch
 from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
 from tomgs_recon.tracking import features as ft
 from tomgs_recon.tracking.ba import motion_only_ba
-from tomgs_recon.tracking.graph import BAOptions, FactorGraph
+from tomgs_recon.tracking.graph import BAOptions, FactorGraph, GraphState
 from tomgs_recon.tracking.projective import frame_distance, projective_transform
 from tomgs_recon.tracking.two_view import TwoViewConfig, essential_pose
 
@@ -525,24 +525,9 @@ class Frontend:
         return self._check(info, g.K - 1)
 
     # --- state snapshots for local re-initialisation -----------------------------------------
-    def _snapshot(self):
-        g = self.g
-        return dict(n=g.K, poses=g.poses.clone(), disps=g.disps.clone(), edges=list(g.edges),
-                    inactive=dict(g.inactive), theta=g.theta.clone(), gamma=g.gamma.clone(),
-                    good=g.dso_good.clone(), slots=list(g.slots), frames=list(g.frames),
-                    prior=None if g.prior is None else g.prior.clone(), age=dict(g.age),
-                    last_meas=dict(g.last_meas), init=self.initialized, seg=self.segment_start)
+    def _snapshot(self) -> tuple[GraphState, bool, int]:
+        return self.g.snapshot(), self.initialized, self.segment_start
 
-    def _restore(self, s) -> None:
-        g = self.g
-        removed = [sl for sl in g.slots if sl not in s["slots"]]
-        if removed:
-            g.op.remove_frames(removed)
-        g.slots, g.frames = list(s["slots"]), list(s["frames"])
-        g.poses, g.disps = s["poses"].clone(), s["disps"].clone()
-        g.edges, g.inactive = list(s["edges"]), dict(s["inactive"])
-        g.theta, g.gamma, g.dso_good = s["theta"].clone(), s["gamma"].clone(), s["good"].clone()
-        g.prior = None if s["prior"] is None else s["prior"].clone()
-        g.age, g.last_meas = dict(s["age"]), dict(s["last_meas"])
-        self.initialized = s["init"]
-        self.segment_start = s["seg"]
+    def _restore(self, saved: tuple[GraphState, bool, int]) -> None:
+        state, self.initialized, self.segment_start = saved
+        self.g.restore(state)

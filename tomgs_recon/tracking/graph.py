@@ -37,6 +37,25 @@ class BAOptions:
 
 
 @dataclass
+class GraphState:
+    """Copies of a :class:`FactorGraph`'s keyframes and edges, for :meth:`FactorGraph.restore`
+    (a failed keyframe try rolls the graph back to it)."""
+
+    slots: list[int]
+    frames: list[int]
+    poses: torch.Tensor
+    disps: torch.Tensor
+    prior: torch.Tensor | None
+    theta: torch.Tensor
+    gamma: torch.Tensor
+    dso_good: torch.Tensor
+    edges: list[tuple[int, int]]
+    inactive: dict
+    last_meas: dict
+    age: dict
+
+
+@dataclass
 class UpdateStats:
     iterations: int = 0
     last: BAInfo | None = None
@@ -111,6 +130,38 @@ class FactorGraph:
                 del d[e]
         self.op.remove_frames([slot])
 
+    def rescale(self, s: float) -> None:
+        """Scale the map by ``s`` (translations times ``s``, disparities and their DSO affine over
+        ``s``): the reprojections stay the same."""
+        self.disps = self.disps / s
+        self.poses = self.poses.clone()
+        self.poses[:, :3, 3] *= s
+        self.theta = self.theta / s
+        self.gamma = self.gamma / s
+
+    # --- snapshots -----------------------------------------------------------------------
+    def snapshot(self) -> GraphState:
+        """Copies of the keyframe state and edges. The DSO fits, slot counter, update statistics
+        and the operator's state are not part of it: a restored graph keeps them."""
+        return GraphState(slots=list(self.slots), frames=list(self.frames), poses=self.poses.clone(),
+                          disps=self.disps.clone(), prior=None if self.prior is None else self.prior.clone(),
+                          theta=self.theta.clone(), gamma=self.gamma.clone(), dso_good=self.dso_good.clone(),
+                          edges=list(self.edges), inactive=dict(self.inactive),
+                          last_meas=dict(self.last_meas), age=dict(self.age))
+
+    def restore(self, s: GraphState) -> None:
+        """Return to ``s`` (it stays valid for another restore); keyframes added since are removed
+        from the operator too."""
+        removed = [sl for sl in self.slots if sl not in s.slots]
+        if removed:
+            self.op.remove_frames(removed)
+        self.slots, self.frames = list(s.slots), list(s.frames)
+        self.poses, self.disps = s.poses.clone(), s.disps.clone()
+        self.edges, self.inactive = list(s.edges), dict(s.inactive)
+        self.theta, self.gamma, self.dso_good = s.theta.clone(), s.gamma.clone(), s.dso_good.clone()
+        self.prior = None if s.prior is None else s.prior.clone()
+        self.age, self.last_meas = dict(s.age), dict(s.last_meas)
+
     # --- edges ---------------------------------------------------------------------------
     def add_edges(self, pairs: list[tuple[int, int]]) -> None:
         """Add active edges between positions (both given directions), skipping duplicates."""
@@ -135,6 +186,17 @@ class FactorGraph:
             else:
                 keep.append(e)
         self.edges = keep
+
+    def replace_edges(self, pairs: list[tuple[int, int]]) -> None:
+        """Make ``pairs`` (positions, as given) the first active edges; every edge held so far,
+        active or inactive, follows as an active edge again (re-estimated by the operator, not
+        reused as a fixed measurement)."""
+        old = set(self.edges) | set(self.inactive)
+        self.inactive = {}
+        self.edges = []
+        self.add_edges(pairs)
+        idx = {s: k for k, s in enumerate(self.slots)}
+        self.add_edges([(idx[a], idx[b]) for a, b in old if a in idx and b in idx])
 
     def edge_positions(self, edges: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
         idx = {s: k for k, s in enumerate(self.slots)}
