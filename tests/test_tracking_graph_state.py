@@ -104,3 +104,18 @@ def test_replace_edges_keeps_old_edges_active():
     assert g.edges[:2] == [(g.slots[0], g.slots[3]), (g.slots[3], g.slots[0])]
     assert set(g.edges) == {(0, 3), (3, 0), (0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)}
     assert all(g.age[e] == 0 for e in g.edges)
+
+
+def test_move_segment_scales_only_the_segment():
+    g = _graph(prior=True)
+    g.theta = torch.ones(g.K, dtype=torch.float64)
+    g.gamma = torch.ones(g.K, dtype=torch.float64)
+    state = g.snapshot()
+    new = torch.stack([_pose(3.0), _pose(4.0)])
+    g.move_segment(1, new, 2.0)
+    assert torch.equal(g.poses[0], state.poses[0]) and torch.equal(g.poses[1:], new)
+    assert torch.equal(g.disps[0], state.disps[0]) and torch.equal(g.disps[1:], state.disps[1:] / 2.0)
+    assert g.theta.tolist() == [1.0, 0.5, 0.5] and g.gamma.tolist() == [1.0, 0.5, 0.5]
+    g.set_disparity(2, torch.zeros(H, W, dtype=torch.float32))
+    assert g.disps.dtype == torch.float64 and float(g.disps[2].abs().sum()) == 0.0
+    assert torch.equal(state.disps[2], torch.full((H, W), 3.0, dtype=torch.float64))

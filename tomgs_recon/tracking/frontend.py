@@ -318,7 +318,7 @@ class Frontend:
         if est is None:
             return False
         T_21, disp_anchor, disp_new, _ = est
-        g.disps[-1] = torch.from_numpy(disp_anchor).to(g.disps.dtype)   # was constant so far
+        g.set_disparity(g.K - 1, torch.from_numpy(disp_anchor))   # the anchor's was constant
         g.add_keyframe(t, image, torch.from_numpy(T_21) @ anchor, torch.from_numpy(disp_new), prior)
         if self._process_new() is None:
             self.result.two_view.append(int(t))
@@ -444,13 +444,7 @@ class Frontend:
             return False
         s, R, t = sim
         saved = self._snapshot()
-        seg = slice(lo, g.K)
-        g.poses = g.poses.clone()
-        g.poses[seg] = torch.from_numpy(ft.apply_sim3(g.poses[seg].numpy(), s, R, t))
-        g.disps = g.disps.clone()
-        g.disps[seg] = g.disps[seg] / s
-        g.theta, g.gamma = g.theta.clone(), g.gamma.clone()
-        g.theta[seg], g.gamma[seg] = g.theta[seg] / s, g.gamma[seg] / s
+        g.move_segment(lo, torch.from_numpy(ft.apply_sim3(g.poses[lo:].numpy(), s, R, t)), s)
         g.add_edges([(k, p), (p, k)])
         info = g.update(self.cfg.link_iters, lo, g.K, self.cfg.ba)   # the anchor may move too
         if info is None or not np.isfinite(info.rms_after) or info.rms_after > self.fail.max_rms:

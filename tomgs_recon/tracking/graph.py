@@ -130,6 +130,21 @@ class FactorGraph:
                 del d[e]
         self.op.remove_frames([slot])
 
+    def set_disparity(self, position: int, disp: torch.Tensor) -> None:
+        """Replace one keyframe's disparity (e.g. a triangulated one for the constant start)."""
+        self.disps[position] = disp.to(self.disps.dtype)
+
+    def move_segment(self, lo: int, poses: torch.Tensor, s: float) -> None:
+        """Place keyframes ``[lo, K)`` at ``poses`` with their disparities and DSO affine over
+        ``s``: the segment under a similarity of scale ``s``."""
+        seg = slice(lo, self.K)
+        self.poses = self.poses.clone()
+        self.poses[seg] = poses
+        self.disps = self.disps.clone()
+        self.disps[seg] = self.disps[seg] / s
+        self.theta, self.gamma = self.theta.clone(), self.gamma.clone()
+        self.theta[seg], self.gamma[seg] = self.theta[seg] / s, self.gamma[seg] / s
+
     def rescale(self, s: float) -> None:
         """Scale the map by ``s`` (translations times ``s``, disparities and their DSO affine over
         ``s``): the reprojections stay the same."""
