@@ -3,7 +3,7 @@ synthetic scene from exact-but-noisy correspondences; motion-only BA recovers a 
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp
-from tomgs_recon.tracking.ba import dense_ba, motion_only_ba
+from tomgs_recon.tracking.ba import BAOptions, dense_ba, motion_only_ba
 from tomgs_recon.tracking.projective import projective_transform
 
 torch.manual_seed(1)
@@ -64,8 +64,8 @@ def test_dense_ba_recovers_poses_and_depths_from_noisy_correspondences():
     p0 = poses.clone()
     p0[2:] = se3_exp(0.03 * torch.randn(3, 6, dtype=torch.float64)) @ poses[2:]
     d0 = disps * (1 + 0.2 * torch.randn_like(disps)).clamp(0.6, 1.4)
-    P, D, info = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=2, t1=5, iters=12, lm=1e-4, ep=1e-3,
-                          eta=1e-6)
+    opts = BAOptions(ba_iters=12, lm=1e-4, ep=1e-3, robust_delta=None)
+    P, D, info = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=2, t1=5, opts=opts, eta=1e-6)
     assert info.solved and info.rms_after < info.rms_before
     assert info.rms_after < 0.05
     terr = (P[:, :3, 3] - poses[:, :3, 3]).norm(dim=-1).max()
@@ -73,8 +73,9 @@ def test_dense_ba_recovers_poses_and_depths_from_noisy_correspondences():
     rel = ((D - disps).abs() / disps).median()
     assert rel < 0.01, rel
     # sparse solver path gives the same answer
-    P2, D2, _ = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=2, t1=5, iters=12, lm=1e-4, ep=1e-3,
-                         eta=1e-6, sparse_threshold=0)
+    P2, D2, _ = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=2, t1=5,
+                         opts=BAOptions(ba_iters=12, lm=1e-4, ep=1e-3, robust_delta=None, sparse_threshold=0),
+                         eta=1e-6)
     assert torch.allclose(P, P2, atol=1e-8) and torch.allclose(D, D2, atol=1e-8)
 
 
@@ -88,5 +89,5 @@ def test_motion_only_ba_recovers_frame_pose():
     target, _ = projective_transform(allp, dd, INTR, ii, jj)
     init = se3_exp(torch.tensor([[0.15, 0.0, 0.05, 0.0, 0.0, 0.0]], dtype=torch.float64))
     out = motion_only_ba(poses[:2], disps[:2], init, INTR, target, torch.ones_like(target), ii,
-                         torch.tensor([0, 0]), iters=8, ep=1e-6)
+                         torch.tensor([0, 0]), BAOptions(ba_iters=8, ep=1e-6, robust_delta=None))
     assert (out - true).abs().max() < 1e-6

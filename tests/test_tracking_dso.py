@@ -3,6 +3,7 @@ aligned prior, multi-view consistency flags corrupted depth."""
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp
+from tomgs_recon.tracking.ba import BAOptions
 from tomgs_recon.tracking.dso import DSOConfig, align_scale_shift, dso_step, multiview_consistency
 from tomgs_recon.tracking.projective import projective_transform
 
@@ -74,7 +75,7 @@ def test_dso_step_fuses_prior_into_inconsistent_pixels():
     d = start
     for _ in range(40):
         d, th, ga = dso_step(poses, d, INTR, target, weight, ii, jj, prior, th, ga, cons, active, cfg,
-                             ep=1e-6, lm=0.0, eta=1e-6)
+                             BAOptions(ep=1e-6, lm=0.0, robust_delta=None), eta=1e-6)
     # other frames define theta, gamma; frame 2 follows its prior: theta2 * prior + gamma2 ~ d
     assert torch.allclose(th[[0, 1, 3, 4, 5]], torch.full((5,), theta_true, dtype=torch.float64), atol=1e-3)
     fit = th[2] * prior[2] + ga[2]

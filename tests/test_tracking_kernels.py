@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp
-from tomgs_recon.tracking.ba import dense_ba
+from tomgs_recon.tracking.ba import BAOptions, dense_ba
 from tomgs_recon.tracking.flow_operator import _pool, pool_to_grid
 from tomgs_recon.tracking.projective import projective_transform
 
@@ -50,8 +50,8 @@ def test_dense_ba_step_equals_full_normal_equations():
     d0 = disps * (1 + 0.05 * torch.randn(disps.shape, generator=g, dtype=torch.float64))
     perm = torch.randperm(ii.numel(), generator=g)          # unsorted edges, as the graph passes them
     ii, jj, target, weight = ii[perm], jj[perm], target[perm], weight[perm]
-    P1, D1, info = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=1, t1=4, iters=1, lm=0.0, ep=0.1,
-                            eta=1e-3, weight_scale=1e-2)
+    opts = BAOptions(ba_iters=1, lm=0.0, ep=0.1, weight_scale=1e-2, robust_delta=None)
+    P1, D1, info = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=1, t1=4, opts=opts, eta=1e-3)
     P2, D2 = _reference_step(p0, d0, target, weight, ii, jj, 1, 4, 0.1, 1e-3, 1e-2)
     assert info.solved
     assert torch.allclose(P1, P2, atol=1e-10)

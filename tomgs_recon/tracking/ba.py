@@ -24,6 +24,19 @@ DISP_MIN = 1e-3  # DROID clamps disparities at 0.001
 
 
 @dataclass
+class BAOptions:
+    """Solver settings of one update (DROID frontend defaults, docs/odometry.md §2.4)."""
+
+    ba_iters: int = 2             # Gauss-Newton iterations per update (DROID itrs=2)
+    lm: float = 1e-4              # multiplicative pose damping (frontend 1e-4, backend 1e-5)
+    ep: float = 0.1               # additive pose damping (frontend 0.1, backend 1e-2)
+    disp_damping: float = 1e-3    # disparity damping eta when the operator gives none (DROID 0.2*eta+1e-7)
+    weight_scale: float = 1e-3    # confidence -> BA weight (DROID x0.001)
+    robust_delta: float | None = 1.0  # Huber threshold in grid px on the reprojection residual
+    sparse_threshold: int = 150   # above this many free poses solve the reduced system sparse
+
+
+@dataclass
 class BAInfo:
     """Diagnostics of one BA call (residuals in grid pixels, confidence-weighted RMS)."""
 
@@ -76,21 +89,22 @@ def _kernel_inputs(target: torch.Tensor, weight: torch.Tensor, intr: torch.Tenso
 
 def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, target: torch.Tensor,
              weight: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, t0: int, t1: int,
-             iters: int = 2, lm: float = 1e-4, ep: float = 0.1, eta: float | torch.Tensor = 1e-3,
-             weight_scale: float = 1e-3, robust_delta: float | None = None,
-             fix_disps: torch.Tensor | None = None, sparse_threshold: int = 150,
-             chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor, BAInfo]:
+             opts: BAOptions | None = None, eta: float | torch.Tensor | None = None,
+             fix_disps: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, BAInfo]:
     """Eq. (2): damped Gauss-Newton over poses ``[t0, t1)`` and all source disparities.
 
     poses (K, 4, 4) world-to-camera, disps (K, h, w), target (E, h, w, 2) grid coordinates,
-    weight (E, h, w, 2) confidences in [0, 1] (scaled by ``weight_scale`` = DROID's 0.001),
-    ``eta`` disparity damping (scalar or (K, h, w)), ``fix_disps`` bool (K,) frames whose
-    disparity stays fixed. Returns new (poses, disps) in float64 and a :class:`BAInfo`.
-    The per-pixel terms come from the fused kernel :func:`.kernels.edge_terms`; ``chunk`` is
-    kept for compatibility (the kernel needs no chunking).
+    weight (E, h, w, 2) confidences in [0, 1] (scaled by ``opts.weight_scale`` = DROID's 0.001),
+    ``opts`` the solver settings (iterations, damping, Huber threshold, sparse switch), ``eta``
+    disparity damping (scalar or (K, h, w); ``opts.disp_damping`` when None), ``fix_disps`` bool
+    (K,) frames whose disparity stays fixed. Returns new (poses, disps) in float64 and a
+    :class:`BAInfo`. The per-pixel terms come from the fused kernel :func:`.kernels.edge_terms`.
     """
     from tomgs_recon.tracking.kernels import edge_terms, schur_back, schur_reduce
 
+    opts = opts or BAOptions()
+    iters, lm, ep = opts.ba_iters, opts.lm, opts.ep
+    eta = opts.disp_damping if eta is None else eta
     poses = poses.to(torch.float64).clone()
     disps = disps.to(torch.float64).clone()
     intr = intr.to(torch.float64)
@@ -107,7 +121,7 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
     intr_np = intr.contiguous().numpy()
     ii_np = ii.numpy().astype(np.int64)
     jj_np = jj.numpy().astype(np.int64)
-    delta = float(robust_delta) if robust_delta else 0.0
+    delta = float(opts.robust_delta) if opts.robust_delta else 0.0
     Hjj_n, gj_n = np.zeros((E, 6, 6)), np.zeros((E, 6))
     Cz_n, gzz_n, Bj_n = np.zeros((E, N)), np.zeros((E, N)), np.zeros((E, N, 6))
     Hjj, gj, Cz, gzz = (torch.from_numpy(a) for a in (Hjj_n, gj_n, Cz_n, gzz_n))
@@ -122,7 +136,7 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
         Tji = relative_poses(poses, ii, jj)
         jac = it < iters
         wrr, wsum, npos = edge_terms(np.ascontiguousarray(Tji.numpy()), disps.reshape(K, N).numpy(), ii_np,
-                                     order_np, xn, yn, tgt, wgt, intr_np, float(weight_scale), delta, jac,
+                                     order_np, xn, yn, tgt, wgt, intr_np, float(opts.weight_scale), delta, jac,
                                      Hjj_n, gj_n, Cz_n, gzz_n, Bj_n)
         rms = float(np.sqrt(wrr / wsum)) if wsum > 0 else float("inf")
         if it == 0:
@@ -166,7 +180,7 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
             S = 0.5 * (S + S.T)
             d = torch.diagonal(S)
             S = S + torch.diag(ep + lm * d)
-            sol = _solve_pose_system(S, g4.reshape(-1), sparse_threshold)
+            sol = _solve_pose_system(S, g4.reshape(-1), opts.sparse_threshold)
             if sol is None:
                 solved = False
             else:
@@ -220,18 +234,21 @@ def motion_terms(kf_poses: torch.Tensor, kf_disps: torch.Tensor, intr: torch.Ten
 
 def motion_only_ba(kf_poses: torch.Tensor, kf_disps: torch.Tensor, frame_poses: torch.Tensor,
                    intr: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, ii: torch.Tensor,
-                   jj: torch.Tensor, iters: int = 6, lm: float = 1e-4, ep: float = 0.1,
-                   weight_scale: float = 1e-3, robust_delta: float | None = None,
+                   jj: torch.Tensor, opts: BAOptions | None = None,
                    prior: torch.Tensor | None = None, prior_weight: float = 0.0) -> torch.Tensor:
     """Motion-only eq. (2): refine the poses of (non-key)frames ``jj`` against fixed keyframes
-    ``ii`` (poses and disparities fixed); one batched 6x6 damped Gauss-Newton system per frame
+    ``ii`` (poses and disparities fixed); ``opts.ba_iters`` batched 6x6 damped Gauss-Newton systems
+    per frame with the damping, confidence scale and Huber threshold of ``opts``
     (DROID's trajectory filler, docs/odometry.md §2.5; terms from :func:`motion_terms`). With ``prior``
     (F, 4, 4) and ``prior_weight`` > 0 each frame's system gets a diagonal pose prior towards
     ``prior``, ``prior_weight`` times the diagonal of its own data Hessian."""
+    opts = opts or BAOptions()
+    lm, ep = opts.lm, opts.ep
     frame_poses = frame_poses.to(torch.float64).clone()
     F = frame_poses.shape[0]
-    terms = motion_terms(kf_poses, kf_disps, intr, target, weight, ii, jj, F, weight_scale, robust_delta)
-    for _ in range(iters):
+    terms = motion_terms(kf_poses, kf_disps, intr, target, weight, ii, jj, F, opts.weight_scale,
+                         opts.robust_delta)
+    for _ in range(opts.ba_iters):
         Hf, gf = terms(frame_poses)
         d = torch.diagonal(Hf, dim1=-2, dim2=-1)
         if prior is not None and prior_weight > 0:

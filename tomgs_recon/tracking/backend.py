@@ -18,7 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from tomgs_recon.tracking.graph import BAOptions, FactorGraph
+from tomgs_recon.tracking.ba import BAOptions
+from tomgs_recon.tracking.graph import FactorGraph
 from tomgs_recon.tracking.projective import frame_distance
 
 

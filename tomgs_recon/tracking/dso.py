@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import torch
 
-from tomgs_recon.tracking.ba import DISP_MIN, disparity_terms
+from tomgs_recon.tracking.ba import DISP_MIN, BAOptions, disparity_terms
 from tomgs_recon.tracking.projective import iproj, projective_transform
 
 
@@ -210,19 +210,23 @@ def _solve_affine(D: torch.Tensor, d: torch.Tensor, m: torch.Tensor) -> tuple[to
 def dso_step(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, target: torch.Tensor,
              weight: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, prior: torch.Tensor,
              theta: torch.Tensor, gamma: torch.Tensor, consistent: torch.Tensor,
-             active: torch.Tensor, cfg: DSOConfig, lm: float = 1e-4, ep: float = 0.1,
-             eta: float = 1e-3, weight_scale: float = 1e-3, robust_delta: float | None = None,
-             prior_weight: torch.Tensor | None = None):
+             active: torch.Tensor, cfg: DSOConfig, opts: BAOptions | None = None,
+             eta: float | None = None, prior_weight: torch.Tensor | None = None):
     """Eq. (3): one Gauss-Newton step on disparities, theta and gamma with the poses fixed.
 
     ``prior`` (K, h, w) prior disparity, ``consistent`` (K, h, w) multi-view mask,
     ``active`` (K,) keyframes whose prior is used (good frames), ``prior_weight`` (K, h, w) an
-    optional factor on the alpha weights (:func:`prior_weights`). Returns (disps, theta, gamma).
+    optional factor on the alpha weights (:func:`prior_weights`); the damping, confidence scale and
+    Huber threshold come from ``opts``, the disparity damping ``eta`` from ``opts.disp_damping``
+    when None. Returns (disps, theta, gamma).
     """
+    opts = opts or BAOptions()
+    lm, ep = opts.lm, opts.ep
+    eta = opts.disp_damping if eta is None else eta
     K, h, w = disps.shape
     N = h * w
     disps = disps.to(torch.float64)
-    C, gz = disparity_terms(poses, disps, intr, target, weight, ii, jj, weight_scale, robust_delta)
+    C, gz = disparity_terms(poses, disps, intr, target, weight, ii, jj, opts.weight_scale, opts.robust_delta)
     C, gz = C.reshape(K, N), gz.reshape(K, N)
     D = prior.reshape(K, N).to(torch.float64)
     cons = consistent.reshape(K, N)

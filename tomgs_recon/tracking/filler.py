@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
-from tomgs_recon.tracking.ba import motion_only_ba, motion_terms, robust_weights
+from tomgs_recon.tracking.ba import BAOptions, motion_only_ba, motion_terms, robust_weights
 from tomgs_recon.tracking.graph import FactorGraph
 from tomgs_recon.tracking.projective import projective_transform
 
@@ -222,8 +222,8 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
                     poses_f = se3_exp(dx) @ poses_f
             else:
                 poses_f = motion_only_ba(graph.poses, graph.disps, poses_f, graph.intr, out.target, out.weight,
-                                         ii, jj, iters=cfg.ba_iters, lm=cfg.lm, ep=cfg.ep,
-                                         robust_delta=cfg.robust_delta)
+                                         ii, jj, BAOptions(ba_iters=cfg.ba_iters, lm=cfg.lm, ep=cfg.ep,
+                                                           robust_delta=cfg.robust_delta))
         # health check per frame
         allp = torch.cat([graph.poses, poses_f])
         coords, valid = projective_transform(allp, dd, graph.intr, ii, jj + graph.K)

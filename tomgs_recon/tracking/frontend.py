@@ -17,15 +17,15 @@ Every lost range is reported.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
 from tomgs_recon.tracking import features as ft
-from tomgs_recon.tracking.ba import motion_only_ba
-from tomgs_recon.tracking.graph import BAOptions, FactorGraph, GraphState
+from tomgs_recon.tracking.ba import BAOptions, motion_only_ba
+from tomgs_recon.tracking.graph import FactorGraph, GraphState
 from tomgs_recon.tracking.projective import frame_distance, projective_transform
 from tomgs_recon.tracking.two_view import TwoViewConfig, essential_pose
 
@@ -470,10 +470,8 @@ class Frontend:
         if float((wgt[..., 0] > 0.1).double().mean()) < self.fail.min_conf_fraction:
             return None
         zero = torch.zeros(1, dtype=torch.long)
-        ba = self.cfg.ba
         pose = motion_only_ba(g.poses[-1:], g.disps[-1:], guess[None], g.intr, tgt, wgt, zero, zero,
-                              iters=self.cfg.flow_init_iters, lm=ba.lm, ep=ba.ep,
-                              weight_scale=ba.weight_scale, robust_delta=ba.robust_delta)
+                              replace(self.cfg.ba, ba_iters=self.cfg.flow_init_iters))
         if not bool(torch.isfinite(pose).all()):
             return None
         both = torch.cat([g.poses[-1:], pose])

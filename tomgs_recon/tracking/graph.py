@@ -16,24 +16,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from tomgs_recon.tracking.ba import BAInfo, dense_ba
+from tomgs_recon.tracking.ba import BAInfo, BAOptions, dense_ba
 from tomgs_recon.tracking.dso import (DSOConfig, align_scale_shift, dso_step, fit_spread, keyframe_weight,
                                       multiview_consistency, prior_weights)
 from tomgs_recon.tracking.operator import UpdateOperator
 from tomgs_recon.tracking.projective import projective_transform
-
-
-@dataclass
-class BAOptions:
-    """Solver settings of one update (DROID frontend defaults, docs/odometry.md §2.4)."""
-
-    ba_iters: int = 2             # Gauss-Newton iterations per update (DROID itrs=2)
-    lm: float = 1e-4              # multiplicative pose damping (frontend 1e-4, backend 1e-5)
-    ep: float = 0.1               # additive pose damping (frontend 0.1, backend 1e-2)
-    disp_damping: float = 1e-3    # disparity damping eta when the operator gives none (DROID 0.2*eta+1e-7)
-    weight_scale: float = 1e-3    # confidence -> BA weight (DROID x0.001)
-    robust_delta: float | None = 1.0  # Huber threshold in grid px on the reprojection residual
-    sparse_threshold: int = 150   # above this many free poses solve the reduced system sparse
 
 
 @dataclass
@@ -272,10 +259,7 @@ class FactorGraph:
                        and self.dso_update(ii, jj, target, weight, opts, damp))
             if not dso_ran or not (self.dso_cfg or DSOConfig()).alternate:
                 self.poses, self.disps, info = dense_ba(
-                    self.poses, self.disps, self.intr, target, weight, ii, jj, t0, t1,
-                    iters=opts.ba_iters, lm=opts.lm, ep=opts.ep, eta=damp,
-                    weight_scale=opts.weight_scale, robust_delta=opts.robust_delta,
-                    sparse_threshold=opts.sparse_threshold)
+                    self.poses, self.disps, self.intr, target, weight, ii, jj, t0, t1, opts, eta=damp)
                 self.stats.last = info
             self.stats.iterations += 1
         return info if info is not None else self.stats.last
@@ -321,7 +305,6 @@ class FactorGraph:
         eta = damp if isinstance(damp, float) else 1e-3
         self.disps, self.theta, self.gamma = dso_step(
             self.poses, self.disps, self.intr, target, weight, ii, jj, self.prior,
-            self.theta, self.gamma, cons, active, cfg, lm=opts.lm, ep=opts.ep, eta=eta,
-            weight_scale=opts.weight_scale, robust_delta=opts.robust_delta, prior_weight=pw)
+            self.theta, self.gamma, cons, active, cfg, opts, eta=eta, prior_weight=pw)
         self.theta = torch.where(active, self.theta, torch.full_like(self.theta, float("nan")))
         return True
