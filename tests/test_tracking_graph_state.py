@@ -119,3 +119,30 @@ def test_move_segment_scales_only_the_segment():
     g.set_disparity(2, torch.zeros(H, W, dtype=torch.float32))
     assert g.disps.dtype == torch.float64 and float(g.disps[2].abs().sum()) == 0.0
     assert torch.equal(state.disps[2], torch.full((H, W), 3.0, dtype=torch.float64))
+
+
+def test_only_the_graph_writes_its_state():
+    """No other tracking module assigns to a graph's keyframe or edge state (``g.poses = ...``,
+    ``graph.disps[k] = ...``, ``g.poses[:, :3, 3] *= s``): they call FactorGraph methods."""
+    import ast
+    from pathlib import Path
+    state = {"slots", "frames", "poses", "disps", "prior", "theta", "gamma", "dso_good", "dso_fit",
+             "dso_off", "edges", "inactive", "last_meas", "age"}
+    folder = Path(__file__).resolve().parents[1] / "tomgs_recon" / "tracking"
+
+    def writes(node):
+        while isinstance(node, (ast.Subscript, ast.Tuple)):
+            if isinstance(node, ast.Tuple):
+                return any(writes(e) for e in node.elts)
+            node = node.value
+        return (isinstance(node, ast.Attribute) and node.attr in state and isinstance(node.value, ast.Name)
+                and node.value.id in ("g", "graph"))
+
+    bad = []
+    for p in sorted(folder.glob("*.py")):
+        if p.name == "graph.py":
+            continue
+        for n in ast.walk(ast.parse(p.read_text())):
+            targets = n.targets if isinstance(n, ast.Assign) else [n.target] if isinstance(n, ast.AugAssign) else []
+            bad += [f"{p.name}:{n.lineno}" for t in targets if writes(t)]
+    assert not bad
