@@ -165,7 +165,62 @@ def track_sequence(images_u8: np.ndarray, camera: PinholeCamera, timestamps, fro
 
 
 def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, progress) -> TrackResult:
+    """Checked inputs -> frontend -> backend -> filler -> checked outcome -> keyframe depths."""
     t_start = time.perf_counter()
+    images, ts, no_info = _checked_inputs(images_u8, camera, timestamps, frozen, mask, cfg)
+    N, H, W = images.shape
+    h, w = H // 8, W // 8
+    use_prior = prior is not None and cfg.use_prior
+    prior_grid = torch.from_numpy(pool_disparity(prior, h, w)) if use_prior else None
+
+    pattern_std = 0.0
+    if cfg.operator == "flow" and operator is None:
+        images, pattern_std = remove_static_pattern(images, cfg.static_pattern_sigma,
+                                                    min_frames=cfg.static_pattern_min_frames)
+    op = operator or make_operator(cfg)
+    graph = FactorGraph(op, grid_intrinsics(camera, op.name), h, w, dso=cfg.dso, mask=mask)
+    fe = _run_frontend(graph, images, no_info, prior_grid, cfg, progress)
+    t_front = time.perf_counter()
+    comps = fe.components()
+    back = global_ba(graph, cfg.backend, components=comps) if graph.K >= 3 else {"backend_edges": 0}
+    t_back = time.perf_counter()
+    T_cw, fill = fill_trajectory(graph, images, ts, no_info, cfg.filler)
+    t_fill = time.perf_counter()
+
+    kf_comp, frame_comp = frame_components(np.asarray(graph.frames), np.asarray(comps), N)
+    failures, failed_frames = _checked_outcome(T_cw, fe, frame_comp, N, cfg)
+    kf_depth, kf_valid, cons = _keyframe_depths(graph, H, W)
+    figures = {
+        "frames": int(N),
+        "keyframes": int(graph.K),
+        "edges": int(back.get("backend_edges") or len(graph.edges)),
+        "iterations": int(graph.stats.iterations),
+        "s_per_frame": round((time.perf_counter() - t_start) / N, 4),
+        "frontend_s": round(t_front - t_start, 2),
+        "backend_s": round(t_back - t_front, 2),
+        "filler_s": round(t_fill - t_back, 2),
+        **_failure_figures(fe, failures, failed_frames, kf_comp, frame_comp, no_info),
+        "filler_refined": fill["refined"],
+        "filler_fallback": fill["fallback"],
+        "dso": bool(use_prior),
+        "static_pattern_std": round(pattern_std, 2),
+        "operator": op.name,
+        "consistent_fraction": round(float(cons.mean()) if cons.size else 0.0, 3),
+        "backend_rms": back.get("backend_rms"),
+    }
+    if hasattr(op, "flow_calls"):
+        figures["flow_calls"] = int(op.flow_calls)
+    return TrackResult(T_cw=T_cw.numpy(), keyframes=np.asarray(graph.frames, dtype=np.int64),
+                       kf_depth=kf_depth, kf_valid=kf_valid, figures=figures, failures=failures,
+                       kf_component=kf_comp,
+                       frame_component=frame_comp)
+
+
+def _checked_inputs(images_u8, camera: PinholeCamera, timestamps, frozen, mask,
+                    cfg: TrackerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(images (N, H, W) uint8, timestamps (N,), no-information mask (N,): frozen or flat frames);
+    raises :class:`InputError` on malformed input and :class:`TrackingFailure` when no frame
+    carries information."""
     images = np.asarray(images_u8)
     if images.ndim != 3 or images.dtype != np.uint8:
         raise InputError(f"track: expected uint8 frames (N, H, W), got {images.dtype} {images.shape}")
@@ -187,15 +242,14 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
                               f"{std.max():.2f} gray levels): nothing to track")
     if mask is not None and mask.shape != (H, W):
         raise InputError(f"track: mask is {mask.shape[1]}x{mask.shape[0]}, frames are {W}x{H}")
-    use_prior = prior is not None and cfg.use_prior
-    prior_grid = torch.from_numpy(pool_disparity(prior, h, w)) if use_prior else None
+    return images, ts, no_info
 
-    pattern_std = 0.0
-    if cfg.operator == "flow" and operator is None:
-        images, pattern_std = remove_static_pattern(images, cfg.static_pattern_sigma,
-                                                    min_frames=cfg.static_pattern_min_frames)
-    op = operator or make_operator(cfg)
-    graph = FactorGraph(op, grid_intrinsics(camera, op.name), h, w, dso=cfg.dso, mask=mask)
+
+def _run_frontend(graph: FactorGraph, images: np.ndarray, no_info: np.ndarray, prior_grid,
+                  cfg: TrackerConfig, progress) -> Frontend:
+    """Every informative frame through the frontend, then its final keyframe; raises
+    :class:`TrackingFailure` when fewer than two keyframes result (no measurable motion)."""
+    N = len(images)
     fe = Frontend(graph, cfg.frontend, cfg.failure)
     for t in range(N):
         if no_info[t]:
@@ -206,17 +260,16 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
     informative = np.flatnonzero(~no_info)
     fe.finish(int(informative[-1]), images[informative[-1]],
               None if prior_grid is None else prior_grid[informative[-1]])
-    t_front = time.perf_counter()
     if graph.K < 2:
         raise TrackingFailure(f"track: no camera motion could be measured in frames 0-{N - 1} "
                               f"({graph.K} keyframe); the sequence has too little texture or motion")
-    comps = fe.components()
-    back = global_ba(graph, cfg.backend, components=comps) if graph.K >= 3 else {"backend_edges": 0}
-    t_back = time.perf_counter()
-    T_cw, fill = fill_trajectory(graph, images, ts, no_info, cfg.filler)
-    t_fill = time.perf_counter()
+    return fe
 
-    kf_comp, frame_comp = frame_components(np.asarray(graph.frames), np.asarray(comps), N)
+
+def _checked_outcome(T_cw: torch.Tensor, fe: Frontend, frame_comp: np.ndarray, N: int,
+                     cfg: TrackerConfig) -> tuple[list, list[int]]:
+    """The frontend's failure ranges and the frames inside them; raises :class:`TrackingFailure`
+    on non-finite poses or when more than ``failure.max_failed_fraction`` of the frames are lost."""
     failures = list(fe.result.failures)
     failed_frames = sorted({f for a, b, _ in failures for f in range(a + 1, b + 1)})
     if not torch.isfinite(T_cw).all():
@@ -228,8 +281,13 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         rng = ", ".join(f"{a}-{b}" for a, b in _ranges(lost)[:5])
         raise TrackingFailure(f"track: lost tracking in {len(lost)} of {N} frames "
                               f"(frames {rng}): {failures[0][2]}")
+    return failures, failed_frames
 
-    cons = graph.consistency().numpy() if graph.K >= 2 else np.zeros((graph.K, h, w), bool)
+
+def _keyframe_depths(graph: FactorGraph, H: int, W: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keyframe z-depths (K, H, W) upsampled from the grid disparities (0 = invalid), their
+    multi-view-consistent masks (K, H, W) and the grid consistency (K, h, w)."""
+    cons = graph.consistency().numpy() if graph.K >= 2 else np.zeros((graph.K, graph.h, graph.w), bool)
     disp = graph.disps.numpy()
     kf_depth = np.zeros((graph.K, H, W), np.float32)
     kf_valid = np.zeros((graph.K, H, W), bool)
@@ -237,16 +295,13 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         up = upsample_grid(disp[k], H, W)
         kf_depth[k] = np.where(up > 0, 1.0 / np.maximum(up, 1e-6), 0.0)
         kf_valid[k] = upsample_grid(cons[k].astype(np.float32), H, W, nearest=True) > 0.5
-    elapsed = time.perf_counter() - t_start
-    figures = {
-        "frames": int(N),
-        "keyframes": int(graph.K),
-        "edges": int(back.get("backend_edges") or len(graph.edges)),
-        "iterations": int(graph.stats.iterations),
-        "s_per_frame": round(elapsed / N, 4),
-        "frontend_s": round(t_front - t_start, 2),
-        "backend_s": round(t_back - t_front, 2),
-        "filler_s": round(t_fill - t_back, 2),
+    return kf_depth, kf_valid, cons
+
+
+def _failure_figures(fe: Frontend, failures: list, failed_frames: list[int], kf_comp: np.ndarray,
+                     frame_comp: np.ndarray, no_info: np.ndarray) -> dict:
+    """Losses, restarts, relocalisations and components of a run (part of ``TrackResult.figures``)."""
+    return {
         "failures": len(failures),
         "failed_frames": len(failed_frames),
         "failure_ranges": [[a, b] for a, b in _ranges(failed_frames)],
@@ -258,20 +313,7 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         "main_component_frames": int((frame_comp == 0).sum()),
         "unposed_frames": int((frame_comp < 0).sum()),
         "no_info_frames": int(no_info.sum()),
-        "filler_refined": fill["refined"],
-        "filler_fallback": fill["fallback"],
-        "dso": bool(use_prior),
-        "static_pattern_std": round(pattern_std, 2),
-        "operator": op.name,
-        "consistent_fraction": round(float(cons.mean()) if cons.size else 0.0, 3),
-        "backend_rms": back.get("backend_rms"),
     }
-    if hasattr(op, "flow_calls"):
-        figures["flow_calls"] = int(op.flow_calls)
-    return TrackResult(T_cw=T_cw.numpy(), keyframes=np.asarray(graph.frames, dtype=np.int64),
-                       kf_depth=kf_depth, kf_valid=kf_valid, figures=figures, failures=failures,
-                       kf_component=kf_comp,
-                       frame_component=frame_comp)
 
 
 def camera_to_world(T_cw: np.ndarray) -> np.ndarray:
