@@ -318,7 +318,7 @@ class Frontend:
         if est is None:
             return False
         T_21, disp_anchor, disp_new, _ = est
-        g.set_disparity(g.K - 1, torch.from_numpy(disp_anchor))   # the anchor's was constant
+        g.set_disparity(g.K - 1, torch.from_numpy(disp_anchor))   # triangulated, replacing the constant start
         g.add_keyframe(t, image, torch.from_numpy(T_21) @ anchor, torch.from_numpy(disp_new), prior)
         if self._process_new() is None:
             self.result.two_view.append(int(t))
