@@ -8,6 +8,11 @@ what the solver indexes). Edges live as slot-id pairs:
 * **active** edges are re-estimated by the update operator at every update;
 * **inactive** edges (older than the window) keep their last target and weight and are reused as
   fixed measurements when both endpoints are inside the optimisation window (minus 3).
+
+The graph's methods are the only writers of this state: the frontend rolls a failed keyframe try
+back with :meth:`FactorGraph.snapshot` / :meth:`FactorGraph.restore` and moves a relocalised
+segment with :meth:`FactorGraph.move_segment`; the backend calls :meth:`FactorGraph.rescale` and
+:meth:`FactorGraph.replace_edges`.
 """
 from __future__ import annotations
 
