@@ -17,15 +17,15 @@ Every lost range is reported.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
 from tomgs_recon.tracking import features as ft
-from tomgs_recon.tracking.ba import motion_only_ba
-from tomgs_recon.tracking.graph import BAOptions, FactorGraph
+from tomgs_recon.tracking.ba import BAOptions, motion_only_ba
+from tomgs_recon.tracking.graph import FactorGraph, GraphState
 from tomgs_recon.tracking.projective import frame_distance, projective_transform
 from tomgs_recon.tracking.two_view import TwoViewConfig, essential_pose
 
@@ -318,7 +318,7 @@ class Frontend:
         if est is None:
             return False
         T_21, disp_anchor, disp_new, _ = est
-        g.disps[-1] = torch.from_numpy(disp_anchor).to(g.disps.dtype)   # was constant so far
+        g.set_disparity(g.K - 1, torch.from_numpy(disp_anchor))   # triangulated, replacing the constant start
         g.add_keyframe(t, image, torch.from_numpy(T_21) @ anchor, torch.from_numpy(disp_new), prior)
         if self._process_new() is None:
             self.result.two_view.append(int(t))
@@ -444,13 +444,7 @@ class Frontend:
             return False
         s, R, t = sim
         saved = self._snapshot()
-        seg = slice(lo, g.K)
-        g.poses = g.poses.clone()
-        g.poses[seg] = torch.from_numpy(ft.apply_sim3(g.poses[seg].numpy(), s, R, t))
-        g.disps = g.disps.clone()
-        g.disps[seg] = g.disps[seg] / s
-        g.theta, g.gamma = g.theta.clone(), g.gamma.clone()
-        g.theta[seg], g.gamma[seg] = g.theta[seg] / s, g.gamma[seg] / s
+        g.move_segment(lo, torch.from_numpy(ft.apply_sim3(g.poses[lo:].numpy(), s, R, t)), s)
         g.add_edges([(k, p), (p, k)])
         info = g.update(self.cfg.link_iters, lo, g.K, self.cfg.ba)   # the anchor may move too
         if info is None or not np.isfinite(info.rms_after) or info.rms_after > self.fail.max_rms:
@@ -476,10 +470,8 @@ class Frontend:
         if float((wgt[..., 0] > 0.1).double().mean()) < self.fail.min_conf_fraction:
             return None
         zero = torch.zeros(1, dtype=torch.long)
-        ba = self.cfg.ba
         pose = motion_only_ba(g.poses[-1:], g.disps[-1:], guess[None], g.intr, tgt, wgt, zero, zero,
-                              iters=self.cfg.flow_init_iters, lm=ba.lm, ep=ba.ep,
-                              weight_scale=ba.weight_scale, robust_delta=ba.robust_delta)
+                              replace(self.cfg.ba, ba_iters=self.cfg.flow_init_iters))
         if not bool(torch.isfinite(pose).all()):
             return None
         both = torch.cat([g.poses[-1:], pose])
@@ -525,24 +517,9 @@ class Frontend:
         return self._check(info, g.K - 1)
 
     # --- state snapshots for local re-initialisation -----------------------------------------
-    def _snapshot(self):
-        g = self.g
-        return dict(n=g.K, poses=g.poses.clone(), disps=g.disps.clone(), edges=list(g.edges),
-                    inactive=dict(g.inactive), theta=g.theta.clone(), gamma=g.gamma.clone(),
-                    good=g.dso_good.clone(), slots=list(g.slots), frames=list(g.frames),
-                    prior=None if g.prior is None else g.prior.clone(), age=dict(g.age),
-                    last_meas=dict(g.last_meas), init=self.initialized, seg=self.segment_start)
+    def _snapshot(self) -> tuple[GraphState, bool, int]:
+        return self.g.snapshot(), self.initialized, self.segment_start
 
-    def _restore(self, s) -> None:
-        g = self.g
-        removed = [sl for sl in g.slots if sl not in s["slots"]]
-        if removed:
-            g.op.remove_frames(removed)
-        g.slots, g.frames = list(s["slots"]), list(s["frames"])
-        g.poses, g.disps = s["poses"].clone(), s["disps"].clone()
-        g.edges, g.inactive = list(s["edges"]), dict(s["inactive"])
-        g.theta, g.gamma, g.dso_good = s["theta"].clone(), s["gamma"].clone(), s["good"].clone()
-        g.prior = None if s["prior"] is None else s["prior"].clone()
-        g.age, g.last_meas = dict(s["age"]), dict(s["last_meas"])
-        self.initialized = s["init"]
-        self.segment_start = s["seg"]
+    def _restore(self, saved: tuple[GraphState, bool, int]) -> None:
+        state, self.initialized, self.segment_start = saved
+        self.g.restore(state)

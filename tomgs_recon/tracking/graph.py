@@ -8,6 +8,11 @@ what the solver indexes). Edges live as slot-id pairs:
 * **active** edges are re-estimated by the update operator at every update;
 * **inactive** edges (older than the window) keep their last target and weight and are reused as
   fixed measurements when both endpoints are inside the optimisation window (minus 3).
+
+The graph's methods are the only writers of this state: the frontend rolls a failed keyframe try
+back with :meth:`FactorGraph.snapshot` / :meth:`FactorGraph.restore` and moves a relocalised
+segment with :meth:`FactorGraph.move_segment`; the backend calls :meth:`FactorGraph.rescale` and
+:meth:`FactorGraph.replace_edges`.
 """
 from __future__ import annotations
 
@@ -16,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from tomgs_recon.tracking.ba import BAInfo, dense_ba
+from tomgs_recon.tracking.ba import BAInfo, BAOptions, dense_ba
 from tomgs_recon.tracking.dso import (DSOConfig, align_scale_shift, dso_step, fit_spread, keyframe_weight,
                                       multiview_consistency, prior_weights)
 from tomgs_recon.tracking.operator import UpdateOperator
@@ -24,16 +29,22 @@ from tomgs_recon.tracking.projective import projective_transform
 
 
 @dataclass
-class BAOptions:
-    """Solver settings of one update (DROID frontend defaults, docs/odometry.md §2.4)."""
+class GraphState:
+    """Copies of a :class:`FactorGraph`'s keyframes and edges, for :meth:`FactorGraph.restore`
+    (a failed keyframe try rolls the graph back to it)."""
 
-    ba_iters: int = 2             # Gauss-Newton iterations per update (DROID itrs=2)
-    lm: float = 1e-4              # multiplicative pose damping (frontend 1e-4, backend 1e-5)
-    ep: float = 0.1               # additive pose damping (frontend 0.1, backend 1e-2)
-    disp_damping: float = 1e-3    # disparity damping eta when the operator gives none (DROID 0.2*eta+1e-7)
-    weight_scale: float = 1e-3    # confidence -> BA weight (DROID x0.001)
-    robust_delta: float | None = 1.0  # Huber threshold in grid px on the reprojection residual
-    sparse_threshold: int = 150   # above this many free poses solve the reduced system sparse
+    slots: list[int]
+    frames: list[int]
+    poses: torch.Tensor
+    disps: torch.Tensor
+    prior: torch.Tensor | None
+    theta: torch.Tensor
+    gamma: torch.Tensor
+    dso_good: torch.Tensor
+    edges: list[tuple[int, int]]
+    inactive: dict
+    last_meas: dict
+    age: dict
 
 
 @dataclass
@@ -111,6 +122,53 @@ class FactorGraph:
                 del d[e]
         self.op.remove_frames([slot])
 
+    def set_disparity(self, position: int, disp: torch.Tensor) -> None:
+        """Replace one keyframe's disparity (e.g. a triangulated one for the constant start)."""
+        self.disps[position] = disp.to(self.disps.dtype)
+
+    def move_segment(self, lo: int, poses: torch.Tensor, s: float) -> None:
+        """Place keyframes ``[lo, K)`` at ``poses`` with their disparities and DSO affine over
+        ``s``: the segment under a similarity of scale ``s``."""
+        seg = slice(lo, self.K)
+        self.poses = self.poses.clone()
+        self.poses[seg] = poses
+        self.disps = self.disps.clone()
+        self.disps[seg] = self.disps[seg] / s
+        self.theta, self.gamma = self.theta.clone(), self.gamma.clone()
+        self.theta[seg], self.gamma[seg] = self.theta[seg] / s, self.gamma[seg] / s
+
+    def rescale(self, s: float) -> None:
+        """Scale the map by ``s`` (translations times ``s``, disparities and their DSO affine over
+        ``s``): the reprojections stay the same."""
+        self.disps = self.disps / s
+        self.poses = self.poses.clone()
+        self.poses[:, :3, 3] *= s
+        self.theta = self.theta / s
+        self.gamma = self.gamma / s
+
+    # --- snapshots -----------------------------------------------------------------------
+    def snapshot(self) -> GraphState:
+        """Copies of the keyframe state and edges. The DSO fits, slot counter, update statistics
+        and the operator's state are not part of it: a restored graph keeps them."""
+        return GraphState(slots=list(self.slots), frames=list(self.frames), poses=self.poses.clone(),
+                          disps=self.disps.clone(), prior=None if self.prior is None else self.prior.clone(),
+                          theta=self.theta.clone(), gamma=self.gamma.clone(), dso_good=self.dso_good.clone(),
+                          edges=list(self.edges), inactive=dict(self.inactive),
+                          last_meas=dict(self.last_meas), age=dict(self.age))
+
+    def restore(self, s: GraphState) -> None:
+        """Return to ``s`` (it stays valid for another restore); keyframes added since are removed
+        from the operator too."""
+        removed = [sl for sl in self.slots if sl not in s.slots]
+        if removed:
+            self.op.remove_frames(removed)
+        self.slots, self.frames = list(s.slots), list(s.frames)
+        self.poses, self.disps = s.poses.clone(), s.disps.clone()
+        self.edges, self.inactive = list(s.edges), dict(s.inactive)
+        self.theta, self.gamma, self.dso_good = s.theta.clone(), s.gamma.clone(), s.dso_good.clone()
+        self.prior = None if s.prior is None else s.prior.clone()
+        self.age, self.last_meas = dict(s.age), dict(s.last_meas)
+
     # --- edges ---------------------------------------------------------------------------
     def add_edges(self, pairs: list[tuple[int, int]]) -> None:
         """Add active edges between positions (both given directions), skipping duplicates."""
@@ -135,6 +193,17 @@ class FactorGraph:
             else:
                 keep.append(e)
         self.edges = keep
+
+    def replace_edges(self, pairs: list[tuple[int, int]]) -> None:
+        """Make ``pairs`` (positions, as given) the first active edges; every edge held so far,
+        active or inactive, follows as an active edge again (re-estimated by the operator, not
+        reused as a fixed measurement)."""
+        old = set(self.edges) | set(self.inactive)
+        self.inactive = {}
+        self.edges = []
+        self.add_edges(pairs)
+        idx = {s: k for k, s in enumerate(self.slots)}
+        self.add_edges([(idx[a], idx[b]) for a, b in old if a in idx and b in idx])
 
     def edge_positions(self, edges: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
         idx = {s: k for k, s in enumerate(self.slots)}
@@ -195,10 +264,7 @@ class FactorGraph:
                        and self.dso_update(ii, jj, target, weight, opts, damp))
             if not dso_ran or not (self.dso_cfg or DSOConfig()).alternate:
                 self.poses, self.disps, info = dense_ba(
-                    self.poses, self.disps, self.intr, target, weight, ii, jj, t0, t1,
-                    iters=opts.ba_iters, lm=opts.lm, ep=opts.ep, eta=damp,
-                    weight_scale=opts.weight_scale, robust_delta=opts.robust_delta,
-                    sparse_threshold=opts.sparse_threshold)
+                    self.poses, self.disps, self.intr, target, weight, ii, jj, t0, t1, opts, eta=damp)
                 self.stats.last = info
             self.stats.iterations += 1
         return info if info is not None else self.stats.last
@@ -244,7 +310,6 @@ class FactorGraph:
         eta = damp if isinstance(damp, float) else 1e-3
         self.disps, self.theta, self.gamma = dso_step(
             self.poses, self.disps, self.intr, target, weight, ii, jj, self.prior,
-            self.theta, self.gamma, cons, active, cfg, lm=opts.lm, ep=opts.ep, eta=eta,
-            weight_scale=opts.weight_scale, robust_delta=opts.robust_delta, prior_weight=pw)
+            self.theta, self.gamma, cons, active, cfg, opts, eta=eta, prior_weight=pw)
         self.theta = torch.where(active, self.theta, torch.full_like(self.theta, float("nan")))
         return True
