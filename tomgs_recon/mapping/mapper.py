@@ -49,7 +49,8 @@ from tomgs_recon.mapping.losses import isotropic_loss, map_alone_l1, mapping_los
 from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.mapping.schedule import plateaued, refinement_plan
-from tomgs_recon.mapping.strategy import AbsGSStrategy, make_optimizer
+from tomgs_recon.mapping.strategy import (AbsGSStrategy, apply_params, make_optimizer, model_optimizers,
+                                          model_params, state_for_checkpoint)
 
 
 # --------------------------------------------------------------------------------------------
@@ -99,7 +100,6 @@ class Mapper:
         self.stopped_early: list[int] = []   # refinement iterations at which a part converged
         self.total_planned = cfg.init_iterations + max(n_kf - 1, 0) * cfg.iters_per_keyframe + self.n_final
         self.model = GaussianModel.empty().to(self.device)
-        self.strategy = AbsGSStrategy(cfg.strategy)
         self.opt = make_optimizer(self.model, self._lrs(0))
         gh, gw = appearance_grid_shape(h, w, cfg.appearance)
         self.app = torch.zeros(n, 2, gh, gw, device=self.device, requires_grad=True)
@@ -111,6 +111,8 @@ class Mapper:
         self.opt_field = self._field_optimizer()
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.strategy = AbsGSStrategy(cfg.strategy, cfg.densify_every, cfg.densify_from, self.gen)
+        self.strategy_state = self.strategy.initialize_state(self.extent)
         self.next_cand = 0            # next tracker keyframe to consider
         self.kept: list[int] = []     # accepted keyframes (indices into the K inputs)
         self.dropped: list[int] = []  # redundant tracker keyframes
@@ -224,11 +226,14 @@ class Mapper:
             self.opt_app.zero_grad(set_to_none=True)
         if fld is not None:
             self.opt_field.zero_grad(set_to_none=True)
+        info = {"means2d": [o.means2d for o in outs], "radii": [o.radii for o in outs],
+                "width": cam.width, "height": cam.height, "refine_allowed": densify_ok}
+        it = self.global_iter + self.final_iter
+        self._surgery(self.strategy.step_pre_backward, it, info)
         t0 = time.perf_counter()
         total.backward()
         self.render_seconds += time.perf_counter() - t0
-        for o in outs:
-            self.strategy.accumulate_render(o, cam.width, cam.height)
+        info["absgrad"] = [o.absgrad() for o in outs]
         self.opt.step()
         if use_app:
             self.opt_app.step()
@@ -236,7 +241,6 @@ class Mapper:
             self.opt_field.step()
         with torch.no_grad():
             self.model.gray.clamp_(0.0, 1.0)
-        it = self.global_iter + self.final_iter
         lg = self.log
         lg["iter"].append(it)
         lg["phase"].append(self.phase)
@@ -244,9 +248,18 @@ class Mapper:
         for key in ("l1", "ssim", "depth_l1", "l1_map"):
             lg.setdefault(key, []).append(float(np.mean([p[key] for p in parts])))
         lg["n_gaussians"].append(len(self.model))
-        if densify_ok and self.cfg.densify_every > 0 and it >= self.cfg.densify_from and (it + 1) % self.cfg.densify_every == 0:
-            info = self.strategy.densify_and_prune(self.model, self.opt, self.extent, self.gen)
-            lg["events"].append({"iter": it, "densify": info})
+        # after the optimiser step (gsplat calls it before): refinement edits the stepped tensors;
+        # the statistics read means2d.grad, which the step leaves alone
+        counts = self._surgery(self.strategy.step_post_backward, it, info)
+        if counts is not None:
+            lg["events"].append({"iter": it, "densify": counts})
+
+    def _surgery(self, method, *args):
+        """``method(params, optimizers, state, *args)`` of the strategy on the model and its Adam."""
+        params = model_params(self.model)
+        out = method(params, model_optimizers(self.opt), self.strategy_state, *args)
+        apply_params(self.model, params)
+        return out
 
     def appearance_grids(self, views: list[int] | None = None) -> torch.Tensor:
         """Appearance grids of ``views`` (default: the kept keyframes), centred: each channel's mean
@@ -317,7 +330,7 @@ class Mapper:
                 self.app[k] = self.app[self.kept[-1]]
                 self.drift[k] = self.drift[self.kept[-1]]
         n_before = len(self.model)
-        added = self.strategy.add(self.model, self.opt, new, self.gen)
+        added = self._surgery(self.strategy.add_gaussians, new)
         pad = lambda m: torch.cat([m, torch.zeros(len(self.model) - m.numel(), dtype=torch.bool)])  # noqa: E731
         for kk in list(self.vis):
             self.vis[kk] = pad(self.vis[kk])
@@ -360,7 +373,7 @@ class Mapper:
             n_obs = torch.stack([self.vis[kk] for kk in self.window]).sum(0)
             newest = sorted(self.window)[-self.cfg.strategy.newest_keyframes:]
             keep_before = len(self.model)
-            mask = self.strategy.prune_unobserved(self.model, self.opt, n_obs, newest)
+            mask = self._surgery(self.strategy.prune_unobserved, n_obs, newest)
             n = int(mask.sum())
             if n:
                 for kk in self.vis:
@@ -408,10 +421,7 @@ class Mapper:
             if checkpoint_cb and self.final_iter % max(c.checkpoint_every_iters, 1) == 0:
                 checkpoint_cb(self.state_dict())
         if self.phase == "final":
-            # last prune of transparent Gaussians (AbsGS prune rule, no densification)
-            with torch.no_grad():
-                mask = (self.model.opacities < c.strategy.min_opacity).cpu()
-            n = self.strategy.remove(self.model, self.opt, mask)
+            n = self._surgery(self.strategy.prune_transparent)   # AbsGS prune rule, no densification
             self.log["events"].append({"iter": self.global_iter + self.final_iter, "final_pruned": n})
             self.phase = "done"
             if checkpoint_cb:
@@ -444,7 +454,7 @@ class Mapper:
     def state_dict(self) -> dict:
         return {
             "model": self.model.state_dict(), "opt": self.opt.state_dict(),
-            "strategy": self.strategy.state_dict(), "rng": self.rng.bit_generator.state,
+            "strategy": state_for_checkpoint(self.strategy_state), "rng": self.rng.bit_generator.state,
             "gen": self.gen.get_state(), "next_cand": self.next_cand, "kept": list(self.kept),
             "dropped": list(self.dropped), "window": list(self.window),
             "vis": {int(k): v.clone() for k, v in self.vis.items()}, "global_iter": self.global_iter,
@@ -460,7 +470,7 @@ class Mapper:
         self.model = GaussianModel.from_state_dict(d["model"]).to(self.device)
         self.opt = make_optimizer(self.model, self._lrs(0))
         self.opt.load_state_dict(d["opt"])
-        self.strategy.load_state_dict(d["strategy"])
+        self.strategy_state = {**self.strategy.initialize_state(self.extent), **d["strategy"]}
         self.rng.bit_generator.state = d["rng"]
         self.gen.set_state(d["gen"])
         for key in ("next_cand", "global_iter", "final_iter", "phase", "log", "render_seconds", "renders"):
@@ -568,7 +578,7 @@ def _train_map(images, T_cw, proxy_depth, valid, camera, cfg, progress, resume_s
         "gaussians": len(mapper.model), "seconds": time.perf_counter() - t0, "backend": mapper.backend,
         "renders": mapper.renders, "render_seconds": mapper.render_seconds,
         "render_ms": 1000.0 * mapper.render_seconds / max(mapper.renders, 1), "extent": mapper.extent,
-        "messages": list(mapper.strategy.messages), "resumed": resume_state is not None,
+        "messages": list(mapper.strategy_state["messages"]), "resumed": resume_state is not None,
         "refinement_iterations": int(mapper.final_iter), "refinement_converged_at": list(mapper.stopped_early),
         # per-keyframe appearance grids [K, 2, gh, gw] (rows of unkept keyframes are zero; a numpy
         # array, not JSON: callers write it with tomgs_formats.appearance)

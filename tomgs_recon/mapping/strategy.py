@@ -15,8 +15,14 @@ AbsGS (TY424/AbsGS ``densify_and_prune``; docs/splatting.md §5.1):
 MonoGS observation-count prune: Gaussians created by the newest keyframes of the window that fewer
 than 3 window keyframes observe are removed.
 
-Every add/remove edits the optimiser's parameters *and* Adam moments (exp_avg, exp_avg_sq) row by
-row, so the surviving Gaussians keep their optimiser state and new ones start from zero moments.
+The strategy follows gsplat's ``Strategy`` protocol: the caller owns the parameters (``params``,
+name -> tensor), the optimisers (name -> Adam) and the statistics (``state`` from
+:meth:`AbsGSStrategy.initialize_state`), and calls :meth:`~AbsGSStrategy.step_pre_backward` /
+:meth:`~AbsGSStrategy.step_post_backward` around each backward pass; the row surgery on tensors and
+Adam moments is the free functions of :mod:`.strategy_ops`. The project's extra operations
+(spawned Gaussians, observation-count prune, opacity prune) are separate methods on the same
+arguments. :func:`model_params` / :func:`apply_params` convert a :class:`GaussianModel` to and from
+``params`` (``kf_id`` rides along as a row tensor no optimiser holds).
 """
 from __future__ import annotations
 
@@ -25,7 +31,8 @@ from dataclasses import dataclass
 import torch
 
 from tomgs_recon.mapping.gaussians import PARAM_NAMES, GaussianModel
-from tomgs_recon.mapping.raster import quat_to_rotmat
+from tomgs_recon.mapping.strategy_ops import (Optimizers, Params, append_rows, duplicate_rows, remove_rows,
+                                               split_rows)
 
 
 @dataclass
@@ -55,145 +62,141 @@ def make_optimizer(model: GaussianModel, lrs: dict[str, float]) -> torch.optim.A
     return torch.optim.Adam(groups, lr=0.0, eps=1e-15)
 
 
-class AbsGSStrategy:
-    """Gradient statistics + densify/prune operations on a :class:`GaussianModel` and its Adam.
+def model_params(model: GaussianModel) -> Params:
+    """``params`` view of ``model``: its parameter tensors plus ``kf_id`` (same tensor objects)."""
+    return {**model.params(), "kf_id": model.kf_id}
 
-    Model parameters and Adam moments may live on any device (CUDA with the gsplat backend); the
-    statistics, masks and ``kf_id`` are kept on the CPU.
+
+def apply_params(model: GaussianModel, params: Params) -> None:
+    """Point ``model`` at the (edited) tensors of ``params``."""
+    model.set_params(params, params["kf_id"])
+
+
+def model_optimizers(opt: torch.optim.Adam | None) -> Optimizers:
+    """``optimizers`` for a :func:`make_optimizer` Adam (one group per parameter name)."""
+    return {} if opt is None else {k: opt for k in PARAM_NAMES}
+
+
+_STATS = ("grad_accum", "absgrad_accum", "count", "max_radii")
+
+
+def _views(x) -> list:
+    """Per-camera list from one view's tensor, a [C, ...] batch or a sequence of views."""
+    if isinstance(x, torch.Tensor):
+        return [x]
+    return list(x)
+
+
+class AbsGSStrategy:
+    """AbsGS densification on gsplat's ``Strategy`` protocol (see module docstring).
+
+    ``state`` statistics, masks and ``kf_id`` are kept on the CPU; parameters and Adam moments may
+    live on any device (CUDA with the gsplat backend). Refinement runs in
+    :meth:`step_post_backward` at ``step >= refine_start`` with ``(step + 1) % refine_every == 0``
+    unless ``info["refine_allowed"]`` is false; ``generator`` draws the split samples and the
+    subset kept at the Gaussian cap.
     """
 
-    def __init__(self, cfg: StrategyConfig | None = None):
+    def __init__(self, cfg: StrategyConfig | None = None, refine_every: int = 0, refine_start: int = 0,
+                 generator: torch.Generator | None = None):
         self.cfg = cfg or StrategyConfig()
-        self.grad_accum = torch.zeros(0)
-        self.absgrad_accum = torch.zeros(0)
-        self.count = torch.zeros(0)
-        self.max_radii = torch.zeros(0)
-        self.cap_hit = False
-        self.messages: list[str] = []
+        self.refine_every = int(refine_every)
+        self.refine_start = int(refine_start)
+        self.generator = generator
+
+    # --- protocol -----------------------------------------------------------------------
+    def initialize_state(self, scene_scale: float = 1.0) -> dict:
+        """Fresh statistics (rows follow every edit), cap flag, messages and the scene extent."""
+        return {**{k: torch.zeros(0) for k in _STATS}, "cap_hit": False, "messages": [],
+                "scene_scale": float(scene_scale)}
+
+    def check_sanity(self, params: Params, optimizers: Optimizers) -> None:
+        missing = [k for k in PARAM_NAMES if k not in params or k not in optimizers]
+        if missing:
+            raise ValueError(f"AbsGSStrategy needs params and optimizers for {missing}")
+
+    def step_pre_backward(self, params: Params, optimizers: Optimizers, state: dict, step: int,
+                          info: dict) -> None:
+        """Keep the gradient of the projected means (``info["means2d"]``, one tensor per view)."""
+        for m in _views(info["means2d"]):
+            if m.requires_grad and not m.is_leaf:
+                m.retain_grad()
+
+    def step_post_backward(self, params: Params, optimizers: Optimizers, state: dict, step: int,
+                           info: dict) -> dict | None:
+        """Accumulate the views' statistics, then densify + prune when ``step`` is a refine step.
+
+        ``info``: ``means2d`` (after backward, ``.grad`` in pixels), ``absgrad`` and ``radii`` per
+        view (a tensor for one view or a sequence), ``width`` and ``height`` of the render.
+        Returns the refinement's counts (None when it did not refine).
+        """
+        for m, a, r in zip(_views(info["means2d"]), _views(info["absgrad"]), _views(info["radii"])):
+            g = m.grad if m.grad is not None else torch.zeros_like(m)
+            self.accumulate(state, g, a, r, info["width"], info["height"])
+        every = self.refine_every
+        if not info.get("refine_allowed", True) or every <= 0 or step < self.refine_start or (step + 1) % every:
+            return None
+        return self.densify_and_prune(params, optimizers, state)
 
     # --- statistics ---------------------------------------------------------------------
-    def reset_stats(self, n: int) -> None:
-        self.grad_accum = torch.zeros(n)
-        self.absgrad_accum = torch.zeros(n)
-        self.count = torch.zeros(n)
-        self.max_radii = torch.zeros(n)
+    @staticmethod
+    def reset_stats(state: dict, n: int) -> None:
+        for k in _STATS:
+            state[k] = torch.zeros(n)
 
-    def _ensure(self, n: int) -> None:
-        if self.grad_accum.numel() != n:
-            self.reset_stats(n)
+    def _ensure(self, state: dict, n: int) -> None:
+        if any(state[k].numel() != n for k in _STATS):
+            self.reset_stats(state, n)
 
-    def accumulate(self, means2d_grad: torch.Tensor, absgrad: torch.Tensor, radii: torch.Tensor,
+    def accumulate(self, state: dict, means2d_grad: torch.Tensor, absgrad: torch.Tensor, radii: torch.Tensor,
                    width: int, height: int) -> None:
         """Add one view's gradients (pixel units, [N,2]) for the visible Gaussians (radii > 0)."""
         n = radii.shape[0]
-        self._ensure(n)
+        self._ensure(state, n)
         radii = radii.detach().cpu()
         vis = radii.reshape(n, -1).amax(dim=1) > 0
         ndc = torch.tensor([width / 2.0, height / 2.0])
         g = (means2d_grad.detach().float().cpu() * ndc).norm(dim=-1)
         a = (absgrad.detach().float().cpu() * ndc).norm(dim=-1)
-        self.grad_accum += torch.where(vis, g, torch.zeros_like(g))
-        self.absgrad_accum += torch.where(vis, a, torch.zeros_like(a))
-        self.count += vis.float()
+        state["grad_accum"] += torch.where(vis, g, torch.zeros_like(g))
+        state["absgrad_accum"] += torch.where(vis, a, torch.zeros_like(a))
+        state["count"] += vis.float()
         r = radii.reshape(n, -1).amax(dim=1).float()
-        self.max_radii = torch.maximum(self.max_radii, torch.where(vis, r, torch.zeros_like(r)))
+        state["max_radii"] = torch.maximum(state["max_radii"], torch.where(vis, r, torch.zeros_like(r)))
 
-    def accumulate_render(self, out, width: int, height: int) -> None:
-        """:meth:`accumulate` from a ``RenderOutput`` after ``backward()``."""
-        g = out.means2d.grad
-        if g is None:
-            g = torch.zeros_like(out.means2d)
-        self.accumulate(g, out.absgrad(), out.radii, width, height)
+    # --- cap ----------------------------------------------------------------------------
+    def room(self, params: Params) -> int:
+        return max(0, self.cfg.max_gaussians - int(params["means"].shape[0]))
 
-    # --- tensor surgery -----------------------------------------------------------------
-    def edit(self, model: GaussianModel, opt: torch.optim.Adam | None, keep: torch.Tensor,
-             add: GaussianModel | None = None) -> None:
-        """Keep rows ``keep`` (bool [N]) and append ``add``; Adam moments and stats follow."""
-        keep = keep.bool()
-        n_add = 0 if add is None else len(add)
-        new_params: dict[str, torch.Tensor] = {}
-        for k in PARAM_NAMES:
-            old = getattr(model, k)
-            parts = [old.detach()[keep.to(old.device)]]
-            if n_add:
-                parts.append(getattr(add, k).detach().to(device=old.device, dtype=old.dtype))
-            new_params[k] = torch.cat(parts).requires_grad_(old.requires_grad)
-        if opt is not None:
-            for group in opt.param_groups:
-                old = group["params"][0]
-                name = group["name"]
-                new = new_params[name]
-                if not new.requires_grad:
-                    new.requires_grad_(True)
-                st = opt.state.pop(old, None)
-                if st:
-                    for key in ("exp_avg", "exp_avg_sq"):
-                        if key in st:
-                            m = st[key][keep.to(st[key].device)]
-                            if n_add:
-                                m = torch.cat([m, torch.zeros((n_add,) + m.shape[1:], dtype=m.dtype,
-                                                              device=m.device)])
-                            st[key] = m
-                    opt.state[new] = st
-                group["params"][0] = new
-        kf = [model.kf_id[keep]] + ([add.kf_id.cpu()] if n_add else [])
-        model.set_params(new_params, torch.cat(kf))
-        z = torch.zeros(n_add)
-        self.grad_accum = torch.cat([self.grad_accum[keep], z]) if self.grad_accum.numel() == keep.numel() else torch.zeros(len(model))
-        self.absgrad_accum = torch.cat([self.absgrad_accum[keep], z]) if self.absgrad_accum.numel() == keep.numel() else torch.zeros(len(model))
-        self.count = torch.cat([self.count[keep], z]) if self.count.numel() == keep.numel() else torch.zeros(len(model))
-        self.max_radii = torch.cat([self.max_radii[keep], z]) if self.max_radii.numel() == keep.numel() else torch.zeros(len(model))
-
-    def room(self, model: GaussianModel) -> int:
-        return max(0, self.cfg.max_gaussians - len(model))
-
-    def _note_cap(self, wanted: int, allowed: int) -> None:
+    def _note_cap(self, state: dict, wanted: int, allowed: int) -> None:
         if wanted > allowed:
-            if not self.cap_hit:
-                self.messages.append(
+            if not state["cap_hit"]:
+                state["messages"].append(
                     f"Gaussian cap reached ({self.cfg.max_gaussians}): {wanted - allowed} new Gaussians dropped; "
                     f"further growth is limited (raise --max-gaussians to allow more)")
-            self.cap_hit = True
-
-    def add(self, model: GaussianModel, opt: torch.optim.Adam | None, new: GaussianModel,
-            generator: torch.Generator | None = None) -> int:
-        """Append ``new`` (random subset if the cap would be exceeded); returns the number added."""
-        allowed = self.room(model)
-        self._note_cap(len(new), allowed)
-        if len(new) > allowed:
-            idx = torch.randperm(len(new), generator=generator)[:allowed]
-            new = GaussianModel(**{k: getattr(new, k)[idx] for k in PARAM_NAMES}, kf_id=new.kf_id[idx])
-        if len(new) == 0:
-            return 0
-        self.edit(model, opt, torch.ones(len(model), dtype=torch.bool), new)
-        return len(new)
-
-    def remove(self, model: GaussianModel, opt: torch.optim.Adam | None, mask: torch.Tensor) -> int:
-        n = int(mask.sum())
-        if n:
-            self.edit(model, opt, ~mask.bool())
-        return n
+            state["cap_hit"] = True
 
     # --- AbsGS --------------------------------------------------------------------------
-    def densify_and_prune(self, model: GaussianModel, opt: torch.optim.Adam | None, extent: float,
-                          generator: torch.Generator | None = None) -> dict[str, int]:
+    def densify_and_prune(self, params: Params, optimizers: Optimizers, state: dict) -> dict[str, int]:
         """One AbsGS densify + prune step from the accumulated statistics (then reset them)."""
         cfg = self.cfg
-        n = len(model)
-        self._ensure(n)
-        denom = self.count.clamp(min=1)
-        mean_g = torch.where(self.count > 0, self.grad_accum / denom, torch.zeros_like(denom))
-        mean_a = torch.where(self.count > 0, self.absgrad_accum / denom, torch.zeros_like(denom))
+        extent = state["scene_scale"]
+        n = int(params["means"].shape[0])
+        self._ensure(state, n)
+        count = state["count"]
+        denom = count.clamp(min=1)
+        mean_g = torch.where(count > 0, state["grad_accum"] / denom, torch.zeros_like(denom))
+        mean_a = torch.where(count > 0, state["absgrad_accum"] / denom, torch.zeros_like(denom))
         with torch.no_grad():
-            max_scale = model.scales.amax(dim=1).cpu()
+            max_scale = torch.exp(params["log_scales"]).amax(dim=1).cpu()
         small = max_scale <= cfg.percent_dense * extent
         clone = small & (mean_g >= cfg.grad_threshold)
         split = (~small) & (mean_a >= cfg.absgrad_threshold)
         # cap: prioritise the largest gradients
-        budget = self.room(model)
+        budget = self.room(params)
         want = int(clone.sum()) + int(split.sum()) * (cfg.split_n - 1)
         if want > budget:
-            self._note_cap(want, budget)
+            self._note_cap(state, want, budget)
             score = torch.where(clone, mean_g / cfg.grad_threshold,
                                 torch.where(split, mean_a / cfg.absgrad_threshold, torch.zeros_like(mean_g)))
             cost = torch.where(split, float(cfg.split_n - 1), 1.0) * (clone | split).float()
@@ -203,62 +206,56 @@ class AbsGSStrategy:
             chosen[order[cum <= budget]] = True
             clone &= chosen
             split &= chosen
-        p = {k: getattr(model, k).detach().cpu() for k in PARAM_NAMES}
-        # clone: exact copies (3DGS densify_and_clone)
-        ci = torch.nonzero(clone).squeeze(1)
-        cloned = GaussianModel(**{k: p[k][ci].clone() for k in PARAM_NAMES}, kf_id=model.kf_id[ci].clone())
-        # split: split_n samples from each parent, scales / 1.6, parent removed
-        si = torch.nonzero(split).squeeze(1)
-        k_n = cfg.split_n
-        if si.numel():
-            s = torch.exp(p["log_scales"][si]).repeat(k_n, 1)
-            R = quat_to_rotmat(p["quats"][si]).repeat(k_n, 1, 1)
-            eps = torch.randn(s.shape, generator=generator) * s
-            new_means = (R @ eps[..., None])[..., 0] + p["means"][si].repeat(k_n, 1)
-            splitted = GaussianModel(
-                means=new_means, quats=p["quats"][si].repeat(k_n, 1),
-                log_scales=torch.log(s / cfg.split_scale_div),
-                opacity_logits=p["opacity_logits"][si].repeat(k_n), gray=p["gray"][si].repeat(k_n),
-                kf_id=model.kf_id[si].repeat(k_n))
-            new = cloned.cat(splitted)
-        else:
-            new = cloned
-        keep = ~split
-        self.edit(model, opt, keep, new if len(new) else None)
+        n_clone = duplicate_rows(params, optimizers, clone, state)
+        # clones sit after the originals and are never split
+        split = torch.cat([split, torch.zeros(n_clone, dtype=torch.bool)])
+        n_split = split_rows(params, optimizers, split, cfg.split_n, cfg.split_scale_div, self.generator, state)
         # prune (radii stats of the new rows are 0, so only the old ones can be oversized on screen)
         with torch.no_grad():
-            too_transparent = (model.opacities < cfg.min_opacity).cpu()
-            too_big_world = (model.scales.amax(dim=1) > cfg.max_world_scale * extent).cpu()
-        too_big_screen = self.max_radii > cfg.max_screen_radius
+            too_transparent = (torch.sigmoid(params["opacity_logits"]) < cfg.min_opacity).cpu()
+            too_big_world = (torch.exp(params["log_scales"]).amax(dim=1) > cfg.max_world_scale * extent).cpu()
+        too_big_screen = state["max_radii"] > cfg.max_screen_radius
         prune = too_transparent | too_big_world | too_big_screen
-        n_pruned = self.remove(model, opt, prune)
-        self.reset_stats(len(model))
-        return {"cloned": int(ci.numel()), "split": int(si.numel()), "pruned": n_pruned,
+        n_pruned = remove_rows(params, optimizers, prune, state)
+        n_left = int(params["means"].shape[0])
+        self.reset_stats(state, n_left)
+        return {"cloned": n_clone, "split": n_split, "pruned": n_pruned,
                 "pruned_opacity": int(too_transparent.sum()),
-                "pruned_big": int((too_big_world | too_big_screen).sum()), "gaussians": len(model)}
+                "pruned_big": int((too_big_world | too_big_screen).sum()), "gaussians": n_left}
 
-    def prune_unobserved(self, model: GaussianModel, opt: torch.optim.Adam | None, n_obs: torch.Tensor,
+    # --- the project's extra operations -------------------------------------------------
+    def add_gaussians(self, params: Params, optimizers: Optimizers, state: dict, new: GaussianModel) -> int:
+        """Append spawned Gaussians ``new`` (a random subset if the cap would be exceeded); returns how many."""
+        allowed = self.room(params)
+        self._note_cap(state, len(new), allowed)
+        rows = model_params(new)
+        if len(new) > allowed:
+            idx = torch.randperm(len(new), generator=self.generator)[:allowed]
+            rows = {k: v[idx] for k, v in rows.items()}
+        return append_rows(params, optimizers, rows, state)
+
+    def prune_unobserved(self, params: Params, optimizers: Optimizers, state: dict, n_obs: torch.Tensor,
                          newest_kf_ids: list[int]) -> torch.Tensor:
         """MonoGS observation-count prune: drop Gaussians made by ``newest_kf_ids`` seen by < 3 keyframes.
 
         Returns the bool mask [N before] of the removed rows (callers re-index per-row state with it).
         """
-        if not newest_kf_ids or len(model) == 0:
-            return torch.zeros(len(model), dtype=torch.bool)
-        recent = torch.isin(model.kf_id, torch.as_tensor(list(newest_kf_ids), dtype=torch.int64))
+        kf_id = params["kf_id"]
+        if not newest_kf_ids or kf_id.numel() == 0:
+            return torch.zeros(kf_id.numel(), dtype=torch.bool)
+        recent = torch.isin(kf_id, torch.as_tensor(list(newest_kf_ids), dtype=torch.int64))
         mask = recent & (n_obs < self.cfg.min_observations)
-        self.remove(model, opt, mask)
+        remove_rows(params, optimizers, mask, state)
         return mask
 
-    # --- serialisation ------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        return {"grad_accum": self.grad_accum, "absgrad_accum": self.absgrad_accum, "count": self.count,
-                "max_radii": self.max_radii, "cap_hit": self.cap_hit, "messages": list(self.messages)}
+    def prune_transparent(self, params: Params, optimizers: Optimizers, state: dict) -> int:
+        """Remove Gaussians with opacity below ``min_opacity`` (the AbsGS prune rule alone); returns how many."""
+        with torch.no_grad():
+            mask = (torch.sigmoid(params["opacity_logits"]) < self.cfg.min_opacity).cpu()
+        return remove_rows(params, optimizers, mask, state)
 
-    def load_state_dict(self, d: dict) -> None:
-        self.grad_accum = d["grad_accum"]
-        self.absgrad_accum = d["absgrad_accum"]
-        self.count = d["count"]
-        self.max_radii = d["max_radii"]
-        self.cap_hit = bool(d["cap_hit"])
-        self.messages = list(d["messages"])
+
+def state_for_checkpoint(state: dict) -> dict:
+    """A copy of ``state`` that later in-place accumulation does not change."""
+    return {k: v.clone() if isinstance(v, torch.Tensor) else list(v) if isinstance(v, list) else v
+            for k, v in state.items()}
