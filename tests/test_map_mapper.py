@@ -1,6 +1,7 @@
 """Mapper: a short run on a tiny simulated sequence (GT poses + GT depth as if tracked) lowers the
 loss and reaches a held-out PSNR bound; `tomgs map` stage writes every artifact, the PLY has the
 exact standard header and loads with plyfile, reruns skip, a killed run resumes from the checkpoint."""
+import copy
 import json
 
 import numpy as np
@@ -281,3 +282,30 @@ def test_map_stage_support_views(tmp_path, monkeypatch):
     app = read_appearance(ws.appearance_npz)
     assert set(doc["support"]) <= set(app.frames.tolist())
     assert all(not (ws.proxy_depth_dir / f"{k:06d}.npy").exists() for k in doc["support"])
+
+
+def test_checkpoint_without_strategy_extent_resumes():
+    """A checkpoint whose strategy state lacks ``scene_scale`` (written before the strategy kept
+    the extent in its state) resumes with the mapper's extent and densifies on."""
+    from tomgs_recon.mapping.mapper import Mapper
+    img, depth, T_cw, cam, _ = _sequence(n=6, w=32, h=24)
+    kf = [0, 2, 4]
+    cfg = MapConfig(backend=_backend(), init_iterations=4, iters_per_keyframe=2, final_iterations=4,
+                    final_coarse_per_view=2.0,
+                    views_per_iter=2, random_past=0, densify_every=2, densify_from=1, final_densify_fraction=0.5,
+                    spawn_downsample_first=12, spawn_downsample=24, checkpoint_every_keyframes=1,
+                    appearance=AppearanceConfig(enabled=False))
+    args = (img[kf], T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg)
+    cks = []
+    # deep copy: the state dict shares Adam's per-parameter state, which the run goes on editing
+    train_map(*args, progress=False, checkpoint_cb=lambda d: cks.append(copy.deepcopy(d)) if not cks else None)
+    mid = cks[0]
+    assert mid["strategy"]["scene_scale"] > 0 and mid["phase"] == "map"
+    old = dict(mid, strategy={k: v for k, v in mid["strategy"].items() if k != "scene_scale"})
+    m = Mapper(*args)
+    m.load_state_dict(old)
+    assert m.strategy_state["scene_scale"] == m.extent == mid["strategy"]["scene_scale"]
+    n_events = sum("densify" in e for e in m.log["events"])
+    m.run()
+    assert m.phase == "done" and len(m.model) > 0
+    assert sum("densify" in e for e in m.log["events"]) > n_events
