@@ -52,8 +52,7 @@ class AppearanceConfig:
     cell_px: int = 16        # grid model: cell at full resolution. Fieldscale's fields and CLAHE tiles are
     #   bilinear over H/8 x W/8 patches (32x40 px at 320x256): cells of half that size can follow
     #   them; finer cells would fit image content rather than tone
-    lr: float = 4e-3         # Adam learning rate of the grid values (the short refinement leaves the
-    #   map/appearance split less settled at 2e-3: the map alone -0.14 dB, bench/RESULTS.md)
+    lr: float = 2e-3         # Adam learning rate of the grid values
     global_lr: float = 1e-3  # Adam learning rate of the global model's values per frame. Adam's steps
     #   are ~lr whatever the gradient, so lr sets their jitter; new keyframes start from the previous
     #   one's values, so slow drift needs no large steps

@@ -14,7 +14,7 @@ class MapConfig:
     so that a 240-frame 320x256 sequence maps in <= 10 min on 2 cores (the scaling is stated)."""
 
     backend: str = "auto"            # rasterizer backend: auto | cpu | torch | gsplat
-    init_iterations: int = 100       # first keyframe (MonoGS 1050 at initialisation; ~1/10)
+    init_iterations: int = 200       # first keyframe (MonoGS 1050 at initialisation; ~1/5)
     iters_per_keyframe: int = 30     # per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2),
     #   at 1/coarse_factor resolution
     final_coarse_per_view: float = 40.0  # refinement iterations at 1/coarse_factor per mapping input
@@ -29,8 +29,8 @@ class MapConfig:
     #   fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)
     window_size: int = 8             # MonoGS mono window 8 (Splat-SLAM 10)
     views_per_iter: int = 2          # window views per iteration, newest always (MonoGS: whole window)
-    random_past: int = 0             # random older keyframes per iteration (MonoGS 2; the refinement
-    #   visits every view, and a third render per iteration bought nothing, bench/RESULTS.md)
+    random_past: int = 1             # random older keyframes per iteration (MonoGS 2; with dense keyframes
+    #   it keeps older parts of the map fitted: bench/RESULTS.md, mapping speed)
     covis_filter: bool = True        # drop redundant tracker keyframes with MonoGS's keyframe test
     kf_overlap: float = 0.95         # IoU threshold (Splat-SLAM kf_overlap 0.95; MonoGS mono 0.9)
     kf_translation: float = 0.04     # × median depth (Splat-SLAM 0.04; MonoGS mono 0.08)
