@@ -437,9 +437,8 @@ class Mapper:
         if self.final_iter == self.n_coarse_final:
             return
         coarse = self.final_iter < self.n_coarse_final
-        start = 0 if coarse else self.n_coarse_final
-        part = self.log["l1_map"][len(self.log["l1_map"]) - (self.final_iter - start):] if self.final_iter > start else []
-        if not plateaued(part, c.plateau_window, c.plateau_tol):
+        n_part = self.final_iter - (0 if coarse else self.n_coarse_final)   # iterations of this part
+        if not plateaued(self.log["l1_map"][-n_part:], c.plateau_window, c.plateau_tol):
             return
         self.log["events"].append({"iter": self.global_iter + self.final_iter,
                                    "converged": "coarse refinement" if coarse else "refinement"})
