@@ -15,7 +15,7 @@ A refinement whose residual is not healthy falls back to the interpolation (coun
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -32,13 +32,11 @@ class FillerConfig:
 
     refine: bool = True        # motion-only refinement after interpolation
     updates: int = 6           # operator updates per chunk (DROID 6, GlORIE 12)
-    ba_iters: int = 1          # Gauss-Newton iterations per update
     chunk: int = 16            # frames per batch (DROID 16)
-    lm: float = 1e-4           # damping (frontend values)
-    ep: float = 0.1
+    ba: BAOptions = field(default_factory=lambda: BAOptions(ba_iters=1))
+    """Solver of each update: one Gauss-Newton iteration, frontend damping and Huber threshold."""
     max_rms: float = 1.5       # grid px: refined residual above this -> keep the interpolation
     min_weight: float = 0.02   # mean grid confidence below this -> keep the interpolation
-    robust_delta: float | None = 1.0
     smooth_weight: float = 300.0
     """Acceleration prior (:func:`acceleration_prior`) over a chunk's frames and the keyframes around
     them, this times the chunk's median diagonal data curvature (0 = off: each frame refined on its
@@ -206,8 +204,8 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
             out = op.step(sl_i, sl_j, coords.to(torch.float32))
             if cfg.smooth_weight > 0:
                 terms = motion_terms(graph.poses, graph.disps, graph.intr, out.target, out.weight, ii, jj,
-                                     len(sel), robust_delta=cfg.robust_delta)
-                for _ in range(cfg.ba_iters):
+                                     len(sel), robust_delta=cfg.ba.robust_delta)
+                for _ in range(cfg.ba.ba_iters):
                     Hf, gf = terms(poses_f)
                     pw = torch.where(torch.as_tensor(tail[sel]), cfg.tail_prior_weight, 0.0)
                     if bool((pw > 0).any()):
@@ -216,20 +214,19 @@ def fill_trajectory(graph: FactorGraph, images: np.ndarray, timestamps: np.ndarr
                         Hf = Hf + torch.diag_embed(lamp)
                     T[fr] = poses_f
                     dx = smoothed_step(Hf, gf, T, fr, free, known, timestamps, dt_ref, cfg.smooth_weight,
-                                       cfg.lm, cfg.ep)
+                                       cfg.ba.lm, cfg.ba.ep)
                     if dx is None:
                         break
                     poses_f = se3_exp(dx) @ poses_f
             else:
                 poses_f = motion_only_ba(graph.poses, graph.disps, poses_f, graph.intr, out.target, out.weight,
-                                         ii, jj, BAOptions(ba_iters=cfg.ba_iters, lm=cfg.lm, ep=cfg.ep,
-                                                           robust_delta=cfg.robust_delta))
+                                         ii, jj, cfg.ba)
         # health check per frame
         allp = torch.cat([graph.poses, poses_f])
         coords, valid = projective_transform(allp, dd, graph.intr, ii, jj + graph.K)
         r = out.target.to(torch.float64) - coords
         r = torch.where(valid[..., None], r, torch.zeros_like(r))
-        w = out.weight[..., 0].to(torch.float64) * valid * robust_weights(r, cfg.robust_delta)
+        w = out.weight[..., 0].to(torch.float64) * valid * robust_weights(r, cfg.ba.robust_delta)
         num = (w * (r * r).sum(-1)).sum((1, 2))
         den = w.sum((1, 2))
         num_f = torch.zeros(len(sel), dtype=torch.float64).index_add_(0, jj, num)
