@@ -326,6 +326,15 @@ def finish_output(color_acc: torch.Tensor, depth_acc: torch.Tensor, alpha: torch
                         radii=radii, backend=backend, _absgrad=absbuf)
 
 
+def rasterize_with(project, composite, backend: str, means, quats, scales, opacities, gray, T_cw, K,
+                   width, height, bg, cfg: RasterConfig) -> RenderOutput:
+    """Project, composite and finish one view with a backend's ``project``/``composite`` pair."""
+    proj = project(means, quats, scales, T_cw, K, width, height, cfg)
+    buf = AbsGradBuffer(means.shape[0], means.dtype, means.device)
+    color, depth_acc, alpha = composite(proj, opacities, gray, width, height, cfg, buf)
+    return finish_output(color, depth_acc, alpha, proj, bg, backend, buf)
+
+
 def tile_grid(width: int, height: int, tile: int) -> tuple[int, int]:
     """Number of tiles (tiles_x, tiles_y) covering the image."""
     return math.ceil(width / tile), math.ceil(height / tile)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from . import raster_cpu_kernels as kern
-from .raster import AbsGradBuffer, Projection, RasterConfig, RenderOutput, finish_output, tile_grid
+from .raster import AbsGradBuffer, Projection, RasterConfig, RenderOutput, rasterize_with, tile_grid
 from .raster_cpu_project import project_gaussians_cpu
 
 PARALLEL_CHUNK = 2   # tiles per dynamic-scheduling chunk (load balance between threads)
@@ -88,7 +88,5 @@ def composite_cpu(proj: Projection, opacities: torch.Tensor, gray: torch.Tensor,
 def rasterize_cpu(means, quats, scales, opacities, gray, T_cw, K, width, height, bg,
                   cfg: RasterConfig) -> RenderOutput:
     """numba backend; same signature and outputs as :func:`.raster_torch.rasterize_torch`."""
-    proj = project_gaussians_cpu(means, quats, scales, T_cw, K, width, height, cfg)
-    buf = AbsGradBuffer(means.shape[0], means.dtype, means.device)
-    color, depth_acc, alpha = composite_cpu(proj, opacities, gray, width, height, cfg, buf)
-    return finish_output(color, depth_acc, alpha, proj, bg, "cpu", buf)
+    return rasterize_with(project_gaussians_cpu, composite_cpu, "cpu", means, quats, scales, opacities,
+                          gray, T_cw, K, width, height, bg, cfg)

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import torch
 
-from .raster import (AbsGradBuffer, Projection, RasterConfig, RenderOutput, finish_output,
-                     project_gaussians, tile_grid)
+from .raster import (AbsGradBuffer, Projection, RasterConfig, RenderOutput,
+                     project_gaussians, rasterize_with, tile_grid)
 
 
 class _PairMeans(torch.autograd.Function):
@@ -117,7 +117,5 @@ def composite_torch(proj: Projection, opacities: torch.Tensor, gray: torch.Tenso
 def rasterize_torch(means, quats, scales, opacities, gray, T_cw, K, width, height, bg,
                     cfg: RasterConfig) -> RenderOutput:
     """Reference backend (see module docstring); same signature as the other backends."""
-    proj = project_gaussians(means, quats, scales, T_cw, K, width, height, cfg)
-    buf = AbsGradBuffer(means.shape[0], means.dtype, means.device)
-    color, depth_acc, alpha = composite_torch(proj, opacities, gray, width, height, cfg, buf)
-    return finish_output(color, depth_acc, alpha, proj, bg, "torch", buf)
+    return rasterize_with(project_gaussians, composite_torch, "torch", means, quats, scales, opacities,
+                          gray, T_cw, K, width, height, bg, cfg)
