@@ -240,3 +240,29 @@ def test_heldout_pixels_never_reach_their_render(tmp_path, monkeypatch):
         np.testing.assert_array_equal(np.load(rdir / f"{s}_kelvin.npy"), before[s][2])
     after = ev.run(ws, ev.EvalConfig(lpips=False), force=True).figures
     assert after["radiometric_mae_counts"] > figs["radiometric_mae_counts"] + 50   # the references did change
+
+
+def test_mesh_of_a_radiometric_map_carries_counts_and_kelvin(tmp_path):
+    """`tomgs mesh` on a calibrated radiometric map: per-vertex counts inside the raw range and
+    kelvin from the stored calibration, read back by plyfile; colours from the colormap."""
+    from plyfile import PlyData
+    from tests.test_map_mapper import _stage_cfg
+    import tomgs_recon.stages.map as stage
+    from tomgs_recon.stages.mesh import MeshConfig, run as mesh_run
+
+    ws, s = _radiometric_workspace(tmp_path / "ws")
+    cfg = _stage_cfg()
+    cfg.target = "radiometric"
+    cfg.kelvin_per_count = 1.0 / 18.0
+    cfg.kelvin_offset = 293.15 - 7000.0 / 18.0
+    stage.run(ws, cfg)
+    res = mesh_run(ws, MeshConfig(backend="cpu", colormap="inferno", min_alpha=0.5))
+    assert res.figures["vertex_properties"] == ["counts", "kelvin"]
+    assert res.figures["vertices_seen_fraction"] > 0.5
+    v = PlyData.read(str(ws.mesh_ply))["vertex"]
+    counts, kelvin = np.asarray(v["counts"]), np.asarray(v["kelvin"])
+    lo, hi = np.percentile(np.asarray(s.raw, np.float64), [0.1, 99.9])
+    assert np.isfinite(counts).all() and lo - 200 < np.median(counts) < hi + 200
+    np.testing.assert_allclose(kelvin, counts / 18.0 + 293.15 - 7000.0 / 18.0, rtol=1e-5)
+    rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
+    assert (rgb[:, 0] != rgb[:, 2]).any()    # inferno, not gray

@@ -64,3 +64,43 @@ def test_gaussian_normals_and_poisson_sphere():
     m = poisson_mesh(p, -normals, depth=6)
     r = np.linalg.norm(m.vertices, axis=1)
     assert len(m.faces) > 100 and abs(np.median(r) - 1.0) < 0.05
+
+
+def test_vertex_values_follow_the_rendered_value_and_skip_occluded_views():
+    from tomgs_recon.mesh.attributes import VertexSampling, sample_vertex_values
+
+    cam, T, depths, _ = _views(n=3)
+    # value = world x / 2 on the plane z = 2 (camera k sits at world x = 0.1 k)
+    vals = []
+    for k in range(3):
+        u = np.arange(80)[None, :].repeat(64, 0)
+        x_cam = (u - cam.cx) / cam.fx * 2.0
+        vals.append(((x_cam + 0.1 * k) / 2.0).astype(np.float32))
+    alphas = [np.ones((64, 80), np.float32)] * 3
+    P = np.array([[0.1, 0.05, 2.0], [0.3, -0.2, 2.0], [0.2, 0.1, 1.5]])   # the last is off the surface
+    v, seen = sample_vertex_values(P, T, cam.K, vals, depths, alphas)
+    np.testing.assert_allclose(v[:2], P[:2, 0] / 2.0, atol=1e-6)
+    assert list(seen) == [3, 3, 0]
+    assert v[2] == v[0]                      # unseen: the nearest seen vertex's value
+    # a view whose rendered depth is nearer (an occluder) does not count
+    occl = [d.copy() for d in depths]
+    occl[1][:] = 1.0
+    v2, seen2 = sample_vertex_values(P[:2], T, cam.K, vals, occl, alphas, VertexSampling(depth_rel_tol=0.03))
+    assert list(seen2) == [2, 2]
+    np.testing.assert_allclose(v2, P[:2, 0] / 2.0, atol=1e-6)
+
+
+def test_mesh_ply_extra_properties_round_trip_and_reject_non_finite(tmp_path):
+    import pytest
+
+    cam, T, depths, grays = _views()
+    mesh = fuse_tsdf(depths, grays, T, cam.K, TSDFConfig(voxel=0.05))
+    c = np.linspace(7000, 7100, len(mesh.vertices))
+    write_mesh_ply(tmp_path / "m.ply", mesh.vertices, mesh.faces, mesh.colors, {"counts": c, "kelvin": c / 18.0})
+    v = PlyData.read(str(tmp_path / "m.ply"))["vertex"]
+    np.testing.assert_allclose(v["counts"], c, rtol=1e-6)
+    np.testing.assert_allclose(v["kelvin"], c / 18.0, rtol=1e-6)
+    c[3] = np.nan
+    with pytest.raises(ValueError, match="counts"):
+        write_mesh_ply(tmp_path / "bad.ply", mesh.vertices, mesh.faces, None, {"counts": c})
+    assert not (tmp_path / "bad.ply").exists()

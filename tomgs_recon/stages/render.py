@@ -78,9 +78,12 @@ def _u8(gray: torch.Tensor) -> np.ndarray:
 
 
 def render_views(splats: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: str, bg: float,
-                 grids: list[np.ndarray] | None = None):
+                 grids: list[np.ndarray] | None = None, as_float: bool = False):
     """Yield (gray uint8 [H,W], depth float32 [H,W], alpha float32 [H,W], canonical gray uint8 or
-    None) for each pose; with ``grids`` (one appearance grid per pose) ``gray`` has it applied."""
+    None) for each pose; with ``grids`` (one appearance grid per pose) ``gray`` has it applied;
+    ``as_float`` (no grids) yields the map's value as float32 in [0, 1] instead of uint8 gray."""
+    if as_float and grids is not None:
+        raise ValueError("render_views: as_float renders the map's own value, without appearance grids")
     dev = splats["means"].device
     K = torch.as_tensor(cam.K, dtype=torch.float32, device=dev)
     with torch.no_grad():
@@ -88,6 +91,10 @@ def render_views(splats: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: st
             out = rasterize(splats["means"], splats["quats"], splats["scales"], splats["opacities"],
                             splats["gray"], torch.as_tensor(T, dtype=torch.float32, device=dev), K,
                             cam.width, cam.height, backend=backend, bg=bg)
+            if as_float:
+                yield (out.gray.clamp(0, 1).cpu().numpy().astype(np.float32),
+                       out.depth.cpu().numpy().astype(np.float32), out.alpha.cpu().numpy().astype(np.float32), None)
+                continue
             canon = _u8(out.gray)
             gray = _u8(apply_appearance(out.gray, torch.as_tensor(grids[i], device=dev))) if grids is not None else canon
             yield (gray, out.depth.cpu().numpy().astype(np.float32), out.alpha.cpu().numpy().astype(np.float32),
