@@ -6,9 +6,11 @@ from typing import Optional
 
 import typer
 
+from tomgs_cli.cmd_map import _two_point
 from tomgs_cli.common import cli_errors, console
 from tomgs_recon.stages.enhance import EnhanceConfig
 from tomgs_recon.stages.ingest import IngestConfig
+from tomgs_recon.stages.map import MapStageConfig
 from tomgs_recon.stages.pipeline import PipelineConfig
 from tomgs_recon.stages.render import RenderConfig
 from tomgs_recon.stages.track import TrackConfig
@@ -37,6 +39,16 @@ def command(
     droid_weights: Optional[Path] = typer.Option(None, "--droid-weights", help="droid.pth for --operator droid"),
     backend: str = typer.Option(RenderConfig.backend, "--backend", help="rasterizer: auto | cpu | torch | gsplat"),
     iterations: Optional[int] = typer.Option(None, "--iterations", help="mapping iterations per keyframe"),
+    target: str = typer.Option(MapStageConfig.target, "--target", help="what the map fits: enhanced (8-bit frames) | "
+                               "radiometric (NUC-corrected counts; 14/16-bit input) | auto (radiometric for 14/16-bit)"),
+    appearance_model: str = typer.Option(MapStageConfig().mapper.appearance.model, "--appearance",
+                                         help="per-frame terms of an enhanced map: grid | global (see tomgs map --appearance)"),
+    kelvin_per_count: Optional[float] = typer.Option(None, "--kelvin-per-count", help="linear temperature "
+                                                     "calibration, K per count (e.g. FLIR TLinear 0.01)"),
+    kelvin_offset: float = typer.Option(MapStageConfig.kelvin_offset, "--kelvin-offset",
+                                        help="kelvin at 0 counts (with --kelvin-per-count)"),
+    two_point: Optional[str] = typer.Option(None, "--two-point", help="calibration from two known temperatures: "
+                                            "COUNTS_A:KELVIN_A,COUNTS_B:KELVIN_B"),
     mesh: bool = typer.Option(False, "--mesh", help="also extract a TSDF mesh"),
     force: bool = typer.Option(False, "--force", help="redo every stage"),
 ) -> None:
@@ -51,7 +63,9 @@ def command(
                    "frames": frames, "stride": stride, "fov_deg": fov_deg, "gt": str(gt) if gt else None},
         "enhance": {"method": enhance_method},
         "track": {"tracker.operator": operator, "method": track_method},
-        "map": {"mapper.backend": backend},
+        "map": {"mapper.backend": backend, "target": target, "mapper.appearance.model": appearance_model,
+                "kelvin_per_count": kelvin_per_count, "kelvin_offset": kelvin_offset,
+                "two_point": _two_point(two_point)},
         "render": {"backend": backend},
     }
     if depth_weights:

@@ -207,3 +207,26 @@ def test_render_video_and_canonical_option(done_ws, tmp_path):
     # a radiometric map: the 8-bit render is the enhancement of its counts; without the per-frame
     # terms (and the sensor field) the counts, and so the 8-bit render, change
     assert any(np.abs(plain[k].astype(int) - with_app[k]).max() > 0 for k in plain)
+
+
+def test_run_passes_the_map_target_and_temperature_calibration(tmp_path, monkeypatch):
+    """`tomgs run --target radiometric --two-point ...` reaches the map stage's config."""
+    import tomgs_recon.stages.pipeline as pipeline
+    from tomgs_recon.stages.pipeline import make_config
+
+    seen = {}
+
+    def fake_run(ws, cfg):
+        seen["cfg"] = cfg
+        return []
+
+    monkeypatch.setattr(pipeline, "run_pipeline", fake_run)
+    r = CliRunner().invoke(app, ["run", str(tmp_path / "in"), str(tmp_path / "ws"), "--target", "radiometric",
+                                 "--two-point", "7000:293.15,7900:343.15", "--appearance", "global"])
+    assert r.exit_code == 0, r.output
+    ov = seen["cfg"].overrides["map"]
+    mc = make_config("map", **ov)
+    assert mc.target == "radiometric" and mc.mapper.appearance.model == "global"
+    assert mc.two_point == (7000.0, 293.15, 7900.0, 343.15)
+    r = CliRunner().invoke(app, ["run", str(tmp_path / "in"), str(tmp_path / "ws"), "--two-point", "7000"])
+    assert r.exit_code != 0 and "--two-point" in r.output
