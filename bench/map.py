@@ -34,7 +34,7 @@ from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_recon.evaluation.image_metrics import psnr, ssim
 from tomgs_recon.evaluation.plots import contact_sheet, loss_curve
 from tomgs_recon.geometry.camera import invert_pose
-from tomgs_recon.mapping.appearance import apply_appearance, apply_sensor_field, interpolate_grids
+from tomgs_recon.mapping.appearance import appearance_at, interpolate_grids
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.proxy_depth import proxy_depth
@@ -45,9 +45,15 @@ from tomgs_recon.mapping.raster import rasterize
 from tomgs_recon.mapping.schedule import refinement_plan
 from tomgs_recon.simulate.sensor import SensorConfig
 from tomgs_recon.stages.map import MapStageConfig
+from tomgs_recon.stages.common import is_heldout
 from tomgs_recon.simulate.sequence import SimConfig, simulate_sequence
 
 from map_profile import profiled, set_field
+
+
+def heldout_mask(n: int) -> np.ndarray:
+    """Frames of the held-out protocol (the stages' :func:`is_heldout`) as a boolean mask."""
+    return np.array([is_heldout(i) for i in range(n)], bool)
 
 
 def _blobs(shape, frac, rng):
@@ -132,7 +138,7 @@ def main() -> None:
         from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
         raw = list(seq.raw)
         if not a.no_nuc:   # as `tomgs enhance` does by default
-            pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen & (np.arange(a.frames) % 5 != 0))
+            pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen & ~heldout_mask(a.frames))
             raw = [apply_fixed_pattern(r, pattern) for r in raw]
         enh = np.stack(enhance_sequence(raw, "fieldscale")).astype(np.float32) / 255.0
         # the same sequence from a sensor without temporal noise (same scene, pattern, drift):
@@ -141,17 +147,17 @@ def main() -> None:
                                             sensor=SensorConfig(temporal_sigma=0.0, row_noise_sigma=0.0)))
         raw_q = list(quiet.raw)
         if not a.no_nuc:
-            pattern_q, _ = estimate_fixed_pattern(raw_q, NUCConfig(), usable=~quiet.frozen & (np.arange(a.frames) % 5 != 0))
+            pattern_q, _ = estimate_fixed_pattern(raw_q, NUCConfig(), usable=~quiet.frozen & ~heldout_mask(a.frames))
             raw_q = [apply_fixed_pattern(r, pattern_q) for r in raw_q]
         enh_quiet = np.stack(enhance_sequence(raw_q, "fieldscale")).astype(np.float32) / 255.0
-        noise_psnr = float(np.mean([psnr(enh_quiet[i], enh[i]) for i in range(0, a.frames, 5)]))
+        noise_psnr = float(np.mean([psnr(enh_quiet[i], enh[i]) for i in range(a.frames) if is_heldout(i)]))
     t_sim = time.perf_counter() - t0
     T_cw = invert_pose(seq.T_wc)
     n = a.frames
-    kfs = [i for i in range(0, n, a.kf_every) if i % 5 != 0]
+    kfs = [i for i in range(0, n, a.kf_every) if not is_heldout(i)]
     if 1 not in kfs and 0 not in kfs:
         kfs = [1] + kfs
-    sup = set(support_frames(kfs, n, a.support_gap, exclude=range(0, n, 5)))
+    sup = set(support_frames(kfs, n, a.support_gap, exclude=np.flatnonzero(heldout_mask(n))))
     kfs = sorted(set(kfs) | sup)
     is_sup = np.array([k in sup for k in kfs])
     rng = np.random.default_rng(0)
@@ -200,7 +206,7 @@ def main() -> None:
         prof.print(f"bench/map.py --frames {a.frames} --size {a.size} --scene {a.scene} {' '.join(a.set)}")
 
     used = {kfs[i] for i in log["keyframes_used"]}
-    held = [i for i in range(n) if i % 5 == 0 and i not in used]
+    held = [i for i in range(n) if is_heldout(i) and i not in used]
     app = log.pop("appearance")
     field, drift = log.pop("sensor_field"), log.pop("sensor_drift")
     app_frames = [kfs[i] for i in log["keyframes_used"]]
@@ -214,11 +220,9 @@ def main() -> None:
             out = rasterize(m.means, m.quats, m.scales, m.opacities, m.gray, T_cw[i], seq.camera.K, w, h,
                             backend=a.backend)
             canon = out.gray.clamp(0, 1).numpy()
-            g = out.gray if field is None else apply_sensor_field(
-                out.gray, torch.as_tensor(field), float(interpolate_grids(drift[log["keyframes_used"]], app_frames, i)))
-            if app is not None:
-                grid = interpolate_grids(app[log["keyframes_used"]], app_frames, i)
-                g = apply_appearance(g, torch.as_tensor(grid))
+            used_kf = log["keyframes_used"]
+            g = appearance_at(out.gray, i, app_frames, None if app is None else app[used_kf], field,
+                              None if field is None else drift[used_kf])
             return (g.numpy() if radiometric else g.clamp(0, 1).numpy()), canon
 
     rendered = {i: render_view(i) for i in held}

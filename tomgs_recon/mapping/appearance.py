@@ -134,3 +134,17 @@ def interpolate_grids(grids: np.ndarray, frames: np.ndarray, t: float) -> np.nda
     j = int(np.searchsorted(f, t, side="right"))
     w = (t - f[j - 1]) / (f[j] - f[j - 1])
     return (1.0 - w) * g[j - 1] + w * g[j]
+
+
+def appearance_at(gray: torch.Tensor, t: float, frames, grids=None, field=None, drift=None) -> torch.Tensor:
+    """A render of the map at frame index ``t`` seen through the per-frame terms of the mapping
+    frames ``frames``: the camera-fixed ``field`` [3, fh, fw] with its drift amplitude
+    (``drift`` [K], interpolated to ``t``), then the appearance grid (``grids`` [K, 2, gh, gw],
+    interpolated to ``t``). Either part may be None."""
+    out = gray
+    if field is not None:
+        out = apply_sensor_field(out, torch.as_tensor(field, device=gray.device),
+                                 float(interpolate_grids(np.asarray(drift), frames, t)))
+    if grids is not None:
+        out = apply_appearance(out, torch.as_tensor(interpolate_grids(grids, frames, t), device=gray.device))
+    return out

@@ -42,7 +42,7 @@ from tomgs_formats.radiometry import read_radiometry
 from tomgs_formats.workspace import RenderFolder, Workspace, atomic_dir, atomic_file, frame_stem
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
-from tomgs_recon.mapping.appearance import apply_appearance, apply_sensor_field, interpolate_grids
+from tomgs_recon.mapping.appearance import appearance_at, apply_appearance, interpolate_grids
 from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
 from tomgs_recon.stages import checks
@@ -134,11 +134,8 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
                             splats["gray"], torch.as_tensor(T, dtype=torch.float32, device=dev), K,
                             cam.width, cam.height, backend=backend, bg=bg)
             v = out.gray
-            if app is not None and app.field is not None:
-                c_i = float(interpolate_grids(app.drift, app.frames, i))
-                v = apply_sensor_field(v, torch.as_tensor(app.field, device=dev), c_i)
             if app is not None:
-                v = apply_appearance(v, torch.as_tensor(interpolate_grids(app.grids, app.frames, i), device=dev))
+                v = appearance_at(v, i, app.frames, app.grids, app.field, app.drift)
                 write_png(out_dir.canonical(i), _u8(out.gray))
             c = rad.to_counts(v.cpu().numpy())
             counts[i] = np.clip(np.rint(c), 0, 65535).astype(np.uint16)
