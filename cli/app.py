@@ -25,6 +25,7 @@ STAGES = {
     "export": "Export a COLMAP dataset, a standard 3DGS PLY or a trajectory.",
     "mesh": "TSDF mesh from rendered depth (+ pymeshlab cleanup) -> WS/mesh/mesh.ply.",
     "run": "Run every stage from raw input to evaluated map, skipping finished stages.",
+    "batch": "Run the whole pipeline over a list of recordings as Ray tasks (resumable), with a summary.",
     "simulate": "Render a synthetic raw thermal sequence with ground truth.",
 }
 
