@@ -157,3 +157,22 @@ def test_engine_with_ray_local_and_cluster(monkeypatch):
     eng = resolve_engine(None)
     assert eng.address == "head:6379" and eng.workers is None and "Ray cluster head:6379" in eng.description
     assert not resolve_engine(False).use_ray
+
+
+@pytest.mark.parametrize("over,text", [({"ray": "maybe"}, "--ray 'maybe'"), ({"workers": 0}, "--workers 0"),
+                                       ({"cpus_per_task": 0}, "--cpus-per-task 0"), ({"retries": -1}, "--retries -1")])
+def test_batch_config_check_comes_first(tmp_path, over, text):
+    with pytest.raises(InputError) as e:
+        batch_run(tmp_path / "no_list.txt", BatchConfig(**over))    # the list is never read
+    assert text in str(e.value)
+
+
+def test_warnings_name_the_recording(caplog):
+    from tomgs_recon.stages.batch import _labelled_warnings
+    from tomgs_recon.stages.progress import warn
+
+    with caplog.at_level("WARNING", logger="tomgs"):
+        with _labelled_warnings("lab_01"):
+            warn("track: 3 frames not posed")
+        warn("after")
+    assert [r.getMessage() for r in caplog.records] == ["lab_01: track: 3 frames not posed", "after"]

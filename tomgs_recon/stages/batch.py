@@ -18,11 +18,13 @@ state of every recording.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from tomgs_formats.batchlist import BatchEntry, default_summary_path, merge_options, read_batch_list, write_batch_summary
 from tomgs_formats.outputs import check_output_file
@@ -142,6 +144,39 @@ def _number(figs: dict, key: str) -> float | None:
     return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
 
+class _Label(logging.Filter):
+    def __init__(self, label: str):
+        super().__init__()
+        self.label = label
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.msg, record.args = f"{self.label}: {record.getMessage()}", ()
+        return True
+
+
+@contextlib.contextmanager
+def _labelled_warnings(label: str) -> Iterator[None]:
+    """Warnings of the ``tomgs`` logger name the recording while it runs (batches interleave them).
+    In a process without a front end (a Ray worker) they go to stderr as ``warning: ...``, which
+    Ray forwards to the driver's console."""
+    log = logging.getLogger("tomgs")
+    flt = _Label(label)
+    log.addFilter(flt)
+    bare = not log.handlers and not logging.getLogger().handlers
+    handler = None
+    if bare:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("warning: %(message)s"))
+        handler.setLevel(logging.WARNING)
+        log.addHandler(handler)
+    try:
+        yield
+    finally:
+        log.removeFilter(flt)
+        if handler is not None:
+            log.removeHandler(handler)
+
+
 def run_recording(job: RecordingJob) -> dict:
     """One recording's task: the whole pipeline in its workspace; its key figures.
 
@@ -149,7 +184,8 @@ def run_recording(job: RecordingJob) -> dict:
     "psnr", "ssim" (held-out views), "ran": [stages that did work], "skipped": [up to date],
     "stage_seconds": {stage: s}, "headline": [lines]}``.
     """
-    results = run_pipeline(Workspace(job.workspace), _pipeline_config(job))
+    with _labelled_warnings(Path(job.workspace).name):
+        results = run_pipeline(Workspace(job.workspace), _pipeline_config(job))
     figs = {r.name: r.figures for r in results}
     ev = figs.get("eval", {})
     return {
