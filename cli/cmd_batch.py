@@ -1,6 +1,7 @@
 """`tomgs batch` command."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import List, Optional
 
@@ -11,6 +12,12 @@ from tomgs_formats.batchlist import normalise_options, parse_option
 from tomgs_recon.stages.batch import BatchConfig
 
 _D = BatchConfig()
+
+
+def _short(path: str) -> str:
+    """``path`` relative to the current folder when it lies below it (the table stays narrow)."""
+    rel = os.path.relpath(path)
+    return path if rel.startswith("..") else rel
 
 
 def _fmt(v, spec: str) -> str:
@@ -32,8 +39,8 @@ def command(
     option: Optional[List[str]] = typer.Option(None, "--option", "-o", help="STAGE.FIELD=VALUE (or mesh=true, "
                                                "depth_model=none) for every recording; repeatable; a list "
                                                "entry's own options win"),
-    summary: Optional[Path] = typer.Option(None, "--summary", help="summary JSON (default: LIST's name with "
-                                           ".summary.json, beside it)"),
+    summary: Optional[Path] = typer.Option(None, "--summary", help="summary JSON (default: beside LIST, its name "
+                                           "without the suffix + .summary.json)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a --summary file tomgs did not write"),
     force: bool = typer.Option(False, "--force", help="redo every stage of every recording"),
 ) -> None:
@@ -48,11 +55,11 @@ def command(
                       force=force, options=opts)
 
     def started(engine: str, n: int) -> None:
-        console.print(f"tomgs batch: {n} recording(s) on {engine}", highlight=False)
+        console.print(f"tomgs batch: {n} recording(s); {engine}", highlight=False)
 
     def done(row: dict) -> None:
         note = f": {row['error']}" if row["error"] else ""
-        console.print(f"  {row['workspace']}: {row['status']} in {row['seconds']:.1f} s{note}", highlight=False,
+        console.print(f"  {_short(row['workspace'])}: {row['status']} in {row['seconds']:.1f} s{note}", highlight=False,
                       soft_wrap=True)
 
     report = run(list_file, cfg, on_done=done, on_start=started)
@@ -60,13 +67,13 @@ def command(
     for col in ("recording", "frames", "ATE m", "ATE %path", "PSNR dB", "time s", "status"):
         table.add_column(col)
     for r in report.rows:
-        table.add_row(str(r["workspace"]), _fmt(r["frames"], "d"), _fmt(r["ate_rmse"], ".4f"),
+        table.add_row(_short(r["workspace"]), _fmt(r["frames"], "d"), _fmt(r["ate_rmse"], ".4f"),
                       _fmt(r["ate_percent_path"], ".2f"), _fmt(r["psnr"], ".2f"), _fmt(r["seconds"], ".1f"),
                       r["status"] if r["status"] != "failed" else "[red]failed[/red]")
     console.print(table)
     for r in report.rows:
         if r["status"] == "failed":
-            console.print(f"[red]error:[/red] {r['source']}: {r['workspace']}: {r['error']}", highlight=False,
+            console.print(f"[red]error:[/red] {r['source']}: {_short(r['workspace'])}: {r['error']}", highlight=False,
                           soft_wrap=True)
     console.print(f"summary: {report.summary_path}", highlight=False)
     if report.failed:

@@ -22,7 +22,8 @@ YAML, a list of mappings with ``input``, ``workspace`` and optional ``options``:
         map: {mapper.iters_per_keyframe: 8}     # or map: {mapper: {iters_per_keyframe: 8}}
         mesh: true
 
-Relative ``input`` and ``workspace`` paths are resolved against the list file's folder. Options
+Relative ``input`` and ``workspace`` paths are resolved against the list file's folder (made
+absolute). Options
 are ``STAGE.FIELD=VALUE`` (a field of that stage's config, nested fields with dots, as ``tomgs
 run`` builds them) or one of the pipeline-wide :data:`PIPELINE_KEYS`; a text value is read as a
 YAML scalar (``8`` an int, ``true`` a bool, ``160x128`` a string). Which stages and fields exist is
@@ -139,6 +140,12 @@ def merge_options(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]
     return out
 
 
+def _base(list_path: Path) -> Path:
+    """The folder relative entries start from, absolute: the tasks may run in another current
+    folder (Ray workers, cluster nodes)."""
+    return Path(os.path.abspath(list_path.parent))
+
+
 def _resolve(base: Path, text: Any, what: str, where: str) -> Path:
     if not isinstance(text, (str, os.PathLike)) or not str(text).strip():
         raise InputError(f"{where}: {what} must be a path, got {text!r}")
@@ -169,8 +176,8 @@ def _read_text_list(path: Path, text: str) -> list[BatchEntry]:
         if len(fields) < 2:
             raise InputError(f"{where}: expected `INPUT WORKSPACE [KEY=VALUE ...]`, got {line.strip()!r}")
         opts = dict(parse_option(f, where) for f in fields[2:])
-        out.append(BatchEntry(_resolve(path.parent, fields[0], "INPUT", where),
-                              _resolve(path.parent, fields[1], "WORKSPACE", where),
+        out.append(BatchEntry(_resolve(_base(path), fields[0], "INPUT", where),
+                              _resolve(_base(path), fields[1], "WORKSPACE", where),
                               normalise_options(opts, where), where))
     return out
 
@@ -201,8 +208,8 @@ def _read_yaml_list(path: Path, text: str) -> list[BatchEntry]:
         for key in ("input", "workspace"):
             if key not in item:
                 raise InputError(f"{where}: missing {key}")
-        out.append(BatchEntry(_resolve(path.parent, item["input"], "input", where),
-                              _resolve(path.parent, item["workspace"], "workspace", where),
+        out.append(BatchEntry(_resolve(_base(path), item["input"], "input", where),
+                              _resolve(_base(path), item["workspace"], "workspace", where),
                               normalise_options(item.get("options"), where), where))
     return out
 

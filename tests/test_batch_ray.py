@@ -67,7 +67,7 @@ def ray_batch(ray_local, seqs, tmp_path_factory):
     lst = root / "batch.yaml"
     lst.write_text(f"- input: {seqs[0]}\n  workspace: ws/a\n"
                    f"- input: {seqs[1]}\n  workspace: ws/b\n"
-                   "  options:\n    map: {mapper: {final_iterations: 120}}\n"
+                   "  options:\n    map: {mapper: {final_iterations: 60}}\n"
                    f"- input: {seqs[2]}\n  workspace: ws/c\n")
     cfg = BatchConfig(workers=2, cpus_per_task=1, options=FAST)
     stop, killed = threading.Event(), []

@@ -236,7 +236,8 @@ def run(list_path: str | os.PathLike, cfg: BatchConfig | None = None,
     summary = check_output_file(Path(cfg.summary) if cfg.summary else default_summary_path(list_path),
                                 cfg.overwrite)
     common = _resolve_paths(cfg.options, Path.cwd())
-    jobs = [plan_job(BatchEntry(e.input, e.workspace, _resolve_paths(e.options, list_path.parent), e.source),
+    base = Path(os.path.abspath(list_path.parent))
+    jobs = [plan_job(BatchEntry(e.input, e.workspace, _resolve_paths(e.options, base), e.source),
                      common, cfg.force) for e in entries]
     engine = resolve_engine(RAY_MODES[cfg.ray], cfg.ray_address, cfg.workers, cfg.cpus_per_task)
     rows = [_row(j) for j in jobs]
