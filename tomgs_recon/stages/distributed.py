@@ -175,6 +175,10 @@ class Engine:
     description: str         # one line for messages and summaries
 
 
+def _cpus(n: int) -> str:
+    return f"{n} CPU" if n == 1 else f"{n} CPUs"
+
+
 def resolve_engine(use_ray: bool | None = None, address: str | None = None, workers: int | None = None,
                    cpus_per_task: int = CPUS_PER_TASK) -> Engine:
     """The engine :func:`run_tasks` uses for these arguments (``InputError`` on impossible ones)."""
@@ -195,10 +199,10 @@ def resolve_engine(use_ray: bool | None = None, address: str | None = None, work
     if address:
         cap = f"at most {workers} at once" if workers else "as many at once as it schedules"
         return Engine(True, address, workers, cpus_per_task,
-                      f"Ray cluster {address} ({cpus_per_task} CPUs per task, {cap})")
+                      f"Ray cluster {address} ({_cpus(cpus_per_task)} per task, {cap})")
     workers = workers or default_workers(cpus_per_task)
     return Engine(True, None, workers, cpus_per_task,
-                  f"local Ray ({workers * cpus_per_task} CPUs, {cpus_per_task} per task, {workers} at once)")
+                  f"local Ray ({_cpus(workers * cpus_per_task)}, {cpus_per_task} per task, {workers} at once)")
 
 
 def run_tasks(fn: Callable[[Any], Any], items: Sequence[Any], *, use_ray: bool | None = None,
