@@ -27,7 +27,8 @@ def command(
     out: Path = typer.Argument(..., help="output sequence folder (created; replaced if it is an older simulation)"),
     scene: str = typer.Option(_SIM.scene, "--scene", help="room | corridor | office"),
     motion: str = typer.Option(_SIM.motion, "--motion", help="smooth | aggressive (fast pans and shake) | pan (yaw "
-                               "~100 deg/s, bursts to 300) | drive (corridor, 6 m/s forward) | revisit (out and back)"),
+                               "~100 deg/s, bursts to 300) | drive (corridor, 6 m/s forward) | revisit (out and back) | "
+                               "loop (a closed lap every 24 s, repeated: long sequences)"),
     frames: int = typer.Option(_SIM.frames, "--frames", help="number of frames"),
     size: str = typer.Option(f"{_SIM.width}x{_SIM.height}", "--size", help="image size WxH"),
     fps: float = typer.Option(_SIM.fps, "--fps", help="frame rate (Hz)"),

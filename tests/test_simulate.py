@@ -230,8 +230,8 @@ def test_textures_are_multiscale_smooth():
 def test_every_scene_and_motion_has_clearance(scene):
     t = np.arange(0, 8.0, 1 / 30)
     for motion in MOTIONS:
-        if motion == "drive" and scene != "corridor":
-            continue
+        if (motion == "drive") != (scene == "corridor") and motion in ("drive", "loop"):
+            continue            # drive is a corridor motion, loop a room/office one
         for seed in (0, 1, 7):
             sc = build_scene(scene, seed, path_length=corridor_path_length(motion, 8.0))
             T = camera_path(sc, motion, t, seed)
@@ -366,3 +366,29 @@ def test_netd_sets_the_temporal_noise(tmp_path):
     assert abs(SensorConfig(**{**params, "ffc_frames": tuple(params["ffc_frames"])}).netd_mk - 120.0) < 1e-6
     readme = (out / "README.md").read_text()
     assert "NETD 120 mK" in readme and "--netd-mk 120" in readme
+
+
+def test_loop_motion_is_a_closed_lap_that_repeats():
+    """``loop``: every lap repeats the first one's poses (a long sequence revisits its views),
+    the walk stays in the scene's free space, moves at walking speed and differs per seed."""
+    from tomgs_recon.simulate.trajectory import LOOP_PERIOD_S
+    scene = build_scene("office", 2)
+    fps = 30.0
+    t = np.arange(int(2.5 * LOOP_PERIOD_S * fps)) / fps
+    T = camera_path(scene, "loop", t, seed=2)
+    lap = int(LOOP_PERIOD_S * fps)
+    assert np.allclose(T[:lap], T[lap:2 * lap], atol=1e-9)       # lap 2 = lap 1, pose for pose
+    pos = T[:, :3, 3]
+    half = np.linalg.norm(pos[: lap // 2] - pos[lap // 2: lap], axis=1)
+    assert half.min() > 2.0                                      # a loop, not a back-and-forth
+    speed = np.linalg.norm(np.diff(pos, axis=0), axis=1) * fps
+    assert 0.3 < speed.mean() < 0.8
+    assert scene.clearance(pos).min() > 0.5
+    fwd = T[:, :3, 2]                                            # it turns all the way round
+    yaw = np.unwrap(np.arctan2(fwd[:, 1], fwd[:, 0]))
+    assert abs(yaw[lap] - yaw[0]) > 1.9 * np.pi
+    other = camera_path(scene, "loop", t, seed=3)
+    assert not np.allclose(other[:, :3, 3], pos)
+    assert np.array_equal(camera_path(scene, "loop", t, seed=2), T)
+    with pytest.raises(InputError, match="loop"):
+        small(scene="corridor", motion="loop").validate()

@@ -34,7 +34,7 @@ class SimConfig:
     """What to simulate. Defaults: a 640x512 30 Hz room walk (Boson/A65-class sensor size)."""
 
     scene: str = "room"               # one of scene.SCENES
-    motion: str = "smooth"            # one of trajectory.MOTIONS (smooth | aggressive | pan | drive | revisit)
+    motion: str = "smooth"            # one of trajectory.MOTIONS (smooth | aggressive | pan | drive | revisit | loop)
     frames: int = 240
     width: int = 640
     height: int = 512
@@ -66,6 +66,8 @@ class SimConfig:
             raise InputError(f"fps must be positive, got {self.fps}")
         if self.motion == "drive" and self.scene != "corridor":
             raise InputError(f"motion 'drive' needs --scene corridor (got {self.scene!r})")
+        if self.motion == "loop" and self.scene == "corridor":
+            raise InputError("motion 'loop' needs --scene room or office (got 'corridor')")
         if self.blank[1] < 0 or self.blank[0] < 0:
             raise InputError(f"blank range must be non-negative, got {self.blank}")
 

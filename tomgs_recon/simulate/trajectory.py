@@ -6,7 +6,10 @@ of ``tomgs_recon.geometry.camera`` (camera x right, y down, z forward; world z u
   room, the case where dense flow loses its confidence), on the smooth walk's positions;
 * ``drive``: forward at vehicle speed (6 m/s) along the corridor (corridor scene only);
 * ``revisit``: the smooth walk out and back along the same path (the second half sees again
-  what the first half saw, in reverse order).
+  what the first half saw, in reverse order);
+* ``loop``: a closed walk around the middle of the scene, one lap every LOOP_PERIOD_S, looking
+  obliquely outwards at the walls; every term is a harmonic of the lap frequency, so each lap
+  repeats the poses of the first exactly (long sequences revisit the same views again and again).
 
 Paths are sums of sinusoids with seed-dependent phases, so they are C-infinity smooth, bounded
 (they stay inside the free space of the scene) and deterministic per seed.
@@ -20,7 +23,7 @@ import numpy as np
 from tomgs_recon.errors import InputError
 from tomgs_recon.simulate.scene import Scene
 
-MOTIONS = ("smooth", "aggressive", "pan", "drive", "revisit")
+MOTIONS = ("smooth", "aggressive", "pan", "drive", "revisit", "loop")
 
 
 @dataclass(frozen=True)
@@ -41,10 +44,14 @@ PROFILES = {
     "pan": MotionProfile(1.0, 0.0, 0.0, 0.3, 0.002, 0.6),
     "drive": MotionProfile(1.0, 0.25, 0.5, 0.15, 0.004, 6.0),
     "revisit": MotionProfile(1.0, 0.8, 0.35, 0.0, 0.0, 0.6),
+    "loop": MotionProfile(1.0, 0.25, 0.0, 0.0, 0.0, 0.6),
 }
 PAN_BASE_DEG_S = 100.0       # sustained yaw rate of ``pan``
 PAN_PEAK_DEG_S = 300.0       # yaw rate at the top of each burst
 PAN_BURST_PERIOD_S = 1.6     # one burst per period (raised-cosine^8 shape, ~0.35 s wide)
+LOOP_PERIOD_S = 24.0         # one lap of ``loop`` (~0.5 m/s on the office's 2.5 m x 2 m ellipse)
+LOOP_RADII = (0.28, 0.26)    # ellipse semi-axes of ``loop`` as fractions of the scene's width, depth
+LOOP_OUTWARD_RAD = 1.0       # ``loop`` looks this far outwards from its direction of travel
 
 
 def profile(motion: str) -> MotionProfile:
@@ -110,6 +117,8 @@ def camera_path(scene: Scene, motion: str, timestamps: np.ndarray, seed: int = 0
     ph = rng.uniform(0, 2 * np.pi, 8)
     if motion == "drive" and scene.name != "corridor":
         raise InputError(f"motion 'drive' needs the corridor scene (got {scene.name!r})")
+    if motion == "loop" and scene.name == "corridor":
+        raise InputError("motion 'loop' needs a room or office scene (got 'corridor')")
     if motion == "revisit":      # out and back: the path reverses at half time
         t = np.minimum(t, float(t[-1]) - t) if len(t) > 1 else t
     W, D, H = scene.hi - scene.lo
@@ -122,6 +131,14 @@ def camera_path(scene: Scene, motion: str, timestamps: np.ndarray, seed: int = 0
         if motion == "pan":
             yaw = np.pi / 2 + pan_yaw(t, ph[2] / (2 * np.pi))
         pitch = -0.06 + 0.06 * np.sin(0.5 * prof.yaw_freq * t + ph[3])
+    elif motion == "loop":
+        a = 2 * np.pi * t / LOOP_PERIOD_S + ph[0]
+        x = W / 2 + LOOP_RADII[0] * W * np.cos(a)
+        y = D / 2 + LOOP_RADII[1] * D * np.sin(a)
+        z = 1.35 + 0.1 * np.sin(2 * a + ph[2])
+        heading = np.arctan2(LOOP_RADII[1] * D * np.cos(a), -LOOP_RADII[0] * W * np.sin(a))
+        yaw = heading - LOOP_OUTWARD_RAD + prof.yaw_amp * np.sin(3 * a + ph[4])
+        pitch = -0.12 + 0.08 * np.sin(2 * a + ph[5])
     else:
         s = prof.speed_scale
         x = W / 2 + 0.15 * W * np.sin(0.45 * s * t + ph[0])
@@ -131,7 +148,7 @@ def camera_path(scene: Scene, motion: str, timestamps: np.ndarray, seed: int = 0
         if motion == "pan":
             yaw = ph[3] + pan_yaw(t, ph[4] / (2 * np.pi))
         pitch = -0.12 + 0.1 * np.sin(0.5 * prof.yaw_freq * t + ph[5])
-    roll = 0.03 * np.sin(0.7 * t + ph[6])
+    roll = 0.03 * np.sin((2 * np.pi * t / LOOP_PERIOD_S if motion == "loop" else 0.7 * t) + ph[6])
     fwd = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], axis=1)
     R = look_rotation(fwd, roll)
     pos = np.stack([x, y, z], axis=1)
