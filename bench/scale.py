@@ -1,0 +1,172 @@
+"""Benchmark: how each stage's cost grows with the sequence length.
+
+    python bench/scale.py [--frames 250,1000,4000] [--size 160x128] [--input-size WxH]
+                          [--skip-map] [--map-budget N] [--scene office] [--seed 0]
+                          [--out DIR] [--json FILE] [--keep]
+
+For each frame count: ``tomgs simulate`` renders a ``loop`` walk (a closed lap of the office
+repeated every 24 s, so long sequences revisit their views) at ``--input-size`` (default: the
+working size), then ingest -> enhance -> depth (the simulator's prior, ``--model external``) ->
+track -> map run one after the other, each as its own ``tomgs <stage>`` subprocess. Per stage it
+prints the wall time, the time per frame, the peak resident memory of that subprocess
+(``os.wait4``'s ``ru_maxrss``: the process and everything it waited for) and, for track and map,
+the keyframes; then, per stage, the growth exponents: the log-log slopes of time and of peak
+memory against frames (1 = linear, 0 = constant), the memory slope in MB per 1000 frames and
+the peak memory extrapolated linearly from the two longest runs to 10^4 frames.
+
+``--size`` is the working size (``tomgs ingest --resize``); the default 160x128 lets 4000 frames
+finish on 2 shared cores. ``--map-budget N`` passes ``--iterations N`` (optimisation iterations
+per new keyframe, ``MapConfig.iters_per_keyframe``) to ``tomgs map`` and the table says so.
+``--json`` merges the rows into a file (by frame count and sizes), so runs of different lengths
+can be made one at a time and tabulated together.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tomgs_formats.keyframes import read_keyframes
+from tomgs_formats.manifest import Manifest
+from tomgs_formats.workspace import Workspace
+
+STAGES = ("ingest", "enhance", "depth", "track", "map")
+_MAIN = "import sys; from tomgs_cli.app import main; sys.argv[0] = 'tomgs'; sys.exit(main())"
+
+
+def tomgs(args: list[str], log: Path) -> tuple[float, float]:
+    """Run ``tomgs ARGS`` as a subprocess: (wall seconds, peak resident memory in MB). Its output
+    goes to ``log``; a failure stops the benchmark with the log's tail."""
+    t0 = time.perf_counter()
+    with open(log, "ab") as out:
+        out.write(("$ tomgs " + " ".join(args) + "\n").encode())
+        out.flush()
+        proc = subprocess.Popen([sys.executable, "-c", _MAIN, *args], stdout=out, stderr=subprocess.STDOUT)
+        _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        tail = log.read_text(errors="replace").splitlines()[-15:]
+        sys.exit(f"tomgs {' '.join(args)} failed (exit {proc.returncode}):\n" + "\n".join(tail))
+    return wall, usage.ru_maxrss / 1024.0   # Linux: kilobytes
+
+
+def run_one(n: int, args, root: Path) -> dict:
+    """Simulate ``n`` frames and run every stage on them; one row of figures per stage."""
+    seq, ws = root / f"seq_{n}", root / f"ws_{n}"
+    log = root / f"log_{n}.txt"
+    size = args.input_size or args.size
+    rows: dict[str, dict] = {}
+    wall, rss = tomgs(["simulate", str(seq), "--scene", args.scene, "--motion", "loop", "--frames", str(n),
+                       "--size", size, "--seed", str(args.seed), "--depth-every", str(10 ** 9)], log)
+    rows["simulate"] = {"s": wall, "rss_mb": rss}
+    cmds = {
+        "ingest": ["ingest", str(seq), str(ws), "--resize", args.size],
+        "enhance": ["enhance", str(ws)],
+        "depth": ["depth", str(ws), "--model", "external", "--from", str(seq / "prior")],
+        "track": ["track", str(ws)],
+        "map": ["map", str(ws)] + (["--iterations", str(args.map_budget)] if args.map_budget else []),
+    }
+    for stage in STAGES:
+        if stage == "map" and args.skip_map:
+            continue
+        wall, rss = tomgs(cmds[stage], log)
+        rows[stage] = {"s": wall, "rss_mb": rss}
+        print(f"  {n} frames {stage}: {wall:.1f} s, {rss:.0f} MB", flush=True)
+    w = Workspace(ws)
+    rows["track"]["keyframes"] = len(read_keyframes(w).indices)
+    if "map" in rows:
+        figs = (Manifest(w).stage("map") or {}).get("figures", {})
+        rows["map"]["keyframes"] = figs.get("keyframes_used")
+        rows["map"]["views"] = (figs.get("keyframes_used") or 0) + (figs.get("support_views") or 0)
+    if not args.keep:
+        shutil.rmtree(seq, ignore_errors=True)
+        shutil.rmtree(ws, ignore_errors=True)
+    return {"frames": n, "size": args.size, "input_size": size, "map_budget": args.map_budget,
+            "stages": rows}
+
+
+def slope(x, y) -> float:
+    """Least-squares slope of log(y) against log(x) (the growth exponent)."""
+    lx, ly = np.log(np.asarray(x, float)), np.log(np.maximum(np.asarray(y, float), 1e-9))
+    return float(np.polyfit(lx, ly, 1)[0]) if len(lx) >= 2 else float("nan")
+
+
+def table(runs: list[dict]) -> str:
+    runs = sorted(runs, key=lambda r: r["frames"])
+    ns = [r["frames"] for r in runs]
+    budget = {r["map_budget"] for r in runs if "map" in r["stages"]}
+    lines = ["| stage | " + " | ".join(f"{n} frames: s (ms/frame), peak MB" for n in ns) +
+             " | time exponent | memory exponent | MB per 1000 frames | peak MB at 10^4 frames (extrapolated) |",
+             "|---|" + "---|" * (len(ns) + 4)]
+    for stage in ("simulate",) + STAGES:
+        have = [r for r in runs if stage in r["stages"]]
+        if not have:
+            continue
+        cells = []
+        for r in runs:
+            st = r["stages"].get(stage)
+            if st is None:
+                cells.append("-")
+                continue
+            kf = f", {st['keyframes']} kf" if st.get("keyframes") is not None else ""
+            vw = f" / {st['views']} views" if st.get("views") else ""
+            cells.append(f"{st['s']:.1f} ({1000 * st['s'] / r['frames']:.1f}), {st['rss_mb']:.0f}{kf}{vw}")
+        x = [r["frames"] for r in have]
+        t = [r["stages"][stage]["s"] for r in have]
+        m = [r["stages"][stage]["rss_mb"] for r in have]
+        per_k = (m[-1] - m[-2]) / (x[-1] - x[-2]) * 1000 if len(x) >= 2 else float("nan")
+        at_1e4 = m[-1] + per_k * (1e4 - x[-1]) / 1000 if len(x) >= 2 else float("nan")
+        name = stage if stage != "map" or budget == {None} else \
+            f"map (reduced: --iterations {', '.join(str(b) for b in sorted(budget, key=str))})"
+        if stage == "simulate":
+            name = "(simulate, not a stage)"
+        lines.append(f"| {name} | " + " | ".join(cells) +
+                     f" | {slope(x, t):.2f} | {slope(x, m):.2f} | {per_k:.1f} | {at_1e4:.0f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", default="250,1000,4000", help="comma-separated frame counts")
+    ap.add_argument("--size", default="160x128", help="working size WxH (tomgs ingest --resize)")
+    ap.add_argument("--input-size", default=None, help="simulated input size WxH (default: --size)")
+    ap.add_argument("--scene", default="office", help="room | office")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-map", action="store_true", help="stop after track")
+    ap.add_argument("--map-budget", type=int, default=None,
+                    help="tomgs map --iterations N (iterations per new keyframe; default: the stage's)")
+    ap.add_argument("--out", default=None, help="work folder (default: a temporary one, removed)")
+    ap.add_argument("--json", default=None, help="merge the rows into this JSON file and tabulate all of them")
+    ap.add_argument("--keep", action="store_true", help="keep the sequences and workspaces")
+    args = ap.parse_args()
+    frames = [int(x) for x in args.frames.split(",") if x.strip()]
+    root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="tomgs-scale-"))
+    root.mkdir(parents=True, exist_ok=True)
+    print(f"load before: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}", flush=True)
+    runs = [run_one(n, args, root) for n in frames]
+    print(f"load after: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}")
+    if args.json:
+        p = Path(args.json)
+        old = json.loads(p.read_text()) if p.exists() else []
+        key = lambda r: (r["frames"], r["size"], r["input_size"], r.get("map_budget"))  # noqa: E731
+        merged = {key(r): r for r in old}
+        merged.update({key(r): r for r in runs})
+        p.write_text(json.dumps(list(merged.values()), indent=1))
+        same = lambda r: (r["size"], r["input_size"]) == (args.size, args.input_size or args.size)  # noqa: E731
+        runs = [r for r in merged.values() if same(r)]
+    print(table(runs))
+    if not args.out:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
