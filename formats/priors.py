@@ -248,22 +248,25 @@ def read_priors(ws: Workspace, indices: list[int] | None = None) -> tuple[np.nda
     ``None`` means the workspace has no priors (``tomgs depth --model none`` or never run).
     Values are as ``meta["kind"]`` says; use :func:`tomgs_recon.depth.base.to_disparity` to convert.
     """
-    from tomgs_formats.depthmaps import read_depth
-
     meta = read_priors_meta(ws)
     if meta is None:
         return None
     if indices is None:
         indices = list(range(int(meta.get("frames", 0))))
-    maps = []
-    for i in indices:
-        p = ws.prior_frame(i)
-        if not p.exists():
-            raise InputError(f"{p}: prior of frame {i} ({frame_stem(i)}) is missing; rerun `tomgs depth --force`")
-        maps.append(read_depth(p))
+    maps = [read_prior(ws, i) for i in indices]
     if not maps:
         return np.zeros((0, int(meta.get("height", 0)), int(meta.get("width", 0))), np.float32), meta
     return np.stack(maps), meta
+
+
+def read_prior(ws: Workspace, index: int) -> np.ndarray:
+    """The prior map of frame ``index`` (2-D float32, values as ``meta["kind"]`` says)."""
+    from tomgs_formats.depthmaps import read_depth
+
+    p = ws.prior_frame(index)
+    if not p.exists():
+        raise InputError(f"{p}: prior of frame {index} ({frame_stem(index)}) is missing; rerun `tomgs depth --force`")
+    return read_depth(p)
 
 
 # ------------------------------------------------------------------------------------------

@@ -45,11 +45,11 @@ def test_enhance_method_does_not_change_what_the_tracker_sees_on_agc_frames(tmp_
         assert res.exit_code == 0, res.output
         frames = read_frames(ws)
         assert not any(f.no_info for f in frames), [(f.index, f.flags) for f in frames if f.flags]
-        seen.append(tracking_frames(ws, frames, TrackConfig(), None, jumped[0].shape))
+        seen.append(np.asarray(tracking_frames(ws, frames, TrackConfig(), None, jumped[0].shape)))
     assert np.array_equal(seen[0], seen[1])
     # ... and it ignores the jumps: the same frames without them give nearly the same images
     plain = _ws_8bit(tmp_path / "c", list(f8.round().astype(np.uint8)), s.timestamps)
-    ref = tracking_frames(plain, read_frames(plain), TrackConfig(), None, jumped[0].shape)
+    ref = np.asarray(tracking_frames(plain, read_frames(plain), TrackConfig(), None, jumped[0].shape))
     unclipped = (f8 * g[:, None, None] + o[:, None, None] > 2) & (f8 * g[:, None, None] + o[:, None, None] < 253)
     diff = np.abs(seen[0].astype(np.int16) - ref.astype(np.int16))
     # measured 2.4 gray levels (the 8-bit quantisation at another gain); the jumps are ~20

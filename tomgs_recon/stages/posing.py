@@ -176,7 +176,7 @@ def track_with_method(ws: Workspace, cfg, flow_work) -> dict:
         method, reason = "sfm", "--method sfm"
     else:
         ts = np.array([f.timestamp for f in frames])
-        method, reason = choose_method(ts[usable], images[usable], cfg.choice)
+        method, reason = choose_method(ts[usable], images.subset(np.flatnonzero(usable)), cfg.choice)
     flow_figs = None
     if method == "flow":
         try:

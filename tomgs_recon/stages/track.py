@@ -38,13 +38,14 @@ from tomgs_formats.frames import read_camera, read_enhanced, read_frames, read_r
 from tomgs_formats.images import read_image, write_png
 from tomgs_formats.keyframes import Keyframe, KeyframesDoc, write_keyframes
 from tomgs_formats.manifest import StageResult, run_stage
-from tomgs_formats.priors import read_priors
+from tomgs_formats.priors import read_prior, read_priors_meta
 from tomgs_formats.trajectory import write_tum
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.tracking.frame_source import FrameSource
 from tomgs_recon.tracking.sfm import MethodChoice, SfmConfig
 from tomgs_recon.tracking.tio import TrackerConfig, TrackResult, camera_to_world, track_sequence
-from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_images
+from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_image
 from tomgs_recon.stages import checks
 from tomgs_recon.stages.progress import progress_bar, warn
 
@@ -82,31 +83,39 @@ TRACKING_IMAGES = ("local", "enhanced")
 
 
 def tracking_frames(ws: Workspace, frames, cfg: TrackConfig, mask: np.ndarray | None,
-                    shape: tuple[int, int]) -> np.ndarray:
-    """The frames the tracker sees (N, H, W) uint8: :func:`tracking_images` of the raw frames
-    after the fixed-pattern removal (frozen and dead frames excluded from its estimate)."""
+                    shape: tuple[int, int]) -> FrameSource:
+    """The frames the tracker sees (N, H, W) uint8, made when read: :func:`tracking_image` of
+    the raw frames after the fixed-pattern removal (frozen and dead frames excluded from its
+    estimate, which reads only its sampled frames)."""
     from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
-    raw = [read_raw(ws, f) for f in frames]
-    for f, r in zip(frames, raw):
+
+    def load_raw(i: int) -> np.ndarray:
+        r = read_raw(ws, frames[i])
         if r.shape != tuple(shape):
-            raise InputError(f"{ws.raw_frame(f.index)}: raw frame is {r.shape[1]}x{r.shape[0]}, enhanced "
+            raise InputError(f"{ws.raw_frame(frames[i].index)}: raw frame is {r.shape[1]}x{r.shape[0]}, enhanced "
                              f"frames are {shape[1]}x{shape[0]} (rerun `tomgs enhance`)")
+        return r
+
+    first = load_raw(0)
+    raw = FrameSource(len(frames), load_raw, shape, first.dtype)
     pattern, _ = estimate_fixed_pattern(raw, NUCConfig(enabled=cfg.nuc),
                                         usable=~np.array([f.no_info for f in frames]))
-    return tracking_images((apply_fixed_pattern(r, pattern) for r in raw), cfg.local_image, mask)
+    return raw.map(lambda r: tracking_image(apply_fixed_pattern(r, pattern), cfg.local_image, mask), np.uint8)
 
 
 def _load(ws: Workspace):
+    """(frames, camera, enhanced frames as a :class:`FrameSource` (read when used), mask)."""
     if not ws.frames_json.exists():
         raise MissingArtifactError(f"{ws.frames_json}: missing (run `tomgs ingest` first)")
     if not ws.enhanced_dir.is_dir():
         raise MissingArtifactError(f"{ws.enhanced_dir}: missing (run `tomgs enhance` first)")
     frames = read_frames(ws)
     camera = read_camera(ws)
-    imgs = []
-    for f in frames:
-        imgs.append(read_enhanced(ws, f.index))
-    images = np.stack(imgs)
+    for f in frames:     # fail before tracking, not when the frame is reached
+        if not ws.enhanced_frame(f.index).exists():
+            read_enhanced(ws, f.index)
+    shape = read_enhanced(ws, frames[0].index).shape
+    images = FrameSource(len(frames), lambda i: read_enhanced(ws, frames[i].index, shape), shape, np.uint8)
     mask = None
     if ws.mask_png.exists():
         m = read_image(ws.mask_png)
@@ -117,17 +126,26 @@ def _load(ws: Workspace):
     return frames, camera, images, mask
 
 
-def _load_prior(ws: Workspace, n: int, shape) -> np.ndarray | None:
-    got = read_priors(ws, list(range(n)))
-    if got is None:
+def _load_prior(ws: Workspace, n: int, shape) -> FrameSource | None:
+    """The priors as disparity (N, H, W), read when used; None without priors or when every
+    prior pixel is invalid."""
+    meta = read_priors_meta(ws)
+    if meta is None:
         return None
-    maps, meta = got
-    if maps.shape[1:] != tuple(shape):
-        raise InputError(f"{ws.priors_dir}: priors are {maps.shape[2]}x{maps.shape[1]}, frames are "
-                         f"{shape[1]}x{shape[0]}")
+    for i in range(n):   # a missing prior fails before tracking
+        if not ws.prior_frame(i).exists():
+            read_prior(ws, i)
     from tomgs_recon.depth.base import to_disparity
-    disp = to_disparity(maps, meta["kind"])
-    if not (np.isfinite(disp) & (disp > 0)).any():  # nothing to fuse: the DSO layer would only mislead
+
+    def load(i: int) -> np.ndarray:
+        m = read_prior(ws, i)
+        if m.shape != tuple(shape):
+            raise InputError(f"{ws.priors_dir}: priors are {m.shape[1]}x{m.shape[0]}, frames are "
+                             f"{shape[1]}x{shape[0]}")
+        return to_disparity(m, meta["kind"])
+
+    disp = FrameSource(n, load, shape, np.float32)
+    if not any((np.isfinite(d) & (d > 0)).any() for d in disp):  # nothing to fuse: the DSO layer would only mislead
         logging.getLogger("tomgs").warning(f"{ws.priors_dir}: every prior pixel is invalid; "
                                            "tracking without the depth prior (DSO layer off)")
         return None

@@ -21,6 +21,7 @@ from tomgs_recon.tracking.backend import BackendConfig, global_ba
 from tomgs_recon.tracking.dso import DSOConfig
 from tomgs_recon.tracking.filler import FillerConfig, fill_trajectory
 from tomgs_recon.tracking.flow_operator import FlowOperator, FlowOperatorConfig, remove_static_pattern
+from tomgs_recon.tracking.frame_source import FrameSource, frame_std, remove_static_pattern_lazy
 from tomgs_recon.tracking.frontend import FailureConfig, Frontend, FrontendConfig
 from tomgs_recon.tracking.graph import FactorGraph
 from tomgs_recon.tracking.operator import UpdateOperator
@@ -85,8 +86,14 @@ def grid_intrinsics(camera: PinholeCamera, operator: str = "flow") -> torch.Tens
     return torch.tensor([c.fx, c.fy, c.cx, c.cy], dtype=torch.float64)
 
 
-def pool_disparity(prior: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Mean of valid (> 0) disparities in each 8x8 block: (N, H, W) -> (N, h, w)."""
+def pool_disparity(prior, h: int, w: int) -> np.ndarray:
+    """Mean of valid (> 0) disparities in each 8x8 block: (N, H, W) -> (N, h, w); a
+    :class:`FrameSource` is pooled one frame at a time."""
+    if isinstance(prior, FrameSource):
+        out = np.zeros((len(prior), h, w))
+        for i in range(len(prior)):
+            out[i] = pool_disparity(prior.frame(i)[None], h, w)[0]
+        return out
     p = np.asarray(prior, dtype=np.float64)[:, : 8 * h, : 8 * w]
     p = np.where(np.isfinite(p) & (p > 0), p, 0.0)
     v = (p > 0).reshape(p.shape[0], h, 8, w, 8).sum((2, 4))
@@ -144,12 +151,14 @@ def frame_components(kf_frames: np.ndarray, kf_comp: np.ndarray, n: int) -> tupl
     return out_kf, relabel(fc) if n else fc
 
 
-def track_sequence(images_u8: np.ndarray, camera: PinholeCamera, timestamps, frozen=None,
+def track_sequence(images_u8: np.ndarray | FrameSource, camera: PinholeCamera, timestamps, frozen=None,
                    prior: np.ndarray | None = None, mask: np.ndarray | None = None,
                    cfg: TrackerConfig | None = None, operator: UpdateOperator | None = None,
                    progress: Callable[[str, int, int], None] | None = None) -> TrackResult:
     """Track a sequence of enhanced 8-bit frames (N, H, W); see :class:`TrackResult`.
 
+    ``images_u8`` and ``prior`` may be :class:`FrameSource` s: frames are then read when the
+    tracker reaches them and only the keyframes' images stay in memory (same result as arrays).
     ``prior`` is a monocular disparity (N, H, W) enabling the DSO layer; ``mask`` (H, W) marks
     static-mask pixels to ignore (0). Raises :class:`TrackingFailure` when the sequence cannot be
     tracked (e.g. constant frames) or failed ranges exceed ``failure.max_failed_fraction``.
@@ -175,8 +184,8 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
 
     pattern_std = 0.0
     if cfg.operator == "flow" and operator is None:
-        images, pattern_std = remove_static_pattern(images, cfg.static_pattern_sigma,
-                                                    min_frames=cfg.static_pattern_min_frames)
+        fix = remove_static_pattern_lazy if isinstance(images, FrameSource) else remove_static_pattern
+        images, pattern_std = fix(images, cfg.static_pattern_sigma, min_frames=cfg.static_pattern_min_frames)
     op = operator or make_operator(cfg)
     graph = FactorGraph(op, grid_intrinsics(camera, op.name), h, w, dso=cfg.dso, mask=mask)
     fe = _run_frontend(graph, images, no_info, prior_grid, cfg, progress)
@@ -221,7 +230,7 @@ def _checked_inputs(images_u8, camera: PinholeCamera, timestamps, frozen, mask,
     """(images (N, H, W) uint8, timestamps (N,), no-information mask (N,): frozen or flat frames);
     raises :class:`InputError` on malformed input and :class:`TrackingFailure` when no frame
     carries information."""
-    images = np.asarray(images_u8)
+    images = images_u8 if isinstance(images_u8, FrameSource) else np.asarray(images_u8)
     if images.ndim != 3 or images.dtype != np.uint8:
         raise InputError(f"track: expected uint8 frames (N, H, W), got {images.dtype} {images.shape}")
     N, H, W = images.shape
@@ -234,7 +243,7 @@ def _checked_inputs(images_u8, camera: PinholeCamera, timestamps, frozen, mask,
     if ts.shape != (N,) or np.any(np.diff(ts) <= 0):
         raise InputError("track: timestamps must be strictly increasing, one per frame")
     frozen = np.zeros(N, bool) if frozen is None else np.asarray(frozen, bool)
-    std = images.reshape(N, -1).std(axis=1)
+    std = frame_std(images)
     flat = std < cfg.min_frame_std
     no_info = frozen | flat
     if no_info.all():
