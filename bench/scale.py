@@ -83,6 +83,7 @@ def run_one(n: int, args, root: Path) -> dict:
         print(f"  {n} frames {stage}: {wall:.1f} s, {rss:.0f} MB", flush=True)
     w = Workspace(ws)
     rows["track"]["keyframes"] = len(read_keyframes(w).indices)
+    print(f"  {n} frames: {rows['track']['keyframes']} keyframes", flush=True)
     if "map" in rows:
         figs = (Manifest(w).stage("map") or {}).get("figures", {})
         rows["map"]["keyframes"] = figs.get("keyframes_used")
@@ -134,6 +135,16 @@ def table(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def merge(path: Path, runs: list[dict]) -> list[dict]:
+    """Rows of ``path`` with ``runs`` added (replacing equal frame counts, sizes and budgets)."""
+    old = json.loads(path.read_text()) if path.exists() else []
+    key = lambda r: (r["frames"], r["size"], r["input_size"], r.get("map_budget"))  # noqa: E731
+    merged = {key(r): r for r in old}
+    merged.update({key(r): r for r in runs})
+    path.write_text(json.dumps(list(merged.values()), indent=1))
+    return list(merged.values())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", default="250,1000,4000", help="comma-separated frame counts")
@@ -152,17 +163,15 @@ def main() -> None:
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="tomgs-scale-"))
     root.mkdir(parents=True, exist_ok=True)
     print(f"load before: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}", flush=True)
-    runs = [run_one(n, args, root) for n in frames]
+    runs = []
+    for n in frames:     # each length is saved when done: a long run cut short keeps the others
+        runs.append(run_one(n, args, root))
+        if args.json:
+            merged = merge(Path(args.json), runs[-1:])
     print(f"load after: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}")
     if args.json:
-        p = Path(args.json)
-        old = json.loads(p.read_text()) if p.exists() else []
-        key = lambda r: (r["frames"], r["size"], r["input_size"], r.get("map_budget"))  # noqa: E731
-        merged = {key(r): r for r in old}
-        merged.update({key(r): r for r in runs})
-        p.write_text(json.dumps(list(merged.values()), indent=1))
         same = lambda r: (r["size"], r["input_size"]) == (args.size, args.input_size or args.size)  # noqa: E731
-        runs = [r for r in merged.values() if same(r)]
+        runs = [r for r in merged if same(r)]
     print(table(runs))
     if not args.out:
         shutil.rmtree(root, ignore_errors=True)
