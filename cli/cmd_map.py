@@ -59,6 +59,10 @@ def command(
     kelvin_offset: float = typer.Option(_D.kelvin_offset, "--kelvin-offset", help="kelvin at 0 counts (with --kelvin-per-count)"),
     two_point: Optional[str] = typer.Option(None, "--two-point", help="calibration from two known temperatures: "
                                             "COUNTS_A:KELVIN_A,COUNTS_B:KELVIN_B"),
+    submaps: str = typer.Option(_D.submaps.count, "--submaps", help="split the keyframes into N overlapping "
+                                "submaps along the trajectory, mapped one by one (each resumable) and merged "
+                                "into one PLY; auto = one per "
+                                f"{_D.submaps.max_keyframes} keyframes; 1 = one map"),
     seed: int = typer.Option(_D.mapper.seed, "--seed", help="random seed"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date (discards a checkpoint)"),
 ) -> None:
@@ -85,4 +89,5 @@ def command(
         cfg.sensor_field_px = sensor_field
     if support_gap is not None:
         cfg.support_gap = support_gap
+    cfg.submaps.count = submaps
     print_result(run(Workspace(ws), cfg, force=force))

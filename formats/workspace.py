@@ -13,6 +13,7 @@ A workspace ``WS`` is a folder that the stages read from and write to::
     WS/proxy_depth/           proxy depth per keyframe                    (map)
     WS/map/splats.ply         the Gaussian map (standard 3DGS PLY)        (map)
     WS/map/frames.json        mapping views; train_log.json, loss_curve.png, checkpoint.npz
+    WS/map/submaps/NN/        one submap (`tomgs map --submaps`): checkpoint.npz, result.npz
     WS/renders/               held-out renders (+ depth/)                 (render)
     WS/eval/metrics.json      metrics                                     (eval)
     WS/mesh/mesh.ply          TSDF mesh                                   (mesh)
@@ -268,6 +269,22 @@ class Workspace:
     def map_checkpoint(self) -> Path:
         """Resumable mapper state (``tomgs_formats.checkpoint``: npz + JSON, never a pickle)."""
         return self.map_dir / "checkpoint.npz"
+
+    @property
+    def submaps_dir(self) -> Path:
+        """The submaps of ``tomgs map --submaps`` (one folder each, merged into ``splats.ply``)."""
+        return self.map_dir / "submaps"
+
+    def submap_dir(self, index: int) -> Path:
+        return self.submaps_dir / f"{int(index):02d}"
+
+    def submap_checkpoint(self, index: int) -> Path:
+        """Resumable mapper state of submap ``index`` while it maps (same format as ``map_checkpoint``)."""
+        return self.submap_dir(index) / "checkpoint.npz"
+
+    def submap_result(self, index: int) -> Path:
+        """The finished submap (``tomgs_formats.submaps``): a rerun with the same key reuses it."""
+        return self.submap_dir(index) / "result.npz"
 
     @property
     def appearance_npz(self) -> Path:

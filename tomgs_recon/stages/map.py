@@ -25,6 +25,10 @@ tracker keyframe nor as a support view, so render/eval always have test views to
 the keyframe rule (a photo set where every frame is a keyframe included). Frames without a pose
 (``keyframes.json["unregistered"]``, SfM) are never used either.
 
+Submaps (``submaps.count``, ``--submaps auto|N``, default 1 = one map): the keyframes are split
+into overlapping chunks along the trajectory, each mapped on its own (resumable, in
+``WS/map/submaps/NN/``) and merged into the one ``splats.ply`` (:mod:`tomgs_recon.stages.map_submaps`).
+
 Support views (``support_gap``, default 4): where tracker keyframes are more than 4 frames apart,
 tracked non-keyframes in between join the mapping as photometric-only views (their tracked pose,
 no proxy depth, no spawning; :func:`tomgs_recon.mapping.keyframes.support_frames`). Lost,
@@ -52,6 +56,7 @@ from tomgs_formats.manifest import (FingerprintCache, StageResult, fingerprint_p
 from tomgs_formats.priors import read_priors_meta
 from tomgs_formats.radiometry import write_float_image, write_radiometry
 from tomgs_formats.splat_ply import write_splat_ply
+from tomgs_formats.submaps import remove_submaps
 from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp
 from tomgs_recon.errors import InputError, MissingArtifactError
 from tomgs_recon.evaluation import plots
@@ -59,11 +64,13 @@ from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
+from tomgs_recon.mapping.submaps import SubmapConfig, submap_count
 from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
 from tomgs_recon.mapping.radiometry import fit_normalisation, two_point_calibration
 from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout
 from tomgs_recon.stages.progress import progress_bar
 from tomgs_recon.stages import checks
+from tomgs_recon.stages import map_submaps
 
 CHECKPOINT_VERSION = 2  # npz + JSON layout (tomgs_formats.checkpoint)
 _log = logging.getLogger("tomgs")
@@ -92,6 +99,7 @@ class MapStageConfig:
     progress: bool = True
     mapper: MapConfig = field(default_factory=MapConfig)
     proxy: ProxyDepthConfig = field(default_factory=ProxyDepthConfig)
+    submaps: SubmapConfig = field(default_factory=SubmapConfig)  # --submaps auto|N (1 = one map)
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""
@@ -102,6 +110,10 @@ class MapStageConfig:
         checks.positive("kelvin_per_count", self.kelvin_per_count, allow_none=True)
         checks.one_of("--appearance", self.mapper.appearance.model, ("global", "grid"))
         checks.at_least("--coarse", self.mapper.coarse_factor, 1)
+        try:
+            self.submaps.check()
+        except ValueError as e:
+            raise InputError(str(e)) from None
 
 
 def radiometric_mapper_config(mc: MapConfig, sensor_field_px: int = 32) -> MapConfig:
@@ -208,11 +220,89 @@ def _loss_curve_png(path: Path, log: dict) -> None:
                                      marker=start, marker_label="refinement"))
 
 
+@dataclass
+class _Outcome:
+    """What the mapping produced, single map or merged submaps, in the shape the writers take."""
+
+    arrays: dict                  # PLY arrays (GaussianModel.to_ply_arrays)
+    n_gaussians: int
+    used: list[int]               # frame indices of the kept mapping views
+    dropped: list[int]
+    support_used: list[int]
+    log: dict                     # train log (JSON-able)
+    appearance: np.ndarray | None  # [len(used), 2, gh, gw]
+    cell_px: int = 0
+    field: np.ndarray | None = None
+    drift: np.ndarray | None = None  # [len(used)]
+
+
+def _map_single(ws: Workspace, cfg: MapStageConfig, kfs, support, T_all, imgs, proxies, valids, cam,
+                mapper_cfg: MapConfig, key: str, load_view, pixel_mask, force: bool) -> _Outcome:
+    """One map over every mapping view, resumable through ``map/checkpoint.npz``."""
+    resume = None
+    ck = ws.map_checkpoint
+    if ck.exists() and not force:
+        try:
+            state = load_checkpoint(ck)
+            if isinstance(state, dict) and state.get("version") == CHECKPOINT_VERSION \
+                    and state.get("key") == key:
+                resume = state["mapper"]
+        except InputError as e:  # a corrupt or foreign checkpoint is not used; mapping starts afresh
+            _log.warning(f"{e}; mapping starts from the beginning")
+            resume = None
+    elif ck.exists():
+        ck.unlink()
+
+    def save_ck(st: dict) -> None:
+        save_checkpoint(ck, {"version": CHECKPOINT_VERSION, "key": key, "mapper": st})
+
+    # mapping views in time order: tracker keyframes + support views (no depth)
+    views = sorted(kfs + support)
+    pos = {k: i for i, k in enumerate(kfs)}
+    blank_d, blank_v = np.zeros((cam.height, cam.width), np.float32), np.zeros((cam.height, cam.width), bool)
+    v_img = [imgs[pos[k]] if k in pos else load_view(k) for k in views]
+    v_prox = [proxies[pos[k]] if k in pos else blank_d for k in views]
+    v_val = [valids[pos[k]] if k in pos else blank_v for k in views]
+    with progress_bar("map", cfg.progress) as bar:
+        model, log = train_map(np.stack(v_img), T_all[views], np.stack(v_prox), np.stack(v_val), cam,
+                               mapper_cfg, progress=bar, resume_state=resume, checkpoint_cb=save_ck,
+                               pixel_mask=pixel_mask, support=np.array([k not in pos for k in views]))
+    used = [views[i] for i in log["keyframes_used"]]
+    app = log.pop("appearance")
+    field_grid, drift = log.pop("sensor_field", None), log.pop("sensor_drift", None)
+    kept = log["keyframes_used"]
+    return _Outcome(model.to_ply_arrays(), len(model), used, [views[i] for i in log["keyframes_dropped"]],
+                    [views[i] for i in log["support_used"]], log, None if app is None else app[kept],
+                    log["appearance_cell_px"], field_grid, None if drift is None else drift[kept])
+
+
+def _map_submaps(ws: Workspace, cfg: MapStageConfig, n_sub: int, kfs, support, T_all, proxies, valids, cam,
+                 mapper_cfg: MapConfig, key: str, rad, pattern, pixel_mask, force: bool) -> _Outcome:
+    """``n_sub`` overlapping submaps mapped one by one (each resumable), merged by ownership."""
+    subs, views, flags, kf_owner, med = map_submaps.plan_submaps(kfs, support, T_all, proxies, valids, cam,
+                                                                 n_sub, cfg.submaps)
+    if ws.map_checkpoint.exists():   # a single map's state: not this run's
+        ws.map_checkpoint.unlink()
+    remove_submaps(ws, keep=len(subs))
+    tasks = [map_submaps.SubmapTask(str(ws.root), s.index, len(subs), v, f, T_all[v], cam, mapper_cfg,
+                                    map_submaps.submap_key(key, s.index, v), rad, pattern, pixel_mask,
+                                    force, cfg.progress)
+             for s, v, f in zip(subs, views, flags)]
+    results = [map_submaps.map_submap(t) for t in tasks]
+    merged = map_submaps.merge_results(results, kfs, T_all[kfs], med, cam, kf_owner, cfg.submaps)
+    log = map_submaps.merged_log(results, merged)
+    return _Outcome(merged["ply"], len(merged["ply"]["means"]), merged["used"], merged["dropped"],
+                    merged["support_used"], log, merged["appearance"], merged["cell_px"],
+                    merged["sensor_field"], merged["drift"])
+
+
 def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -> StageResult:
     cfg = cfg or MapStageConfig()
     cfg.check()
     params = asdict(cfg)
     params.pop("progress")
+    if str(cfg.submaps.count) == "1":   # one map: the parameters (and so the fingerprint) of a plain run
+        params.pop("submaps")
     inputs = [ws.frames_json, ws.camera_json, ws.raw_dir, ws.enhanced_dir, ws.tracking_dir, ws.mask_png]
     if cfg.use_prior and ws.priors_dir.exists():
         inputs.append(ws.priors_dir)
@@ -261,6 +351,7 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         else:
             load_view = lambda k: read_enhanced(ws, k, (cam.height, cam.width)) / np.float32(255)  # noqa: E731
         # --- proxy depth per keyframe (eq. 12-13) -------------------------------------------
+        n_sub = submap_count(str(cfg.submaps.count), len(kfs), cfg.submaps)
         imgs, proxies, valids, fits = [], [], [], []
         for k in kfs:
             img = load_view(k)
@@ -273,7 +364,8 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             v = _read_valid(ws.tracking_valid(k), d.shape)
             prior = read_depth(ws.prior_frame(k)) if kind and ws.prior_frame(k).exists() else None
             r = proxy_depth(d, v, prior, kind or "depth", cfg.proxy)
-            imgs.append(img); proxies.append(r.depth); valids.append(r.valid)
+            imgs.append(img if n_sub == 1 else None)   # submaps read their own views
+            proxies.append(r.depth); valids.append(r.valid)
             fin = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731  (JSON has no NaN)
             fits.append({"index": k, "scale": fin(r.scale), "shift": fin(r.shift), "residual": fin(r.residual),
                          "fit_pixels": r.fit_pixels, "used_prior": r.used_prior,
@@ -289,45 +381,22 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         clean_stale_tmp(ws.map_dir)
         cache = FingerprintCache(ws.fingerprint_cache_json)   # run_stage just hashed these inputs
         key = stage_fingerprint(params, {str(p): fingerprint_path(p, cache) for p in inputs})
-        resume = None
-        ck = ws.map_checkpoint
-        if ck.exists() and not force:
-            try:
-                state = load_checkpoint(ck)
-                if isinstance(state, dict) and state.get("version") == CHECKPOINT_VERSION \
-                        and state.get("key") == key:
-                    resume = state["mapper"]
-            except InputError as e:  # a corrupt or foreign checkpoint is not used; mapping starts afresh
-                _log.warning(f"{e}; mapping starts from the beginning")
-                resume = None
-        elif ck.exists():
-            ck.unlink()
-
-        def save_ck(st: dict) -> None:
-            save_checkpoint(ck, {"version": CHECKPOINT_VERSION, "key": key, "mapper": st})
-
         pixel_mask = None
         if ws.mask_png.exists():  # static mask: 0 = ignore, non-zero = use (COLMAP convention)
             pixel_mask = read_image(ws.mask_png) > 0
             if pixel_mask.shape != (cam.height, cam.width):
                 raise InputError(f"{ws.mask_png}: {pixel_mask.shape[1]}x{pixel_mask.shape[0]}, "
                                  f"camera is {cam.width}x{cam.height}")
-        # mapping views in time order: tracker keyframes + support views (no depth)
-        views = sorted(kfs + support)
-        pos = {k: i for i, k in enumerate(kfs)}
-        blank_d, blank_v = np.zeros((cam.height, cam.width), np.float32), np.zeros((cam.height, cam.width), bool)
-        v_img = [imgs[pos[k]] if k in pos else load_view(k) for k in views]
-        v_prox = [proxies[pos[k]] if k in pos else blank_d for k in views]
-        v_val = [valids[pos[k]] if k in pos else blank_v for k in views]
-        with progress_bar("map", cfg.progress) as bar:
-            model, log = train_map(np.stack(v_img), T_all[views], np.stack(v_prox), np.stack(v_val), cam,
-                                   mapper_cfg, progress=bar, resume_state=resume, checkpoint_cb=save_ck,
-                                   pixel_mask=pixel_mask, support=np.array([k not in pos for k in views]))
-        used = [views[i] for i in log["keyframes_used"]]
-        dropped = [views[i] for i in log["keyframes_dropped"]]
-        support_used = [views[i] for i in log["support_used"]]
-        arrays = model.to_ply_arrays()
+        if n_sub > 1:
+            out = _map_submaps(ws, cfg, n_sub, kfs, support, T_all, proxies, valids, cam, mapper_cfg, key,
+                               rad, pattern, pixel_mask, force)
+        else:
+            out = _map_single(ws, cfg, kfs, support, T_all, imgs, proxies, valids, cam, mapper_cfg, key,
+                              load_view, pixel_mask, force)
+            remove_submaps(ws)
+        used, dropped, support_used, log = out.used, out.dropped, out.support_used, out.log
         extra, comments = {}, []
+        arrays = out.arrays
         if rad is not None:   # the radiometric value travels beside the colour (ignored by viewers)
             extra["counts"] = rad.to_counts(arrays["gray"])
             comments.append(f"tomgs radiometry: gray is (counts - {rad.lo:.3f}) / {rad.span:.3f}")
@@ -340,12 +409,9 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             write_float_image(ws.nuc_pattern_npy, pattern)
         elif ws.nuc_pattern_npy.exists():
             ws.nuc_pattern_npy.unlink()
-        app = log.pop("appearance")
-        field_grid, drift = log.pop("sensor_field", None), log.pop("sensor_drift", None)
-        if app is not None:
+        if out.appearance is not None:
             write_appearance(ws.appearance_npz, AppearanceGrids(
-                app[log["keyframes_used"]], np.asarray(used), log["appearance_cell_px"], cam.width, cam.height,
-                field_grid, None if drift is None else drift[log["keyframes_used"]]))
+                out.appearance, np.asarray(used), out.cell_px, cam.width, cam.height, out.field, out.drift))
         elif ws.appearance_npz.exists():
             ws.appearance_npz.unlink()
         write_train_log(ws.train_log_json, TrainLog(
@@ -358,7 +424,7 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         res = [f["residual"] for f in fits if f["used_prior"]]
         figs = {
             "keyframes": len(kfs), "keyframes_used": len(used) - len(support_used),
-            "support_views": len(support_used), "gaussians": len(model),
+            "support_views": len(support_used), "gaussians": out.n_gaussians,
             "iterations": n_it, "final_loss": float(np.mean(tail)), "backend": log["backend"],
             "render_ms": round(log["render_ms"], 2), "map_seconds": round(log["seconds"], 1),
             "s_per_keyframe": round(log["seconds"] / max(len(used) - len(support_used), 1), 2),
@@ -366,6 +432,10 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             "resumed": bool(log["resumed"]), "seconds": round(time.perf_counter() - t_start, 1),
             "target": target,
         }
+        if "submaps" in log:
+            figs["submaps"] = len(log["submaps"])
+            figs["submap_gaussians"] = [s["gaussians_kept"] for s in log["submaps"]]
+            figs["submaps_reused"] = sum(s["reused"] for s in log["submaps"])
         if rad is not None:
             figs["counts_range"] = [round(rad.lo, 1), round(rad.hi, 1)]
         if log["messages"]:

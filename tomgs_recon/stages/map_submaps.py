@@ -1,0 +1,257 @@
+"""``tomgs map --submaps auto|N``: the mapping keyframes split into overlapping submaps, each mapped
+on its own from the fixed poses and merged into one map (``tomgs_recon.mapping.submaps``).
+
+Each submap is a resumable unit in ``WS/map/submaps/NN/``: ``checkpoint.npz`` while it maps (a
+killed run resumes it), ``result.npz`` once finished (a rerun whose key, i.e. the stage's inputs
+and parameters and the submap's views, is unchanged reuses it without mapping again). The
+submaps are mapped one after the other through :func:`map_submap`, a top-level function of one
+plain :class:`SubmapTask` (arrays, dataclasses, paths: picklable), so a parallel executor can send
+them elsewhere unchanged.
+
+What the merge keeps consistent with a single map:
+
+* **Gaussians**: each one is kept only by the submap owning its centre
+  (:func:`~tomgs_recon.mapping.submaps.point_owner`), so an overlap is not doubled.
+* **Mapping views** (``map/frames.json``): the union of every submap's used views; held-out frames
+  are never a mapping view of any submap (the stage drops them before the split), so render/eval
+  pick the same held-out views as for a single map.
+* **Appearance** (``map/appearance.npz``): one row per used frame, taken from the submap that owns
+  the frame (a keyframe's owner; a support view goes with the keyframe nearest in time), or else
+  the first submap that used it. Each submap centres its own terms, so each frame's row matches
+  the Gaussians of the region it owns. A radiometric map's camera-fixed sensor field is the mean
+  of the submaps' fields weighted by the keyframes they own, each frame's drift amplitude from its
+  row's submap.
+* **Proxy depth, radiometric normalisation, fixed pattern**: computed once for the whole sequence
+  by the stage before the split, so every submap fits the same targets.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from tomgs_formats.checkpoint import load_checkpoint, save_checkpoint
+from tomgs_formats.depthmaps import read_depth
+from tomgs_formats.frames import read_enhanced, read_frames, read_raw
+from tomgs_formats.images import read_image
+from tomgs_formats.submaps import read_submap_result, write_submap_result
+from tomgs_formats.workspace import Workspace, clean_stale_tmp
+from tomgs_recon.enhance.nuc import apply_fixed_pattern
+from tomgs_recon.errors import InputError
+from tomgs_recon.geometry.camera import PinholeCamera
+from tomgs_recon.mapping.map_config import MapConfig
+from tomgs_recon.mapping.mapper import train_map
+from tomgs_recon.mapping.radiometry import Radiometry
+from tomgs_recon.mapping.submaps import (SubmapConfig, keyframe_owner, merge_arrays, point_owner,
+                                         sample_points, split_keyframes)
+from tomgs_recon.stages.progress import progress_bar, warn
+
+CHECKPOINT_VERSION = 2  # same mapper state layout as the single map's checkpoint
+
+
+@dataclass
+class SubmapTask:
+    """Everything one submap's mapping needs (plain data, so it can be sent to another process)."""
+
+    ws_root: str
+    index: int
+    count: int                       # submaps in this run (progress label)
+    views: list[int]                 # frame indices in time order: keyframes and support views
+    support: list[bool]              # per view: photometric-only support view
+    T_cw: np.ndarray                 # [V,4,4] fixed poses of the views
+    camera: PinholeCamera
+    mapper: MapConfig
+    key: str                         # fingerprint: result.npz / checkpoint.npz with another key are stale
+    radiometry: Radiometry | None = None   # radiometric target: the sequence-wide normalisation ...
+    pattern: np.ndarray | None = None      # ... and fixed pattern (None: enhanced frames)
+    pixel_mask: np.ndarray | None = None
+    force: bool = False              # map again even if a finished result has this key
+    progress: bool = True
+
+
+def _view_image(ws: Workspace, frames, task: SubmapTask, k: int) -> np.ndarray:
+    if task.radiometry is None:
+        return read_enhanced(ws, k, (task.camera.height, task.camera.width)) / np.float32(255)
+    return task.radiometry.normalise(apply_fixed_pattern(read_raw(ws, frames[k]), task.pattern))
+
+
+def _proxy(ws: Workspace, k: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    d = read_depth(ws.proxy_depth(k))
+    v = read_image(ws.proxy_valid(k)) > 127
+    if d.shape != shape or v.shape != shape:
+        raise InputError(f"{ws.proxy_depth(k)}: {d.shape[1]}x{d.shape[0]}, camera is {shape[1]}x{shape[0]}")
+    return d, v
+
+
+def _finished(ws: Workspace, index: int, key: str) -> dict | None:
+    """The submap's result when it exists with ``key`` (a malformed one is mapped again, warned)."""
+    path = ws.submap_result(index)
+    if not path.exists():
+        return None
+    try:
+        res = read_submap_result(path)
+    except InputError as e:
+        warn(f"{e}; the submap is mapped again")
+        return None
+    return res if res["key"] == key else None
+
+
+def map_submap(task: SubmapTask) -> dict:
+    """Map one submap (or reuse its finished result) and return the result (``tomgs_formats.submaps``
+    layout, plus ``"reused"``). Reads the views and proxy depths from the workspace, writes only
+    inside ``WS/map/submaps/NN/``."""
+    ws = Workspace(task.ws_root)
+    if not task.force:
+        done = _finished(ws, task.index, task.key)
+        if done is not None:
+            done["reused"] = True
+            return done
+    folder = ws.submap_dir(task.index)
+    folder.mkdir(parents=True, exist_ok=True)
+    clean_stale_tmp(folder)
+    ck = ws.submap_checkpoint(task.index)
+    resume = None
+    if ck.exists() and not task.force:
+        try:
+            state = load_checkpoint(ck)
+            if isinstance(state, dict) and state.get("version") == CHECKPOINT_VERSION and state.get("key") == task.key:
+                resume = state["mapper"]
+        except InputError as e:
+            warn(f"{e}; submap {task.index} starts from the beginning")
+    frames = read_frames(ws) if task.radiometry is not None else None
+    shape = (task.camera.height, task.camera.width)
+    imgs, prox, vals = [], [], []
+    blank_d, blank_v = np.zeros(shape, np.float32), np.zeros(shape, bool)
+    for k, sup in zip(task.views, task.support):
+        imgs.append(_view_image(ws, frames, task, k))
+        d, v = (blank_d, blank_v) if sup else _proxy(ws, k, shape)
+        prox.append(d)
+        vals.append(v)
+
+    def save_ck(st: dict) -> None:
+        save_checkpoint(ck, {"version": CHECKPOINT_VERSION, "key": task.key, "mapper": st})
+
+    with progress_bar(f"map {task.index + 1}/{task.count}", task.progress) as bar:
+        model, log = train_map(np.stack(imgs), np.asarray(task.T_cw), np.stack(prox), np.stack(vals), task.camera,
+                               task.mapper, progress=bar, resume_state=resume, checkpoint_cb=save_ck,
+                               pixel_mask=task.pixel_mask, support=np.asarray(task.support, bool))
+    del imgs, prox, vals
+    views = task.views
+    kept = log["keyframes_used"]
+    app, field, drift = log.pop("appearance"), log.pop("sensor_field", None), log.pop("sensor_drift", None)
+    result = {
+        "key": task.key, "index": task.index, "ply": model.to_ply_arrays(),
+        "frames_used": [views[i] for i in kept], "frames_dropped": [views[i] for i in log["keyframes_dropped"]],
+        "support_used": [views[i] for i in log["support_used"]],
+        "appearance": None if app is None else np.asarray(app)[kept], "cell_px": int(log["appearance_cell_px"]),
+        "sensor_field": field, "drift": None if drift is None else np.asarray(drift)[kept], "log": dict(log),
+    }
+    write_submap_result(ws.submap_result(task.index), result)
+    ck.unlink(missing_ok=True)
+    result["reused"] = False
+    return result
+
+
+# --- the stage side: split, tasks, merge ---------------------------------------------------------
+def _median_depth(proxy: np.ndarray, valid: np.ndarray) -> float:
+    m = valid & (proxy > 0)
+    return float(np.median(proxy[m])) if m.any() else 1.0
+
+
+def _support_views(kfs: list[int], support: list[int], views_kf: set[int]) -> list[int]:
+    """Support views that follow one of the submap's keyframes (up to the next keyframe)."""
+    arr = np.asarray(kfs)
+    out = []
+    for v in support:
+        p = int(np.searchsorted(arr, v)) - 1    # the last keyframe before v
+        if p >= 0 and kfs[p] in views_kf:
+            out.append(v)
+    return out
+
+
+def _frame_owner(kfs: list[int], kf_owner: np.ndarray, frame: int) -> int:
+    """The submap owning ``frame``: its keyframe's owner, or that of the keyframe nearest in time."""
+    return int(kf_owner[int(np.abs(np.asarray(kfs) - frame).argmin())])
+
+
+def plan_submaps(kfs: list[int], support: list[int], T_all: np.ndarray, proxies: list[np.ndarray],
+                 valids: list[np.ndarray], cam: PinholeCamera, n: int, cfg: SubmapConfig):
+    """(submaps over the keyframes, per submap the sorted frame views, per submap the support flags,
+    keyframe owners [K], keyframe median depths [K])."""
+    med = np.array([_median_depth(p, v) for p, v in zip(proxies, valids)])
+    pts = [sample_points(p, v, T_all[k], cam.K, cfg.sample_step) for k, p, v in zip(kfs, proxies, valids)]
+    subs = split_keyframes(T_all[kfs], med, n, cfg.overlap, pts, cam.K, (cam.width, cam.height),
+                           cfg.covis_min, cfg.depth_ratio)
+    views, flags = [], []
+    for s in subs:
+        kf_views = {kfs[i] for i in s.views}
+        sup = _support_views(kfs, support, kf_views)
+        v = sorted(kf_views | set(sup))
+        views.append(v)
+        flags.append([k not in kf_views for k in v])
+    return subs, views, flags, keyframe_owner(subs, len(kfs)), med
+
+
+def submap_key(stage_key: str, index: int, views: list[int]) -> str:
+    return hashlib.sha1(f"{stage_key}|{index}|{views}".encode()).hexdigest()
+
+
+def merge_results(results: list[dict], kfs: list[int], T_kf: np.ndarray, med: np.ndarray, cam: PinholeCamera,
+                  kf_owner: np.ndarray, cfg: SubmapConfig) -> dict:
+    """One map from finished submaps: ``ply`` arrays, ``used``/``dropped``/``support_used`` frames,
+    ``appearance`` [U,...] (or None), ``cell_px``, ``sensor_field``, ``drift`` [U], per-submap counts."""
+    keep, owned_counts = [], []
+    for r in results:
+        own = point_owner(r["ply"]["means"], T_kf, med, cam.K, (cam.width, cam.height), kf_owner, cfg.depth_ratio)
+        keep.append(own == r["index"])
+        owned_counts.append(int((kf_owner == r["index"]).sum()))
+    ply = merge_arrays([r["ply"] for r in results], keep)
+    used = sorted({f for r in results for f in r["frames_used"]})
+    support_used = sorted({f for r in results for f in r["support_used"]})
+    dropped = sorted({f for r in results for f in r["frames_dropped"]} - set(used))
+    by_index = {r["index"]: r for r in results}
+    src = []   # per used frame: (result, row) its appearance comes from
+    for f in used:
+        r = by_index.get(_frame_owner(kfs, kf_owner, f))
+        if r is None or f not in r["frames_used"]:
+            r = next(x for x in results if f in x["frames_used"])
+        src.append((r, r["frames_used"].index(f)))
+    app = None if results[0]["appearance"] is None else np.stack([r["appearance"][i] for r, i in src])
+    field = drift = None
+    if results[0]["sensor_field"] is not None:
+        w = np.asarray(owned_counts, np.float64)
+        field = np.tensordot(w / w.sum(), np.stack([r["sensor_field"] for r in results]), axes=1).astype(np.float32)
+        drift = np.array([r["drift"][i] for r, i in src], np.float32)
+    return {"ply": ply, "used": used, "dropped": dropped, "support_used": support_used, "appearance": app,
+            "cell_px": results[0]["cell_px"], "sensor_field": field, "drift": drift,
+            "kept": [int(k.sum()) for k in keep], "gaussians": [len(k) for k in keep]}
+
+
+def merged_log(results: list[dict], merged: dict) -> dict:
+    """A train log for the merged map: the submaps' per-iteration curves one after the other, their
+    timing summed, and one summary per submap under ``submaps``."""
+    out: dict = {k: [] for k in ("iter", "phase", "loss", "l1", "depth_l1", "messages")}
+    offset, seconds, renders, render_s = 0, 0.0, 0, 0.0
+    subs = []
+    for r, kept, total in zip(results, merged["kept"], merged["gaussians"]):
+        lg = r["log"]
+        it = [int(i) + offset for i in lg["iter"]]
+        out["iter"] += it
+        for k in ("phase", "loss", "l1", "depth_l1"):
+            out[k] += list(lg[k])
+        out["messages"] += list(lg.get("messages", []))
+        offset = (it[-1] + 1) if it else offset
+        seconds += float(lg["seconds"])
+        renders += int(lg["renders"])
+        render_s += float(lg["render_seconds"])
+        subs.append({"index": r["index"], "views": len(r["frames_used"]) + len(r["frames_dropped"]),
+                     "frames_used": len(r["frames_used"]), "gaussians": total, "gaussians_kept": kept,
+                     "seconds": round(float(lg["seconds"]), 1), "resumed": bool(lg["resumed"]),
+                     "reused": bool(r["reused"])})
+    out.update({"seconds": seconds, "renders": renders, "render_seconds": render_s,
+                "render_ms": 1000.0 * render_s / max(renders, 1), "backend": results[0]["log"]["backend"],
+                "resumed": any(s["resumed"] or s["reused"] for s in subs), "gaussians": len(merged["ply"]["means"]),
+                "submaps": subs})
+    return out
+
