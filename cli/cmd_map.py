@@ -62,7 +62,14 @@ def command(
     submaps: str = typer.Option(_D.submaps.count, "--submaps", help="split the keyframes into N overlapping "
                                 "submaps along the trajectory, mapped one by one (each resumable) and merged "
                                 "into one PLY; auto = one per "
-                                f"{_D.submaps.max_keyframes} keyframes; 1 = one map"),
+                                "--submap-keyframes keyframes; 1 = one map"),
+    submap_keyframes: int = typer.Option(_D.submaps.max_keyframes, "--submap-keyframes",
+                                         help="--submaps auto: one submap per this many keyframes"),
+    submap_overlap: int = typer.Option(_D.submaps.overlap, "--submap-overlap",
+                                       help="neighbouring keyframes each submap also maps on each side"),
+    submap_covis: float = typer.Option(_D.submaps.covis_min, "--submap-covis",
+                                       help="a keyframe elsewhere (a revisit) joins a submap when this fraction "
+                                            "of its depth lies in view of the submap's own keyframes"),
     seed: int = typer.Option(_D.mapper.seed, "--seed", help="random seed"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date (discards a checkpoint)"),
 ) -> None:
@@ -90,4 +97,7 @@ def command(
     if support_gap is not None:
         cfg.support_gap = support_gap
     cfg.submaps.count = submaps
+    cfg.submaps.max_keyframes = submap_keyframes
+    cfg.submaps.overlap = submap_overlap
+    cfg.submaps.covis_min = submap_covis
     print_result(run(Workspace(ws), cfg, force=force))

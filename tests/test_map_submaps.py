@@ -4,6 +4,7 @@ ownership keeps each Gaussian exactly once, the merged map is one PLY that indep
 from __future__ import annotations
 
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -225,8 +226,16 @@ def test_rerun_reuses_finished_submaps_and_resumes_an_interrupted_one(tmp_path, 
         return real(*a, **kw)
 
     monkeypatch.setattr(ms, "train_map", interrupted)
+    tasks = []
+    real_task = ms.map_submap
+
+    def sent(task):   # each submap's task survives pickling (a parallel executor sends it elsewhere)
+        tasks.append(task.index)
+        return real_task(pickle.loads(pickle.dumps(task)))
+    monkeypatch.setattr(ms, "map_submap", sent)
     with pytest.raises(KeyboardInterrupt):
         run(ws, _cfg())
+    assert tasks == [0, 1]
     assert ws.submap_result(0).exists() and not ws.submap_result(1).exists()
     assert ws.submap_checkpoint(1).exists() and not ws.splats_ply.exists()
     res = run(ws, _cfg())

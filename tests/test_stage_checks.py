@@ -32,6 +32,8 @@ BAD = [  # (stage, field overrides, text the message must hold)
     ("map", {"kelvin_per_count": 0.0}, "--kelvin-per-count 0.0"),
     ("map", {"mapper.appearance.model": "pixel"}, "--appearance 'pixel'"),
     ("map", {"mapper.coarse_factor": 0}, "--coarse 0"),
+    ("map", {"submaps.count": "0"}, "--submaps '0'"),
+    ("map", {"submaps.overlap": -1}, "--submap-overlap -1"),
     ("render", {"colormap": "jet"}, "--colormap 'jet'"),
     ("render", {"every": -1}, "--every -1"),
     ("eval", {"gt_format": "csv"}, "--gt-format 'csv'"),

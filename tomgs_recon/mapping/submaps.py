@@ -46,7 +46,7 @@ class SubmapConfig:
     sample_step: int = 16     # depth samples for covisibility: one per 16 x 16 px cell
 
     def check(self) -> None:
-        """Raise ``ValueError`` naming the first field with an invalid value."""
+        """Raise ``ValueError`` naming the first option (as its flag) with an invalid value."""
         if self.count != "auto":
             try:
                 ok = int(self.count) >= 1
@@ -54,14 +54,17 @@ class SubmapConfig:
                 ok = False
             if not ok:
                 raise ValueError(f"--submaps {self.count!r}: must be auto or an integer >= 1")
-        for name in ("max_keyframes", "min_keyframes", "sample_step"):
+        if not isinstance(self.max_keyframes, int) or self.max_keyframes < 1:
+            raise ValueError(f"--submap-keyframes {self.max_keyframes}: must be >= 1")
+        if not isinstance(self.overlap, int) or self.overlap < 0:
+            raise ValueError(f"--submap-overlap {self.overlap}: must be >= 0")
+        if not 0.0 < self.covis_min <= 1.0:
+            raise ValueError(f"--submap-covis {self.covis_min}: must be in (0, 1]")
+        for name in ("min_keyframes", "sample_step"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"submaps.{name} {getattr(self, name)}: must be >= 1")
-        if self.overlap < 0:
-            raise ValueError(f"submaps.overlap {self.overlap}: must be >= 0")
-        if not 0.0 < self.covis_min <= 1.0 or not self.depth_ratio > 0:
-            raise ValueError(f"submaps.covis_min {self.covis_min} / depth_ratio {self.depth_ratio}: "
-                             "need 0 < covis_min <= 1 and depth_ratio > 0")
+        if not self.depth_ratio > 0:
+            raise ValueError(f"submaps.depth_ratio {self.depth_ratio}: must be > 0")
 
 
 @dataclass
