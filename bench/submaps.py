@@ -62,8 +62,10 @@ def main() -> None:
     ap.add_argument("ws", type=Path, help="a tracked workspace (after `tomgs track`)")
     ap.add_argument("--submaps", default="2", help="the submap run's --submaps (N or auto)")
     ap.add_argument("--keep", type=Path, help="keep both workspaces in this folder (new)")
-    ap.add_argument("map_args", nargs="*", help="extra `tomgs map` options for both runs (after --)")
-    a = ap.parse_args()
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)
+    a = ap.parse_args(argv[:cut])
+    a.map_args = argv[cut + 1:]   # extra `tomgs map` options for both runs
     tmp = Path(tempfile.mkdtemp(prefix="tomgs-bench-submaps-"))
     out = a.keep or tmp
     out.mkdir(parents=True, exist_ok=True)

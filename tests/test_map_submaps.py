@@ -244,3 +244,23 @@ def test_rerun_reuses_finished_submaps_and_resumes_an_interrupted_one(tmp_path, 
     assert ws.splats_ply.exists() and not ws.submap_checkpoint(1).exists()
     assert run(ws, _cfg()).skipped               # up to date: nothing runs
     assert len(calls) == 3
+
+
+def test_radiometric_submaps_share_one_normalisation_and_one_sensor_field(tmp_path):
+    from tests.test_map_radiometry import _radiometric_workspace
+    from tomgs_formats.appearance import read_appearance
+    from tomgs_formats.splat_ply import read_splat_ply
+    from tomgs_recon.stages.map import run
+    from tomgs_recon.stages.render import RenderConfig, run as render_run
+
+    ws, _ = _radiometric_workspace(tmp_path / "ws")
+    cfg = _cfg()
+    cfg.target = "radiometric"
+    res = run(ws, cfg)
+    assert res.figures["submaps"] == 2 and res.figures["target"] == "radiometric"
+    ply = read_splat_ply(ws.splats_ply)
+    assert len(ply["means"]) == res.figures["gaussians"] and "counts" in ply["extra"]
+    app = read_appearance(ws.appearance_npz)
+    assert app.field is not None and app.drift.shape == app.frames.shape
+    assert ws.nuc_pattern_npy.exists()
+    assert render_run(ws, RenderConfig(backend="cpu")).figures["views"] == 6
