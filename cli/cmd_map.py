@@ -70,6 +70,9 @@ def command(
     submap_covis: float = typer.Option(_D.submaps.covis_min, "--submap-covis",
                                        help="a keyframe elsewhere (a revisit) joins a submap when this fraction "
                                             "of its depth lies in view of the submap's own keyframes"),
+    ray: bool = typer.Option(_D.ray, "--ray", help="map the submaps as parallel Ray tasks (local Ray, or the "
+                             "cluster at RAY_ADDRESS / --ray-address; pip install -e \".[cluster]\")"),
+    ray_address: Optional[str] = typer.Option(None, "--ray-address", help="with --ray: the Ray cluster to join"),
     seed: int = typer.Option(_D.mapper.seed, "--seed", help="random seed"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date (discards a checkpoint)"),
 ) -> None:
@@ -100,4 +103,5 @@ def command(
     cfg.submaps.max_keyframes = submap_keyframes
     cfg.submaps.overlap = submap_overlap
     cfg.submaps.covis_min = submap_covis
+    cfg.ray, cfg.ray_address = ray, ray_address
     print_result(run(Workspace(ws), cfg, force=force))

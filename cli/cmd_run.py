@@ -49,6 +49,8 @@ def command(
                                         help="kelvin at 0 counts (with --kelvin-per-count)"),
     two_point: Optional[str] = typer.Option(None, "--two-point", help="calibration from two known temperatures: "
                                             "COUNTS_A:KELVIN_A,COUNTS_B:KELVIN_B"),
+    submaps: str = typer.Option(MapStageConfig().submaps.count, "--submaps", help="map in N overlapping submaps "
+                                "merged into one PLY (auto: by keyframe count; 1 = one map; see tomgs map --submaps)"),
     mesh: bool = typer.Option(False, "--mesh", help="also extract a TSDF mesh"),
     force: bool = typer.Option(False, "--force", help="redo every stage"),
 ) -> None:
@@ -65,7 +67,7 @@ def command(
         "track": {"tracker.operator": operator, "method": track_method},
         "map": {"mapper.backend": backend, "target": target, "mapper.appearance.model": appearance_model,
                 "kelvin_per_count": kelvin_per_count, "kelvin_offset": kelvin_offset,
-                "two_point": _two_point(two_point)},
+                "two_point": _two_point(two_point), "submaps.count": submaps},
         "render": {"backend": backend},
     }
     if depth_weights:

@@ -222,11 +222,13 @@ def test_run_passes_the_map_target_and_temperature_calibration(tmp_path, monkeyp
 
     monkeypatch.setattr(pipeline, "run_pipeline", fake_run)
     r = CliRunner().invoke(app, ["run", str(tmp_path / "in"), str(tmp_path / "ws"), "--target", "radiometric",
-                                 "--two-point", "7000:293.15,7900:343.15", "--appearance", "global"])
+                                 "--two-point", "7000:293.15,7900:343.15", "--appearance", "global",
+                                 "--submaps", "auto"])
     assert r.exit_code == 0, r.output
     ov = seen["cfg"].overrides["map"]
     mc = make_config("map", **ov)
     assert mc.target == "radiometric" and mc.mapper.appearance.model == "global"
     assert mc.two_point == (7000.0, 293.15, 7900.0, 343.15)
+    assert mc.submaps.count == "auto"
     r = CliRunner().invoke(app, ["run", str(tmp_path / "in"), str(tmp_path / "ws"), "--two-point", "7000"])
     assert r.exit_code != 0 and "--two-point" in r.output

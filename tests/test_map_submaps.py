@@ -11,6 +11,8 @@ import pytest
 from plyfile import PlyData
 from typer.testing import CliRunner
 
+from tests._ray_local import ray_local  # noqa: F401  (fixture)
+
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera
 from tomgs_recon.mapping.submaps import (SubmapConfig, keyframe_owner, merge_arrays, point_owner,
@@ -264,3 +266,24 @@ def test_radiometric_submaps_share_one_normalisation_and_one_sensor_field(tmp_pa
     assert app.field is not None and app.drift.shape == app.frames.shape
     assert ws.nuc_pattern_npy.exists()
     assert render_run(ws, RenderConfig(backend="cpu")).figures["views"] == 6
+
+
+def test_submaps_map_as_parallel_ray_tasks_and_a_rerun_reuses_them(tmp_path, ray_local):
+    """`--ray`: the submaps are mapped in Ray workers; their results are the same resumable units,
+    so a plain rerun reuses both and the stage's fingerprint does not depend on how it ran."""
+    from tomgs_formats.manifest import Manifest
+    import tomgs_recon.stages.map as stage
+
+    ws = _workspace(tmp_path / "ws")
+    cfg = _cfg("2")
+    cfg.ray = True
+    res = stage.run(ws, cfg)
+    assert res.figures["submaps"] == 2 and res.figures["submaps_reused"] == 0
+    assert all(ws.submap_result(i).exists() for i in (0, 1))
+    assert PlyData.read(str(ws.splats_ply))["vertex"].count == res.figures["gaussians"]
+    params = Manifest(ws).stage("map")["params"]
+    assert "ray" not in params and "ray_address" not in params
+    ws.splats_ply.unlink()                      # the stage reruns; the submaps stay finished
+    again = stage.run(ws, _cfg("2"))
+    assert again.figures["submaps_reused"] == 2
+    assert again.figures["gaussians"] == res.figures["gaussians"]

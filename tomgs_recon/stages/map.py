@@ -58,7 +58,7 @@ from tomgs_formats.radiometry import write_float_image, write_radiometry
 from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_formats.submaps import remove_submaps
 from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp
-from tomgs_recon.errors import InputError, MissingArtifactError
+from tomgs_recon.errors import InputError, MissingArtifactError, TomgsError
 from tomgs_recon.evaluation import plots
 from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.mapping.mapper import MapConfig, train_map
@@ -97,6 +97,8 @@ class MapStageConfig:
     two_point: tuple[float, float, float, float] | None = None  # (counts_a, kelvin_a, counts_b, kelvin_b):
     #   calibration from two surfaces of known temperature (replaces kelvin_per_count / offset)
     progress: bool = True
+    ray: bool = False             # --ray: map the submaps as parallel Ray tasks (local, or RAY_ADDRESS / ray_address)
+    ray_address: str | None = None  # --ray-address: a Ray cluster to join (with ray)
     mapper: MapConfig = field(default_factory=MapConfig)
     proxy: ProxyDepthConfig = field(default_factory=ProxyDepthConfig)
     submaps: SubmapConfig = field(default_factory=SubmapConfig)  # --submaps auto|N (1 = one map)
@@ -276,6 +278,25 @@ def _map_single(ws: Workspace, cfg: MapStageConfig, kfs, support, T_all, imgs, p
                     log["appearance_cell_px"], field_grid, None if drift is None else drift[kept])
 
 
+def _run_submap_tasks(tasks: list, cfg: MapStageConfig) -> list[dict]:
+    """Each submap's result: one after the other here, or as parallel Ray tasks with ``cfg.ray``
+    (:func:`~tomgs_recon.stages.distributed.run_tasks`; a failed submap stops the stage, its
+    finished siblings stay reusable in ``map/submaps/``)."""
+    if not cfg.ray or len(tasks) < 2:
+        return [map_submaps.map_submap(t) for t in tasks]
+    from dataclasses import replace
+
+    from tomgs_recon.stages.distributed import run_tasks
+
+    outcomes = run_tasks(map_submaps.map_submap, [replace(t, progress=False) for t in tasks], use_ray=True,
+                         address=cfg.ray_address)
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        raise TomgsError(f"submap {failed[0].index} failed on Ray ({failed[0].error_type}: {failed[0].error}); "
+                         "rerun to resume the others from map/submaps/")
+    return [o.value for o in outcomes]
+
+
 def _map_submaps(ws: Workspace, cfg: MapStageConfig, n_sub: int, kfs, support, T_all, proxies, valids, cam,
                  mapper_cfg: MapConfig, key: str, rad, pattern, pixel_mask, force: bool) -> _Outcome:
     """``n_sub`` overlapping submaps mapped one by one (each resumable), merged by ownership."""
@@ -288,7 +309,7 @@ def _map_submaps(ws: Workspace, cfg: MapStageConfig, n_sub: int, kfs, support, T
                                     map_submaps.submap_key(key, s.index, v), rad, pattern, pixel_mask,
                                     force, cfg.progress)
              for s, v, f in zip(subs, views, flags)]
-    results = [map_submaps.map_submap(t) for t in tasks]
+    results = _run_submap_tasks(tasks, cfg)
     merged = map_submaps.merge_results(results, kfs, T_all[kfs], med, cam, kf_owner, cfg.submaps)
     log = map_submaps.merged_log(results, merged)
     return _Outcome(merged["ply"], len(merged["ply"]["means"]), merged["used"], merged["dropped"],
@@ -300,7 +321,8 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
     cfg = cfg or MapStageConfig()
     cfg.check()
     params = asdict(cfg)
-    params.pop("progress")
+    for how in ("progress", "ray", "ray_address"):   # how the map is computed, not what it is
+        params.pop(how)
     if str(cfg.submaps.count) == "1":   # one map: the parameters (and so the fingerprint) of a plain run
         params.pop("submaps")
     inputs = [ws.frames_json, ws.camera_json, ws.raw_dir, ws.enhanced_dir, ws.tracking_dir, ws.mask_png]
