@@ -91,3 +91,38 @@ def test_motion_only_ba_recovers_frame_pose():
     out = motion_only_ba(poses[:2], disps[:2], init, INTR, target, torch.ones_like(target), ii,
                          torch.tensor([0, 0]), BAOptions(ba_iters=8, ep=1e-6, robust_delta=None))
     assert (out - true).abs().max() < 1e-6
+
+
+def test_student_t_weights_reject_cells_that_move_on_their_own():
+    """A block of cells displaced by a motion of its own (an object moving in view, 20 % of the
+    cells): repeated updates with the Student-t rigidity weights recover the poses, Huber alone is
+    pulled off by the block; inlier cells keep a weight close to 1."""
+    from tomgs_recon.tracking.ba import student_t_weights
+    torch.manual_seed(0)
+    poses, disps, ii, jj = _scene()
+    target, _ = projective_transform(poses, disps, INTR, ii, jj)
+    target = target + 0.02 * torch.randn_like(target)
+    block = torch.zeros(H, W, dtype=torch.bool)
+    block[3:8, 5:11] = True                                # 30 of 192 cells
+    target[:, block, 1] += 0.6 * (jj - ii).to(torch.float64)[:, None]   # moves down, off the epipolar lines
+    weight = torch.ones_like(target)
+    p0 = poses.clone()
+    p0[2:] = se3_exp(0.01 * torch.randn(3, 6, dtype=torch.float64)) @ poses[2:]
+
+    def run(dof):
+        P, D = p0.clone(), disps.clone()
+        opts = BAOptions(ba_iters=2, lm=1e-4, ep=1e-3, robust_delta=1.0, outlier_dof=dof)
+        for _ in range(20):
+            w = weight
+            if dof:
+                c, v = projective_transform(P, D, INTR, ii, jj)
+                w = weight * student_t_weights(target - c, weight[..., 0] * v, dof, opts.outlier_min_scale)[..., None]
+            P, D, _ = dense_ba(P, D, INTR, target, w, ii, jj, t0=2, t1=5, opts=opts, eta=1e-4)
+        c, v = projective_transform(P, D, INTR, ii, jj)
+        t = student_t_weights(target - c, weight[..., 0] * v, 5.0, opts.outlier_min_scale)
+        return (P[:, :3, 3] - poses[:, :3, 3]).norm(dim=-1).max(), t
+
+    err_huber, _ = run(0.0)
+    err_t, t = run(5.0)
+    assert err_t < 0.3 * err_huber, (err_t, err_huber)             # 0.054 vs 0.53 when written
+    assert t[:, block].mean() < 0.4 and t[:, ~block].mean() > 0.9, (t[:, block].mean(), t[:, ~block].mean())

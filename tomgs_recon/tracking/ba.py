@@ -34,6 +34,11 @@ class BAOptions:
     weight_scale: float = 1e-3    # confidence -> BA weight (DROID x0.001)
     robust_delta: float | None = 1.0  # Huber threshold in grid px on the reprojection residual
     sparse_threshold: int = 150   # above this many free poses solve the reduced system sparse
+    outlier_dof: float = 5.0      # before each graph update, cells are down-weighted by a Student-t
+                                  # weight of their rigid reprojection residual with this many
+                                  # degrees of freedom and a per-edge scale (student_t_weights;
+                                  # DVO's 5); 0 = off (Huber alone). Read by FactorGraph.update only
+    outlier_min_scale: float = 0.1  # grid px: floor of that per-edge residual scale
 
 
 @dataclass
@@ -52,6 +57,23 @@ def robust_weights(r: torch.Tensor, delta: float | None) -> torch.Tensor:
         return torch.ones_like(r[..., 0])
     n = r.norm(dim=-1).clamp_min(1e-9)
     return torch.clamp(delta / n, max=1.0)
+
+
+def student_t_weights(r: torch.Tensor, w: torch.Tensor, dof: float, min_scale: float,
+                      iters: int = 3) -> torch.Tensor:
+    """Per-cell weights in (0, 1] of residuals ``r`` (E, h, w, 2) with confidences ``w`` (E, h, w):
+    ``dof / (dof + |r|^2 / s_e^2)``, the Student-t IRLS weight relative to a zero residual, with the
+    per-edge scale ``s_e^2`` the fixed point of the confidence- and t-weighted mean of ``|r|^2``
+    (Kerl et al. 2013, dense visual odometry), floored at ``min_scale``. Unlike Huber's bounded but
+    constant pull, a cell whose residual stays far beyond its edge's spread (an object moving on
+    its own) stops pulling the poses."""
+    r2 = (r * r).sum(-1)
+    wsum = w.sum((1, 2)).clamp_min(1e-12)
+    s2 = ((w * r2).sum((1, 2)) / wsum).clamp_min(min_scale ** 2)
+    for _ in range(iters):
+        t = (dof + 2.0) / (dof + r2 / s2[:, None, None])
+        s2 = ((w * t * r2).sum((1, 2)) / wsum).clamp_min(min_scale ** 2)
+    return dof / (dof + r2 / s2[:, None, None])
 
 
 def _solve_pose_system(S: torch.Tensor, g: torch.Tensor, sparse_threshold: int) -> torch.Tensor | None:

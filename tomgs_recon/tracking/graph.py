@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from tomgs_recon.tracking.ba import BAInfo, BAOptions, dense_ba
+from tomgs_recon.tracking.ba import BAInfo, BAOptions, dense_ba, student_t_weights
 from tomgs_recon.tracking.dso import (DSOConfig, align_scale_shift, dso_step, fit_spread, keyframe_weight,
                                       multiview_consistency, prior_weights)
 from tomgs_recon.tracking.operator import UpdateOperator
@@ -257,6 +257,8 @@ class FactorGraph:
         for it in range(n):
             ii, jj, target, weight, eta = self.operator_step()
             ii, jj, target, weight = self.measurements(t0, ii, jj, target, weight)
+            if opts.outlier_dof > 0:
+                weight = self.rigidity_weighted(ii, jj, target, weight, opts)
             damp = eta if eta is not None else opts.disp_damping
             if eta is not None and eta.shape[0] != self.K:
                 damp = opts.disp_damping
@@ -268,6 +270,14 @@ class FactorGraph:
                 self.stats.last = info
             self.stats.iterations += 1
         return info if info is not None else self.stats.last
+
+    def rigidity_weighted(self, ii, jj, target, weight, opts: BAOptions) -> torch.Tensor:
+        """``weight`` times the Student-t weight of each cell's residual against the current rigid
+        reprojection (:func:`.ba.student_t_weights`; invalid reprojections keep their weight)."""
+        coords, valid = projective_transform(self.poses, self.disps, self.intr, ii, jj)
+        r = torch.where(valid[..., None], target - coords, torch.zeros_like(target))
+        t = student_t_weights(r, weight[..., 0] * valid, opts.outlier_dof, opts.outlier_min_scale)
+        return weight * t[..., None]
 
     # --- DSO -----------------------------------------------------------------------------
     def consistency(self) -> torch.Tensor:
