@@ -29,8 +29,9 @@ def test_motion_filter_follows_forward_driving():
 
 def test_driving_with_an_object_moving_along_tracks_in_one_component():
     """Forward driving at 6 m/s with a warm box moving with the camera ~2 m ahead (frames 6-18 of
-    24): every frame tracked in one component, no restart. With the motion filter's chained start
-    alone, 11 of the 24 frames were lost and the run failed."""
+    24): every frame tracked in one component, no restart, and the box's cells rejected by the
+    rigidity weights (graph updates). With the motion filter's chained start alone, 11 of the 24
+    frames were lost and the run failed."""
     from tomgs_recon.evaluation.ate import ate
     from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
     seq = simulate_sequence(SimConfig(frames=24, width=320, height=256, seed=0, scene="corridor", motion="drive",
@@ -41,4 +42,4 @@ def test_driving_with_an_object_moving_along_tracks_in_one_component():
     assert (res.frame_component == 0).all()
     path = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
     err = ate(camera_to_world(res.T_cw)[:, :3, 3], seq.T_wc[:, :3, 3]).rmse
-    assert err < 0.06 * path, 100 * err / path               # 3.3 % when written
+    assert err < 0.03 * path, 100 * err / path               # 2.6 % when written (3.3 % with Huber alone)
