@@ -16,7 +16,8 @@ worst ATE of the main component after Sim(3) alignment in % of the whole path, t
 frames in the main component (mean and worst), the most components, the slowest wall time per
 frame and the mean process CPU time per frame (all threads; less sensitive to other jobs on a shared
 machine than the wall time). ``--scenes`` replaces each case's scene (a case that needs its own
-scene, the corridor drive, keeps it); ``--variants`` picks the trackers.
+scene, the corridor drive, keeps it); ``--variants`` picks the trackers (``huber only``: without
+the Student-t rigidity weights of the graph updates, ``ba.student_t_weights``).
 """
 from __future__ import annotations
 
@@ -56,7 +57,15 @@ def no_feature_layer() -> TrackerConfig:
     return cfg
 
 
-VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer}
+def huber_only() -> TrackerConfig:
+    """The tracker without the rigidity weights of its graph updates (Huber kernel alone)."""
+    cfg = TrackerConfig()
+    cfg.frontend.ba.outlier_dof = 0.0
+    cfg.backend.ba.outlier_dof = 0.0
+    return cfg
+
+
+VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer, "huber only": huber_only}
 
 
 def main(argv=None) -> int:
