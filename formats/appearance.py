@@ -21,13 +21,18 @@ from tomgs_recon.errors import InputError
 
 @dataclass
 class AppearanceGrids:
-    grids: np.ndarray      # float32 [K, 2, gh, gw]
-    frames: np.ndarray     # int64 [K] frame indices
-    cell_px: int           # 0: the global model (1 x 1 grids, one gain and offset per frame)
+    grids: np.ndarray
+    """float32 [K, 2, gh, gw]"""
+    frames: np.ndarray
+    """int64 [K] frame indices"""
+    cell_px: int
+    """0: the global model (1 x 1 grids, one gain and offset per frame)"""
     width: int
     height: int
-    field: np.ndarray | None = None  # float32 [3, fh, fw] camera-fixed field shared by every frame
-    drift: np.ndarray | None = None  # float32 [K] drift amplitude per keyframe (with ``field``)
+    field: np.ndarray | None = None
+    """float32 [3, fh, fw] camera-fixed field shared by every frame"""
+    drift: np.ndarray | None = None
+    """float32 [K] drift amplitude per keyframe (with ``field``)"""
 
 
 def write_appearance(path: str | Path, app: AppearanceGrids) -> None:

@@ -153,7 +153,8 @@ class BagSequence:
     notes: list[str] = field(default_factory=list)
     kind: str = "bag"
     timestamps: np.ndarray | None = None
-    selected: range | None = None   # message indices kept by --frames/--stride (None: all)
+    selected: range | None = None
+    """message indices kept by --frames/--stride (None: all)"""
 
     @property
     def where(self) -> str:

@@ -62,10 +62,14 @@ def _yaml() -> YAML:
 class BatchEntry:
     """One recording of a batch list."""
 
-    input: Path                 # resolved against the list's folder
-    workspace: Path             # resolved against the list's folder
-    options: dict[str, Any] = field(default_factory=dict)  # {"mesh": bool, "<stage>": {"field.sub": value}}
-    source: str = ""            # "LIST:LINE", for messages
+    input: Path
+    """resolved against the list's folder"""
+    workspace: Path
+    """resolved against the list's folder"""
+    options: dict[str, Any] = field(default_factory=dict)
+    """{'mesh': bool, '<stage>': {'field.sub': value}}"""
+    source: str = ""
+    """'LIST:LINE', for messages"""
 
 
 def default_summary_path(list_path: str | os.PathLike) -> Path:

@@ -71,7 +71,8 @@ class Calibration:
     width: int
     height: int
     distortion_model: str = "none"
-    distortion: list[float] = field(default_factory=list)  # radtan k1 k2 p1 p2 [k3..]; equidistant k1..k4
+    distortion: list[float] = field(default_factory=list)
+    """radtan k1 k2 p1 p2 [k3..]; equidistant k1..k4"""
     source: str = ""
 
     @property
@@ -354,7 +355,8 @@ class Undistorter:
     """Maps from the distorted input to the undistorted pinhole ``camera`` (same size)."""
 
     camera: PinholeCamera
-    map1: np.ndarray | None = None  # None: identity (no distortion)
+    map1: np.ndarray | None = None
+    """None: identity (no distortion)"""
     map2: np.ndarray | None = None
 
     def apply(self, img: np.ndarray, nearest: bool = False) -> np.ndarray:

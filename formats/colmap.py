@@ -24,11 +24,16 @@ COLMAP_PIXEL_SHIFT = 0.5
 
 @dataclass
 class ColmapModel:
-    camera: PinholeCamera          # OpenCV pixel-centre convention (0.5 already subtracted)
-    names: list[str]               # image names in image_id order
-    T_cw: np.ndarray               # (N, 4, 4) world-to-camera
-    points_xyz: np.ndarray         # (M, 3) float64
-    points_rgb: np.ndarray         # (M, 3) uint8
+    camera: PinholeCamera
+    """OpenCV pixel-centre convention (0.5 already subtracted)"""
+    names: list[str]
+    """image names in image_id order"""
+    T_cw: np.ndarray
+    """(N, 4, 4) world-to-camera"""
+    points_xyz: np.ndarray
+    """(M, 3) float64"""
+    points_rgb: np.ndarray
+    """(M, 3) uint8"""
 
 
 def colors_to_rgb8(colors, n: int) -> np.ndarray:

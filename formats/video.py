@@ -84,11 +84,15 @@ def _av_gray(frame) -> np.ndarray:
 @dataclass
 class VideoSequence:
     path: Path
-    backend: str                  # "opencv" | "opencv-raw16" | "pyav"
+    backend: str
+    """'opencv' | 'opencv-raw16' | 'pyav'"""
     bits: int
-    frames: list[int]             # selected frame indices
-    timestamps: np.ndarray        # of the selected frames
-    total: int                    # decoded frames in the file
+    frames: list[int]
+    """selected frame indices"""
+    timestamps: np.ndarray
+    """of the selected frames"""
+    total: int
+    """decoded frames in the file"""
     time_source: str
     notes: list[str] = field(default_factory=list)
     kind: str = "video"

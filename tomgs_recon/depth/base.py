@@ -31,14 +31,22 @@ from tomgs_recon.errors import InputError
 class BackendInfo:
     """What a loaded backend produces (recorded in ``WS/priors/meta.json``)."""
 
-    model: str                      # registry name, e.g. "depth-anything-v2-small"
-    kind: str                       # "depth" | "disparity"
-    metric: bool                    # metres (True) or relative (False)
-    model_id: str = ""              # upstream model id / checkpoint name
-    model_type: str = ""            # e.g. transformers config.model_type
-    weights: str = ""               # local folder / file the weights came from
-    weights_sha1: str = ""          # sha1 over the weight + config files
-    input_size: tuple[int, int] | None = None   # network input (h, w); set by the first predict()
+    model: str
+    """registry name, e.g. 'depth-anything-v2-small'"""
+    kind: str
+    """'depth' | 'disparity'"""
+    metric: bool
+    """metres (True) or relative (False)"""
+    model_id: str = ""
+    """upstream model id / checkpoint name"""
+    model_type: str = ""
+    """e.g. transformers config.model_type"""
+    weights: str = ""
+    """local folder / file the weights came from"""
+    weights_sha1: str = ""
+    """sha1 over the weight + config files"""
+    input_size: tuple[int, int] | None = None
+    """network input (h, w); set by the first predict()"""
     extra: dict = field(default_factory=dict)
 
 
@@ -72,11 +80,15 @@ class ModelSpec:
     """A registered model name: family (backend module), upstream id and a one-line description."""
 
     name: str
-    family: str                     # "hf" | "metric3d"
-    model_id: str                   # HF repo id, or Metric3D hub entry point
+    family: str
+    """'hf' | 'metric3d'"""
+    model_id: str
+    """HF repo id, or Metric3D hub entry point"""
     description: str
-    checkpoint: str = ""            # Metric3D checkpoint file name
-    input_size: tuple[int, int] | None = None   # Metric3D network input (h, w)
+    checkpoint: str = ""
+    """Metric3D checkpoint file name"""
+    input_size: tuple[int, int] | None = None
+    """Metric3D network input (h, w)"""
 
 
 MODELS: dict[str, ModelSpec] = {}

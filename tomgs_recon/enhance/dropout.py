@@ -20,9 +20,12 @@ import numpy as np
 
 @dataclass
 class DropoutConfig:
-    mode_fraction: float = 0.9   # one value on >= 90 % of the pixels: dead (constant / clipped)
-    max_spread: float = 1.0      # 1st-99th percentile spread <= 1 count: dead (constant plus dither)
-    subsample: int = 2           # pixel stride of the measures
+    mode_fraction: float = 0.9
+    """one value on >= 90 % of the pixels: dead (constant / clipped)"""
+    max_spread: float = 1.0
+    """1st-99th percentile spread <= 1 count: dead (constant plus dither)"""
+    subsample: int = 2
+    """pixel stride of the measures"""
 
 
 def dropout_reason(img: np.ndarray, cfg: DropoutConfig | None = None) -> str | None:

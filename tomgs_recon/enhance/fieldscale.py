@@ -36,15 +36,23 @@ GRID = 8  # docs/thermal.md §1.1 (1): fixed 8x8 grid of patches
 class FieldscaleConfig:
     """Fieldscale parameters (docs/thermal.md §1.2)."""
 
-    t_les: float = 100.0         # LES threshold T_LES (max_diff = min_diff); paper reproduction 100,
-                                 # reference-code constructor default 400
-    iterations: int = 7          # message-passing rounds; reference default 7 ("optimal")
-    gamma: float = 1.5           # reference default 1.5
-    clahe: bool = True           # paper reproduction uses CLAHE (clip 2.0, 8x8); README video example off
+    t_les: float = 100.0
+    """LES threshold T_LES (max_diff = min_diff); paper reproduction 100, reference-code constructor default
+    400"""
+    iterations: int = 7
+    """message-passing rounds; reference default 7 ('optimal')"""
+    gamma: float = 1.5
+    """reference default 1.5"""
+    clahe: bool = True
+    """paper reproduction uses CLAHE (clip 2.0, 8x8); README video example off"""
     clahe_clip: float = 2.0
+    """CLAHE clip limit (the paper's 2.0)"""
     clahe_tiles: int = 8
-    ema_new: float = 0.1         # video mode: field = 0.1 * new + 0.9 * previous (docs/thermal.md §1.1 (5))
-    reference: bool = False      # reproduce the published code's quirks exactly
+    """CLAHE tiles per side (the paper's 8x8)"""
+    ema_new: float = 0.1
+    """video mode: field = 0.1 * new + 0.9 * previous (docs/thermal.md §1.1 (5))"""
+    reference: bool = False
+    """reproduce the published code's quirks exactly"""
 
 
 # ------------------------------------------------------------------------------------------

@@ -28,11 +28,16 @@ _NOISE_MASK = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 
 @dataclass
 class FrozenConfig:
-    noise_factor: float = 1.5    # change <= 1.5 x the pure-noise change counts as "within noise"
-    motion_factor: float = 3.0   # neighbouring changes must be >= 3 x larger ("the scene moves")
-    window: int = 15             # half-width (frames) of the window for the typical change
-    gap_factor: float = 2.5      # dt > 2.5 x median dt -> gap_before
-    subsample: int = 2           # pixel stride used for the change measures
+    noise_factor: float = 1.5
+    """change <= 1.5 x the pure-noise change counts as 'within noise'"""
+    motion_factor: float = 3.0
+    """neighbouring changes must be >= 3 x larger ('the scene moves')"""
+    window: int = 15
+    """half-width (frames) of the window for the typical change"""
+    gap_factor: float = 2.5
+    """dt > 2.5 x median dt -> gap_before"""
+    subsample: int = 2
+    """pixel stride used for the change measures"""
 
 
 def frame_change(a: np.ndarray, b: np.ndarray, subsample: int = 2) -> float:

@@ -21,10 +21,15 @@ import numpy as np
 @dataclass
 class NUCConfig:
     enabled: bool = True
-    sigma: float = 4.0          # px: Gaussian high-pass scale (stripes / pixel offsets are finer)
-    max_samples: int = 100      # frames sampled evenly for the median
-    min_frames: int = 20        # fewer frames: no correction (median unreliable)
-    max_explained: float = 0.6  # skip if pattern variance > this fraction of mean high-pass variance
+    """remove the camera-fixed pattern before enhancement"""
+    sigma: float = 4.0
+    """px: Gaussian high-pass scale (stripes / pixel offsets are finer)"""
+    max_samples: int = 100
+    """frames sampled evenly for the median"""
+    min_frames: int = 20
+    """fewer frames: no correction (median unreliable)"""
+    max_explained: float = 0.6
+    """skip if pattern variance > this fraction of mean high-pass variance"""
 
 
 def highpass(img: np.ndarray, sigma: float) -> np.ndarray:

@@ -17,16 +17,26 @@ METHODS = ("fieldscale", "shin", "clahe", "minmax", "percentile", "fixed")
 class EnhanceOptions:
     """Options of every method (each method reads the ones it needs)."""
 
-    t_les: float = 100.0        # Fieldscale T_LES: paper reproduction 100 (reference code default 400)
-    iterations: int = 7         # Fieldscale message-passing rounds (reference 7)
-    gamma: float = 1.5          # Fieldscale gamma (reference 1.5)
-    clahe: bool = True          # Fieldscale CLAHE 2.0 / 8x8 (paper reproduction: on)
-    reference: bool = False     # Fieldscale: reproduce the published code exactly (its quirks)
-    per_frame: bool = False     # Fieldscale: disable the sequence-mode field EMA (0.1 new / 0.9 old)
-    window: int = 3             # Shin: frames per window (ThermalMonoDepth default 3)
-    bins: int = 30              # Shin: histogram bins (--rearrange-bin 30)
-    lo_pct: float = 1.0         # percentile / fixed: low clip percentile
-    hi_pct: float = 99.0        # percentile / fixed: high clip percentile
+    t_les: float = 100.0
+    """Fieldscale T_LES: paper reproduction 100 (reference code default 400)"""
+    iterations: int = 7
+    """Fieldscale message-passing rounds (reference 7)"""
+    gamma: float = 1.5
+    """Fieldscale gamma (reference 1.5)"""
+    clahe: bool = True
+    """Fieldscale CLAHE 2.0 / 8x8 (paper reproduction: on)"""
+    reference: bool = False
+    """Fieldscale: reproduce the published code exactly (its quirks)"""
+    per_frame: bool = False
+    """Fieldscale: disable the sequence-mode field EMA (0.1 new / 0.9 old)"""
+    window: int = 3
+    """Shin: frames per window (ThermalMonoDepth default 3)"""
+    bins: int = 30
+    """Shin: histogram bins (--rearrange-bin 30)"""
+    lo_pct: float = 1.0
+    """percentile / fixed: low clip percentile"""
+    hi_pct: float = 99.0
+    """percentile / fixed: high clip percentile"""
 
     def fieldscale_config(self) -> FieldscaleConfig:
         return FieldscaleConfig(t_les=self.t_les, iterations=self.iterations, gamma=self.gamma,

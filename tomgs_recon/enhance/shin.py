@@ -28,10 +28,14 @@ from tomgs_recon.enhance.fieldscale import apply_clahe
 
 @dataclass
 class ShinConfig:
-    window: int = 3          # frames per window (ThermalMonoDepth sequence length 3)
-    bins: int = 30           # --rearrange-bin 30
-    clahe_clip: float = 2.0  # --clahe-clip 2.0
-    clahe_tiles: int = 8     # CLAHE tile size 8
+    window: int = 3
+    """frames per window (ThermalMonoDepth sequence length 3)"""
+    bins: int = 30
+    """--rearrange-bin 30"""
+    clahe_clip: float = 2.0
+    """--clahe-clip 2.0"""
+    clahe_tiles: int = 8
+    """CLAHE tile size 8"""
 
 
 def window_range(mins: np.ndarray, maxs: np.ndarray) -> tuple[float, float]:

@@ -21,9 +21,12 @@ class ATEResult:
     max: float
     n: int
     scale: float
-    path_length: float           # length of the reference path (scene units)
-    errors: np.ndarray           # per-pose translation error after alignment (N,)
-    aligned_positions: np.ndarray  # estimate positions after alignment (N, 3)
+    path_length: float
+    """length of the reference path (scene units)"""
+    errors: np.ndarray
+    """per-pose translation error after alignment (N,)"""
+    aligned_positions: np.ndarray
+    """estimate positions after alignment (N, 3)"""
 
     @property
     def rmse_percent_of_path(self) -> float:

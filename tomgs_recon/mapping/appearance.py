@@ -44,28 +44,34 @@ class AppearanceConfig:
     """Per-keyframe appearance terms (see module docstring)."""
 
     enabled: bool = True
-    model: str = "grid"      # global: one gain and one offset per frame (sensor drift, flat-field
-    #   steps; MonoGS-style exposure terms), the map alone stays a faithful image of every frame.
-    #   grid: smooth per-frame fields of cell_px cells that also absorb an 8-bit frame's local tone
-    #   mapping: best held-out renders from enhanced frames, but the map alone (the PLY) matches no
-    #   frame (bench/RESULTS.md, parameter notes)
-    cell_px: int = 16        # grid model: cell at full resolution. Fieldscale's fields and CLAHE tiles are
-    #   bilinear over H/8 x W/8 patches (32x40 px at 320x256): cells of half that size can follow
-    #   them; finer cells would fit image content rather than tone
-    lr: float = 2e-3         # Adam learning rate of the grid values
-    global_lr: float = 1e-3  # Adam learning rate of the global model's values per frame. Adam's steps
-    #   are ~lr whatever the gradient, so lr sets their jitter; new keyframes start from the previous
-    #   one's values, so slow drift needs no large steps
-    weight: float = 1.0      # weight of the identity prior (mean of a^2 + b^2) in the loss (a larger
-    #   weight trades held-out PSNR for the map alone; bench/RESULTS.md, parameter notes)
-    sensor_field_px: int = 0  # >0: a camera-fixed field of these cells shared by every frame, for
-    #   radiometric targets: gain and offset (residual flat-field shading, housing offset that the
-    #   high-pass NUC leaves) and the shape of the offset drift, scaled per frame by one amplitude
-    #   (a microbolometer's drift grows with housing temperature until the next flat-field
-    #   correction); 0 = none
+    """per-frame appearance terms on (off: the map alone fits every frame's tone)"""
+    model: str = "grid"
+    """global: one gain and one offset per frame (sensor drift, flat-field steps; MonoGS-style exposure
+    terms), the map alone stays a faithful image of every frame. grid: smooth per-frame fields of cell_px
+    cells that also absorb an 8-bit frame's local tone mapping: best held-out renders from enhanced frames,
+    but the map alone (the PLY) matches no frame (bench/RESULTS.md, parameter notes)"""
+    cell_px: int = 16
+    """grid model: cell at full resolution. Fieldscale's fields and CLAHE tiles are bilinear over H/8 x W/8
+    patches (32x40 px at 320x256): cells of half that size can follow them; finer cells would fit image
+    content rather than tone"""
+    lr: float = 2e-3
+    """Adam learning rate of the grid values"""
+    global_lr: float = 1e-3
+    """Adam learning rate of the global model's values per frame. Adam's steps are ~lr whatever the
+    gradient, so lr sets their jitter; new keyframes start from the previous one's values, so slow drift
+    needs no large steps"""
+    weight: float = 1.0
+    """weight of the identity prior (mean of a^2 + b^2) in the loss (a larger weight trades held-out PSNR
+    for the map alone; bench/RESULTS.md, parameter notes)"""
+    sensor_field_px: int = 0
+    """>0: a camera-fixed field of these cells shared by every frame, for radiometric targets: gain and
+    offset (residual flat-field shading, housing offset that the high-pass NUC leaves) and the shape of the
+    offset drift, scaled per frame by one amplitude (a microbolometer's drift grows with housing temperature
+    until the next flat-field correction); 0 = none"""
 
-    gain_weight: float = 1.0  # identity-prior weight of the gain channel relative to the offset's
-    #   (radiometric maps: 100, a microbolometer's drift is an offset; a free gain trades with it)
+    gain_weight: float = 1.0
+    """identity-prior weight of the gain channel relative to the offset's (radiometric maps: 100, a
+    microbolometer's drift is an offset; a free gain trades with it)"""
 
     def __post_init__(self) -> None:
         if self.model not in APPEARANCE_MODELS:

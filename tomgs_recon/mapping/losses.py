@@ -92,9 +92,12 @@ def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class LossWeights:
     """Weights of eq. (11) and the regulariser."""
 
-    lambda_ssim: float = 0.2   # eq. (11): (1 − 0.2)·L1 + 0.2·(1 − SSIM) on gray (paper)
-    lambda_depth: float = 0.2  # eq. (11): + 0.2·L1 depth vs proxy depth (paper; Splat-SLAM 0.2)
-    lambda_iso: float = 10.0   # MonoGS isotropic regulariser weight (×10 during mapping)
+    lambda_ssim: float = 0.2
+    """eq. (11): (1 − 0.2)·L1 + 0.2·(1 − SSIM) on gray (paper)"""
+    lambda_depth: float = 0.2
+    """eq. (11): + 0.2·L1 depth vs proxy depth (paper; Splat-SLAM 0.2)"""
+    lambda_iso: float = 10.0
+    """MonoGS isotropic regulariser weight (×10 during mapping)"""
 
 
 def mapping_loss(render_gray: torch.Tensor, render_depth: torch.Tensor, gt_gray: torch.Tensor,

@@ -39,19 +39,28 @@ MIN_FIT_PIXELS = 100  # Splat-SLAM skips a frame with < 100 multi-view-valid pix
 class ProxyDepthConfig:
     """Proxy-depth parameters (Splat-SLAM values)."""
 
-    outlier_factor: float = 4.0    # drop prior values > 4x their mean (Splat-SLAM)
-    erode_iterations: int = 5      # 3x3 erosion of the prior valid mask, 5 iterations (Splat-SLAM)
-    inpaint_radius: float = 3.0    # cv2.inpaint Navier-Stokes radius 3 (Splat-SLAM)
-    min_fit_pixels: int = MIN_FIT_PIXELS  # below this the prior is not used (tracked depth only)
+    outlier_factor: float = 4.0
+    """drop prior values > 4x their mean (Splat-SLAM)"""
+    erode_iterations: int = 5
+    """3x3 erosion of the prior valid mask, 5 iterations (Splat-SLAM)"""
+    inpaint_radius: float = 3.0
+    """cv2.inpaint Navier-Stokes radius 3 (Splat-SLAM)"""
+    min_fit_pixels: int = MIN_FIT_PIXELS
+    """below this the prior is not used (tracked depth only)"""
 
 
 @dataclass
 class ProxyDepthResult:
-    depth: np.ndarray      # (H, W) float32 z-depth, 0 = invalid
-    valid: np.ndarray      # (H, W) bool
-    scale: float           # θ of eq. (12) (nan when no prior was used)
-    shift: float           # γ of eq. (12)
-    residual: float        # mean |fit residual| on the fit pixels, relative to their mean target
+    depth: np.ndarray
+    """(H, W) float32 z-depth, 0 = invalid"""
+    valid: np.ndarray
+    """(H, W) bool"""
+    scale: float
+    """θ of eq. (12) (nan when no prior was used)"""
+    shift: float
+    """γ of eq. (12)"""
+    residual: float
+    """mean |fit residual| on the fit pixels, relative to their mean target"""
     fit_pixels: int
     used_prior: bool
 

@@ -34,11 +34,16 @@ _IRONBOW = ((0.0, (0.0, 0.0, 0.0)), (0.15, (0.13, 0.0, 0.45)), (0.35, (0.55, 0.0
 class Radiometry:
     """Sequence-wide linear normalisation of counts and an optional linear temperature calibration."""
 
-    lo: float                              # counts at value 0
-    hi: float                              # counts at value 1
-    bits: int = 16                         # bit depth of the source counts
-    kelvin_per_count: float | None = None  # temperature slope (None = uncalibrated)
-    kelvin_offset: float = 0.0             # temperature at 0 counts, K
+    lo: float
+    """counts at value 0"""
+    hi: float
+    """counts at value 1"""
+    bits: int = 16
+    """bit depth of the source counts"""
+    kelvin_per_count: float | None = None
+    """temperature slope (None = uncalibrated)"""
+    kelvin_offset: float = 0.0
+    """temperature at 0 counts, K"""
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.lo) and np.isfinite(self.hi) and self.hi > self.lo):

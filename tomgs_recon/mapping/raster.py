@@ -55,15 +55,24 @@ BACKENDS = ("torch", "cpu", "gsplat")
 class RasterConfig:
     """Rasterizer constants (defaults = gsplat 1.5.3 ``rasterization`` defaults, docs/splatting.md §2-3)."""
 
-    eps2d: float = 0.3            # 2-D low-pass blur added to the projected covariance (px^2), gsplat
-    near_plane: float = 0.01      # cull Gaussians closer than this camera depth, gsplat default
-    far_plane: float = 1e10       # cull Gaussians farther than this, gsplat default
-    radius_sigmas: float = 3.33   # screen radius = ceil(3.33 sigma) per axis, gsplat 1.5.3
-    alpha_max: float = 0.999      # alpha clamp (gsplat 0.999; Inria 3DGS uses 0.99)
-    alpha_min: float = 1.0 / 255.0  # contributions below this alpha are skipped (gsplat, 3DGS)
-    t_min: float = 1e-4           # stop compositing before transmittance drops to <= t_min
-    tile_size: int = 16           # tile edge in pixels (gsplat default 16)
-    fov_clamp: float = 1.3        # Jacobian evaluated with x/z, y/z clamped to 1.3 x half-FoV, gsplat
+    eps2d: float = 0.3
+    """2-D low-pass blur added to the projected covariance (px^2), gsplat"""
+    near_plane: float = 0.01
+    """cull Gaussians closer than this camera depth, gsplat default"""
+    far_plane: float = 1e10
+    """cull Gaussians farther than this, gsplat default"""
+    radius_sigmas: float = 3.33
+    """screen radius = ceil(3.33 sigma) per axis, gsplat 1.5.3"""
+    alpha_max: float = 0.999
+    """alpha clamp (gsplat 0.999; Inria 3DGS uses 0.99)"""
+    alpha_min: float = 1.0 / 255.0
+    """contributions below this alpha are skipped (gsplat, 3DGS)"""
+    t_min: float = 1e-4
+    """stop compositing before transmittance drops to <= t_min"""
+    tile_size: int = 16
+    """tile edge in pixels (gsplat default 16)"""
+    fov_clamp: float = 1.3
+    """Jacobian evaluated with x/z, y/z clamped to 1.3 x half-FoV, gsplat"""
 
 
 class AbsGradBuffer:
@@ -86,12 +95,18 @@ class AbsGradBuffer:
 class RenderOutput:
     """Result of :func:`rasterize` (all image tensors ``[H, W]``, per-Gaussian tensors ``[N, ...]``)."""
 
-    gray: torch.Tensor        # rendered gray value, background ``bg`` blended by transmittance
-    depth: torch.Tensor       # expected z-depth sum(w z)/sum(w); 0 where nothing contributes
-    alpha: torch.Tensor       # accumulated opacity 1 - T
-    depth_acc: torch.Tensor   # accumulated depth sum(w z) (gsplat "D")
-    means2d: torch.Tensor     # [N,2] projected means (OpenCV pixels); .grad after backward
-    radii: torch.Tensor       # [N] int32 screen radius in px (max over axes); 0 = culled
+    gray: torch.Tensor
+    """rendered gray value, background ``bg`` blended by transmittance"""
+    depth: torch.Tensor
+    """expected z-depth sum(w z)/sum(w); 0 where nothing contributes"""
+    alpha: torch.Tensor
+    """accumulated opacity 1 - T"""
+    depth_acc: torch.Tensor
+    """accumulated depth sum(w z) (gsplat 'D')"""
+    means2d: torch.Tensor
+    """[N,2] projected means (OpenCV pixels); .grad after backward"""
+    radii: torch.Tensor
+    """[N] int32 screen radius in px (max over axes); 0 = culled"""
     backend: str = "torch"
     _absgrad: AbsGradBuffer | Callable[[], torch.Tensor] | None = field(default=None, repr=False)
 
@@ -118,12 +133,18 @@ class RenderOutput:
 class Projection:
     """EWA-projected Gaussians (torch, differentiable except the integer/bool fields)."""
 
-    means2d: torch.Tensor   # [N,2] pixel coordinates (OpenCV centres)
-    conics: torch.Tensor    # [N,3] inverse 2-D covariance (a, b, c): [[a, b], [b, c]]
-    depths: torch.Tensor    # [N] camera z of the mean
-    cov2d: torch.Tensor     # [N,3] blurred 2-D covariance (xx, xy, yy)
-    radius_xy: torch.Tensor  # [N,2] int64 per-axis screen radius; 0 where culled
-    valid: torch.Tensor     # [N] bool, not culled
+    means2d: torch.Tensor
+    """[N,2] pixel coordinates (OpenCV centres)"""
+    conics: torch.Tensor
+    """[N,3] inverse 2-D covariance (a, b, c): [[a, b], [b, c]]"""
+    depths: torch.Tensor
+    """[N] camera z of the mean"""
+    cov2d: torch.Tensor
+    """[N,3] blurred 2-D covariance (xx, xy, yy)"""
+    radius_xy: torch.Tensor
+    """[N,2] int64 per-axis screen radius; 0 where culled"""
+    valid: torch.Tensor
+    """[N] bool, not culled"""
 
 
 def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:

@@ -39,17 +39,28 @@ from tomgs_recon.mapping.strategy_ops import (Optimizers, Params, append_rows, d
 class StrategyConfig:
     """AbsGS / MonoGS densification and pruning parameters."""
 
-    grad_threshold: float = 0.0002      # clone: mean signed 2-D grad (NDC) (AbsGS densify_grad_threshold)
-    absgrad_threshold: float = 0.0004   # split: mean abs 2-D grad (NDC) (AbsGS densify_grad_abs_threshold)
-    percent_dense: float = 0.01         # clone/split boundary × extent (3DGS/MonoGS 0.01; AbsGS 0.001)
-    min_opacity: float = 0.05           # prune below (project value; AbsGS 0.005, MonoGS 0.7)
-    max_screen_radius: float = 20.0     # prune if max 2-D radius > 20 px (AbsGS/MonoGS size_threshold)
-    max_world_scale: float = 0.1        # prune if max scale > 0.1 × extent (AbsGS/MonoGS)
-    split_n: int = 2                    # AbsGS N=2
-    split_scale_div: float = 1.6        # 0.8·N (3DGS)
-    min_observations: int = 3           # MonoGS: remove if fewer than 3 window keyframes observe it
-    newest_keyframes: int = 3           # ... and it was created by one of the 3 newest keyframes
-    max_gaussians: int = 300_000        # hard cap (bounded memory; MonoGS #7/#31, gsplat #488)
+    grad_threshold: float = 0.0002
+    """clone: mean signed 2-D grad (NDC) (AbsGS densify_grad_threshold)"""
+    absgrad_threshold: float = 0.0004
+    """split: mean abs 2-D grad (NDC) (AbsGS densify_grad_abs_threshold)"""
+    percent_dense: float = 0.01
+    """clone/split boundary × extent (3DGS/MonoGS 0.01; AbsGS 0.001)"""
+    min_opacity: float = 0.05
+    """prune below (project value; AbsGS 0.005, MonoGS 0.7)"""
+    max_screen_radius: float = 20.0
+    """prune if max 2-D radius > 20 px (AbsGS/MonoGS size_threshold)"""
+    max_world_scale: float = 0.1
+    """prune if max scale > 0.1 × extent (AbsGS/MonoGS)"""
+    split_n: int = 2
+    """AbsGS N=2"""
+    split_scale_div: float = 1.6
+    """0.8·N (3DGS)"""
+    min_observations: int = 3
+    """MonoGS: remove if fewer than 3 window keyframes observe it"""
+    newest_keyframes: int = 3
+    """... and it was created by one of the 3 newest keyframes"""
+    max_gaussians: int = 300_000
+    """hard cap (bounded memory; MonoGS #7/#31, gsplat #488)"""
 
 
 def make_optimizer(model: GaussianModel, lrs: dict[str, float]) -> torch.optim.Adam:

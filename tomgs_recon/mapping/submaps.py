@@ -34,16 +34,23 @@ import numpy as np
 class SubmapConfig:
     """``tomgs map --submaps``: how the keyframes are split (see module docstring)."""
 
-    count: str = "1"          # 1 = one map (no submaps), N submaps, or auto (the rule below)
-    max_keyframes: int = 60   # auto: ceil(mapping keyframes / 60) submaps (each holds its views in
-    #   memory while it maps; 60 keyframes + support views at 320x256 is a few hundred MB)
-    min_keyframes: int = 2    # fewest owned keyframes per submap: N is capped at keyframes // 2
-    overlap: int = 3          # margin: neighbouring keyframes joined on each side along the trajectory
-    covis_min: float = 0.3    # margin: another keyframe (a revisit) joins when this fraction of its
-    #   depth samples lies in view of one of the submap's owned keyframes
-    depth_ratio: float = 2.0  # "in view": in front, inside the image, at most this x the viewing
-    #   keyframe's median depth (farther surfaces are resolved too coarsely to count)
-    sample_step: int = 16     # depth samples for covisibility: one per 16 x 16 px cell
+    count: str = "1"
+    """1 = one map (no submaps), N submaps, or auto (the rule below)"""
+    max_keyframes: int = 60
+    """auto: ceil(mapping keyframes / 60) submaps (each holds its views in memory while it maps; 60
+    keyframes + support views at 320x256 is a few hundred MB)"""
+    min_keyframes: int = 2
+    """fewest owned keyframes per submap: N is capped at keyframes // 2"""
+    overlap: int = 3
+    """margin: neighbouring keyframes joined on each side along the trajectory"""
+    covis_min: float = 0.3
+    """margin: another keyframe (a revisit) joins when this fraction of its depth samples lies in view of
+    one of the submap's owned keyframes"""
+    depth_ratio: float = 2.0
+    """'in view': in front, inside the image, at most this x the viewing keyframe's median depth (farther
+    surfaces are resolved too coarsely to count)"""
+    sample_step: int = 16
+    """depth samples for covisibility: one per 16 x 16 px cell"""
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first option (as its flag) with an invalid value."""
@@ -72,8 +79,10 @@ class Submap:
     """One chunk: indices into the K mapping keyframes (time order)."""
 
     index: int
-    owned: np.ndarray   # int [n_owned] keyframes this submap owns (contiguous along the trajectory)
-    views: np.ndarray   # int [n_views] sorted: owned + the overlap margin
+    owned: np.ndarray
+    """int [n_owned] keyframes this submap owns (contiguous along the trajectory)"""
+    views: np.ndarray
+    """int [n_views] sorted: owned + the overlap margin"""
 
 
 def submap_count(spec: str, n_keyframes: int, cfg: SubmapConfig) -> int:

@@ -15,8 +15,10 @@ import numpy as np
 
 @dataclass
 class VertexSampling:
-    depth_rel_tol: float = 0.03   # |z_vertex - z_rendered| <= this x z_rendered counts as visible
-    min_alpha: float = 0.7        # rendered opacity needed at the sample (as the TSDF's depth mask)
+    depth_rel_tol: float = 0.03
+    """|z_vertex - z_rendered| <= this x z_rendered counts as visible"""
+    min_alpha: float = 0.7
+    """rendered opacity needed at the sample (as the TSDF's depth mask)"""
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:

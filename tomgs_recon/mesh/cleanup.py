@@ -10,9 +10,12 @@ from tomgs_recon.mesh.tsdf import Mesh
 
 @dataclass
 class CleanupConfig:
-    min_component_percent: float = 5.0   # drop components whose diameter < this % of the bbox diagonal
-    min_component_faces: int = 50        # and components with fewer faces (2DGS keeps >= 50)
-    target_faces: int = 200_000          # quadric edge-collapse decimation target (0 = off)
+    min_component_percent: float = 5.0
+    """drop components whose diameter < this % of the bbox diagonal"""
+    min_component_faces: int = 50
+    """and components with fewer faces (2DGS keeps >= 50)"""
+    target_faces: int = 200_000
+    """quadric edge-collapse decimation target (0 = off)"""
 
 
 def _to_ms(mesh: Mesh):

@@ -12,16 +12,22 @@ import numpy as np
 
 @dataclass
 class TSDFConfig:
-    voxel: float | None = None      # voxel size; None = scene extent / 192
-    trunc_voxels: float = 5.0       # sdf_trunc = trunc_voxels * voxel (2DGS: 5)
-    depth_trunc: float | None = None  # max depth integrated; None = 99th percentile of valid depth x 1.05
+    voxel: float | None = None
+    """voxel size; None = scene extent / 192"""
+    trunc_voxels: float = 5.0
+    """sdf_trunc = trunc_voxels * voxel (2DGS: 5)"""
+    depth_trunc: float | None = None
+    """max depth integrated; None = 99th percentile of valid depth x 1.05"""
 
 
 @dataclass
 class Mesh:
-    vertices: np.ndarray  # (V, 3) float64
-    faces: np.ndarray     # (F, 3) int32
-    colors: np.ndarray | None = None  # (V, 3) float in [0, 1]
+    vertices: np.ndarray
+    """(V, 3) float64"""
+    faces: np.ndarray
+    """(F, 3) int32"""
+    colors: np.ndarray | None = None
+    """(V, 3) float in [0, 1]"""
 
 
 def auto_voxel(depths: list[np.ndarray], T_cw: np.ndarray, K: np.ndarray, divisions: int = 192) -> float:

@@ -44,22 +44,26 @@ class Material:
     lines: tuple[float, float, float] = (0.0, 0.0, 0.0)
     line_width: float = 0.02
     line_dk: float = 0.0
-    band_height: float = 0.0     # skirting band: local z below this height (m) ...
-    band_dk: float = 0.0         # ... is this much warmer (K; negative = cooler)
+    band_height: float = 0.0
+    """skirting band: local z below this height (m) ..."""
+    band_dk: float = 0.0
+    """... is this much warmer (K; negative = cooler)"""
 
 
 @dataclass(frozen=True)
 class Box:
     centre: tuple[float, float, float]
     half: tuple[float, float, float]
-    yaw: float          # rotation about world z, radians
+    yaw: float
+    """rotation about world z, radians"""
     material: int
 
 
 @dataclass(frozen=True)
 class Cylinder:
     centre: tuple[float, float, float]
-    axis: int           # 0, 1, 2 = world x, y, z
+    axis: int
+    """0, 1, 2 = world x, y, z"""
     radius: float
     half_len: float
     material: int

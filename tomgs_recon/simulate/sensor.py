@@ -45,20 +45,35 @@ class SensorConfig:
     """
 
     counts_per_kelvin: float = 18.0
+    """radiometric gain: counts per kelvin of scene temperature"""
     offset_counts: float = 7000.0
-    psf_sigma_px: float = 0.7          # at 320 px width; scales with the width
+    """counts at the scene's reference temperature"""
+    psf_sigma_px: float = 0.7
+    """at 320 px width; scales with the width"""
     pixel_gain_sigma: float = 0.012
+    """fixed per-pixel gain spread (fraction)"""
     pixel_offset_sigma: float = 1.5
+    """fixed per-pixel offset spread (counts)"""
     column_sigma: float = 2.0
-    row_noise_sigma: float = 0.26      # counts, one value per row and frame
-    temporal_sigma: float = 0.86       # counts, white per pixel and frame
-    vignette_gain: float = 0.08        # fractional signal loss at the corners
-    vignette_offset: float = 35.0      # counts of the housing bowl at the corners
-    drift_rate: float = 12.0           # counts per second of global offset drift
-    drift_smooth_amp: float = 15.0     # counts of spatially smooth drift (grows between FFCs)
+    """fixed per-column offset spread (counts; the stripes of uncooled cores)"""
+    row_noise_sigma: float = 0.26
+    """counts, one value per row and frame"""
+    temporal_sigma: float = 0.86
+    """counts, white per pixel and frame"""
+    vignette_gain: float = 0.08
+    """fractional signal loss at the corners"""
+    vignette_offset: float = 35.0
+    """counts of the housing bowl at the corners"""
+    drift_rate: float = 12.0
+    """counts per second of global offset drift"""
+    drift_smooth_amp: float = 15.0
+    """counts of spatially smooth drift (grows between FFCs)"""
     ffc_interval_s: float = 3.0
+    """seconds between flat-field corrections (frozen-frame bursts)"""
     ffc_first_s: float = 1.0
-    ffc_frames: tuple[int, int] = (8, 13)  # min, max frozen frames per FFC burst
+    """time of the first flat-field correction (s)"""
+    ffc_frames: tuple[int, int] = (8, 13)
+    """min, max frozen frames per FFC burst"""
 
     @property
     def netd_mk(self) -> float:
@@ -181,13 +196,20 @@ class PriorConfig:
     slowly between frames. Defaults are chosen so an affine fit explains > 95 % of the variance.
     """
 
-    blur_frac: float = 0.01          # Gaussian blur sigma as a fraction of the image width
-    lowfreq_amp: float = 0.05        # relative amplitude of the smooth multiplicative shape error
-    noise_frac: float = 0.005        # correlated noise, fraction of the frame's median disparity
-    noise_blur_px: float = 2.0       # correlation length of that noise (networks output smooth maps)
+    blur_frac: float = 0.01
+    """Gaussian blur sigma as a fraction of the image width"""
+    lowfreq_amp: float = 0.05
+    """relative amplitude of the smooth multiplicative shape error"""
+    noise_frac: float = 0.005
+    """correlated noise, fraction of the frame's median disparity"""
+    noise_blur_px: float = 2.0
+    """correlation length of that noise (networks output smooth maps)"""
     scale_range: tuple[float, float] = (2.0, 6.0)
-    scale_walk: float = 0.15         # log-scale wander over the sequence (std)
-    shift_frac: tuple[float, float] = (0.05, 0.3)   # shift as a fraction of scaled median disp
+    """range of the prior's unknown scale (drawn per sequence)"""
+    scale_walk: float = 0.15
+    """log-scale wander over the sequence (std)"""
+    shift_frac: tuple[float, float] = (0.05, 0.3)
+    """shift as a fraction of scaled median disp"""
 
 
 def _walk(rng: np.random.Generator, n: int, smooth: float = 15.0) -> np.ndarray:

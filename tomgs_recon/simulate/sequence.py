@@ -33,25 +33,43 @@ DEFAULT_DISTORTION = (-0.12, 0.05, 0.0008, -0.0005)
 class SimConfig:
     """What to simulate. Defaults: a 640x512 30 Hz room walk (Boson/A65-class sensor size)."""
 
-    scene: str = "room"               # one of scene.SCENES
-    motion: str = "smooth"            # one of trajectory.MOTIONS (smooth | aggressive | pan | drive | revisit | loop)
+    scene: str = "room"
+    """one of scene.SCENES"""
+    motion: str = "smooth"
+    """one of trajectory.MOTIONS (smooth | aggressive | pan | drive | revisit | loop)"""
     frames: int = 240
+    """number of frames"""
     width: int = 640
+    """image width (px)"""
     height: int = 512
+    """image height (px)"""
     fps: float = 30.0
+    """frame rate (Hz)"""
     seed: int = 0
-    ffc: bool = False                 # bursts of frozen frames (flat-field correction)
-    distortion: bool = False          # render through radtan distortion (DEFAULT_DISTORTION)
-    hfov_deg: float = 76.0            # horizontal field of view (Boson 640 with 4.9 mm lens ~ 75 deg)
-    t0: float = 0.0                   # timestamp of the first frame, seconds
-    time_jitter: float = 0.0002       # s, uniform jitter of the frame times (strictly increasing)
-    keep_temperature: bool = False    # also return the noise-free temperature images
-    moving_object: bool = False       # a warm box crossing the view on its own path (passing car)
-    blank: tuple[int, int] = (0, 0)   # (first frame, count): lens covered, a uniform 22 degC scene
-                                      # seen through the sensor (noise and fixed pattern remain)
-    workers: int = 0                  # render threads (0 = min(2, CPUs)); output does not depend on it
+    """random seed (output bit-identical per seed)"""
+    ffc: bool = False
+    """bursts of frozen frames (flat-field correction)"""
+    distortion: bool = False
+    """render through radtan distortion (DEFAULT_DISTORTION)"""
+    hfov_deg: float = 76.0
+    """horizontal field of view (Boson 640 with 4.9 mm lens ~ 75 deg)"""
+    t0: float = 0.0
+    """timestamp of the first frame, seconds"""
+    time_jitter: float = 0.0002
+    """s, uniform jitter of the frame times (strictly increasing)"""
+    keep_temperature: bool = False
+    """also return the noise-free temperature images"""
+    moving_object: bool = False
+    """a warm box crossing the view on its own path (passing car)"""
+    blank: tuple[int, int] = (0, 0)
+    """(first frame, count): lens covered, a uniform 22 degC scene seen through the sensor (noise and fixed
+    pattern remain)"""
+    workers: int = 0
+    """render threads (0 = min(2, CPUs)); output does not depend on it"""
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    """the simulated sensor (noise, fixed pattern, drift, FFC)"""
     prior: PriorConfig = field(default_factory=PriorConfig)
+    """the simulated monocular depth prior"""
 
     def validate(self) -> None:
         if self.scene not in SCENES:
@@ -96,8 +114,10 @@ class SimSequence:
     frozen: np.ndarray
     distortion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     temperature: np.ndarray | None = None
-    prior_scale: np.ndarray | None = None       # per-frame affine (scale) actually applied
-    ffc_events: list[tuple[int, int]] = field(default_factory=list)  # [first, last] frozen frame
+    prior_scale: np.ndarray | None = None
+    """per-frame affine (scale) actually applied"""
+    ffc_events: list[tuple[int, int]] = field(default_factory=list)
+    """[first, last] frozen frame"""
     scene: Scene | None = None
     figures: dict = field(default_factory=dict)
 

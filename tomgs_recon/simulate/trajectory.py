@@ -30,12 +30,18 @@ MOTIONS = ("smooth", "aggressive", "pan", "drive", "revisit", "loop")
 class MotionProfile:
     """Speeds of a path. Defaults give ~0.5 m/s and ~30 deg/s pans (smooth)."""
 
-    speed_scale: float       # multiplies the translation frequencies
-    yaw_amp: float           # rad, amplitude of the panning
-    yaw_freq: float          # rad/s
-    shake_rot_deg: float     # amplitude of high-frequency rotational shake
-    shake_trans_m: float     # amplitude of high-frequency translational shake
-    corridor_speed: float    # m/s forward speed in the corridor
+    speed_scale: float
+    """multiplies the translation frequencies"""
+    yaw_amp: float
+    """rad, amplitude of the panning"""
+    yaw_freq: float
+    """rad/s"""
+    shake_rot_deg: float
+    """amplitude of high-frequency rotational shake"""
+    shake_trans_m: float
+    """amplitude of high-frequency translational shake"""
+    corridor_speed: float
+    """m/s forward speed in the corridor"""
 
 
 PROFILES = {

@@ -51,16 +51,25 @@ PATH_OPTIONS = {
 
 @dataclass
 class BatchConfig:
-    ray: str = "auto"                # auto: Ray when installed, else one by one | on: require Ray | off
-    ray_address: str | None = None   # Ray cluster to join; default $RAY_ADDRESS, else a private local Ray
-    workers: int | None = None       # recordings at once; default locally cores // cpus_per_task, on a cluster no cap
-    cpus_per_task: int = CPUS_PER_TASK  # CPUs each recording reserves on Ray (and its OMP_NUM_THREADS)
-    retries: int = 0                 # Ray reruns of a recording whose worker died (0: report it; rerun the batch)
-    summary: str | None = None       # summary JSON; default <LIST without suffix>.summary.json beside LIST
-    overwrite: bool = False          # replace a summary path that tomgs did not write
-    force: bool = False              # redo every stage of every recording
-    options: dict = field(default_factory=dict)  # options for every recording, normalised
-    #   (tomgs_formats.batchlist.normalise_options); a list entry's own options win
+    ray: str = "auto"
+    """auto: Ray when installed, else one by one | on: require Ray | off"""
+    ray_address: str | None = None
+    """Ray cluster to join; default $RAY_ADDRESS, else a private local Ray"""
+    workers: int | None = None
+    """recordings at once; default locally cores // cpus_per_task, on a cluster no cap"""
+    cpus_per_task: int = CPUS_PER_TASK
+    """CPUs each recording reserves on Ray (and its OMP_NUM_THREADS)"""
+    retries: int = 0
+    """Ray reruns of a recording whose worker died (0: report it; rerun the batch)"""
+    summary: str | None = None
+    """summary JSON; default <LIST without suffix>.summary.json beside LIST"""
+    overwrite: bool = False
+    """replace a summary path that tomgs did not write"""
+    force: bool = False
+    """redo every stage of every recording"""
+    options: dict = field(default_factory=dict)
+    """options for every recording, normalised (tomgs_formats.batchlist.normalise_options); a list entry's
+    own options win"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""
@@ -76,16 +85,19 @@ class RecordingJob:
 
     input: str
     workspace: str
-    overrides: dict                 # stage -> {config field: value}, as PipelineConfig.overrides
+    overrides: dict
+    """stage -> {config field: value}, as PipelineConfig.overrides"""
     mesh: bool = False
     depth_model: str = "auto"
     force: bool = False
-    source: str = ""                # LIST:LINE
+    source: str = ""
+    """LIST:LINE"""
 
 
 @dataclass
 class BatchReport:
-    rows: list[dict]                # one summary record per recording, in list order
+    rows: list[dict]
+    """one summary record per recording, in list order"""
     summary_path: Path
     engine: str
 

@@ -43,18 +43,30 @@ from tomgs_recon.stages.progress import progress_bar
 
 @dataclass
 class DepthConfig:
-    model: str = "depth-anything-v2"   # the paper fuses a pretrained mono-depth net (Depth Anything named)
-    weights: str | None = None         # HF model folder / Metric3D checkpoint; None: HF cache
-    code_dir: str | None = None        # Metric3D only: local clone holding hubconf.py
-    from_dir: str | None = None        # external only: folder of maps
-    prior_kind: str | None = None      # external only: depth | disparity (or DIR/meta.json)
-    scale: float | None = None         # external 16-bit PNG: value = stored / scale
-    metric: bool | None = None         # external only: values in metres (default: DIR/meta.json, else no)
-    device: str = "cpu"                # cpu | cuda
-    batch: int = 4                     # frames per network call
-    input_size: int | None = None      # transformers: processor target size (DA-V2 518); None = model's own
-    preview: bool = True               # colour-mapped NNNNNN.png beside every map
-    resize_priors: bool = False        # external only: also stretch maps of another aspect ratio
+    model: str = "depth-anything-v2"
+    """the paper fuses a pretrained mono-depth net (Depth Anything named)"""
+    weights: str | None = None
+    """HF model folder / Metric3D checkpoint; None: HF cache"""
+    code_dir: str | None = None
+    """Metric3D only: local clone holding hubconf.py"""
+    from_dir: str | None = None
+    """external only: folder of maps"""
+    prior_kind: str | None = None
+    """external only: depth | disparity (or DIR/meta.json)"""
+    scale: float | None = None
+    """external 16-bit PNG: value = stored / scale"""
+    metric: bool | None = None
+    """external only: values in metres (default: DIR/meta.json, else no)"""
+    device: str = "cpu"
+    """cpu | cuda"""
+    batch: int = 4
+    """frames per network call"""
+    input_size: int | None = None
+    """transformers: processor target size (DA-V2 518); None = model's own"""
+    preview: bool = True
+    """colour-mapped NNNNNN.png beside every map"""
+    resize_priors: bool = False
+    """external only: also stretch maps of another aspect ratio"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

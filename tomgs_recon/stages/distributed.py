@@ -53,14 +53,21 @@ LOCAL_OBJECT_STORE_MB = 256  # local Ray's shared-memory store: tasks pass only 
 class TaskOutcome:
     """What became of one item."""
 
-    index: int                 # position in ``items``
+    index: int
+    """position in ``items``"""
     ok: bool
-    value: Any = None          # ``fn(item)`` when ``ok``
-    error: str | None = None   # one line when not ``ok``
-    error_type: str | None = None  # the exception's class name, or "WorkerDied" / "Cancelled"
-    seconds: float = 0.0       # wall time of ``fn`` (for a dead worker: since the item was started)
-    engine: str = "local"      # "ray" or "local" (one by one in the calling process)
-    host: str = ""             # host name and pid that ran it
+    value: Any = None
+    """``fn(item)`` when ``ok``"""
+    error: str | None = None
+    """one line when not ``ok``"""
+    error_type: str | None = None
+    """the exception's class name, or 'WorkerDied' / 'Cancelled'"""
+    seconds: float = 0.0
+    """wall time of ``fn`` (for a dead worker: since the item was started)"""
+    engine: str = "local"
+    """'ray' or 'local' (one by one in the calling process)"""
+    host: str = ""
+    """host name and pid that ran it"""
     pid: int | None = None
 
 
@@ -169,10 +176,13 @@ class Engine:
     """Where :func:`run_tasks` runs its items (what it resolved from its arguments)."""
 
     use_ray: bool
-    address: str | None      # Ray cluster address; None: a private local Ray (or no Ray)
-    workers: int | None      # items in flight; None: as many as the cluster schedules
+    address: str | None
+    """Ray cluster address; None: a private local Ray (or no Ray)"""
+    workers: int | None
+    """items in flight; None: as many as the cluster schedules"""
     cpus_per_task: int
-    description: str         # one line for messages and summaries
+    description: str
+    """one line for messages and summaries"""
 
 
 def _cpus(n: int) -> str:

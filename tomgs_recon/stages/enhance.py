@@ -46,20 +46,34 @@ from tomgs_recon.stages.progress import progress_bar
 
 @dataclass
 class EnhanceConfig:
-    method: str = "fieldscale"   # fieldscale | shin | clahe | minmax | percentile | fixed
-    t_les: float = 100.0         # Fieldscale T_LES; paper 100 (reference code default 400)
-    iterations: int = 7          # Fieldscale message passing rounds (reference 7)
-    gamma: float = 1.5           # Fieldscale gamma (reference 1.5)
-    clahe: bool = True           # Fieldscale CLAHE 2.0/8x8; on as in the paper reproduction
-    reference: bool = False      # reproduce the published Fieldscale code (its quirks) exactly
-    per_frame: bool = False      # disable the sequence-mode field EMA (0.1 new / 0.9 previous)
-    window: int = 3              # Shin window (frames), ThermalMonoDepth default 3
-    three_channel: bool = False  # replicate gray into 3 channels
-    report: bool = False         # write report.json + contact sheet comparing all methods
-    report_frames: int = 60      # contiguous frames (from the middle) the report compares on
-    sheet_columns: int = 4       # frames shown per method in the contact sheet
-    nuc: bool = True             # scene-based removal of residual fixed-pattern noise (nuc.py)
-    nuc_sigma: float = 4.0       # px, high-pass scale of the pattern estimate
+    method: str = "fieldscale"
+    """fieldscale | shin | clahe | minmax | percentile | fixed"""
+    t_les: float = 100.0
+    """Fieldscale T_LES; paper 100 (reference code default 400)"""
+    iterations: int = 7
+    """Fieldscale message passing rounds (reference 7)"""
+    gamma: float = 1.5
+    """Fieldscale gamma (reference 1.5)"""
+    clahe: bool = True
+    """Fieldscale CLAHE 2.0/8x8; on as in the paper reproduction"""
+    reference: bool = False
+    """reproduce the published Fieldscale code (its quirks) exactly"""
+    per_frame: bool = False
+    """disable the sequence-mode field EMA (0.1 new / 0.9 previous)"""
+    window: int = 3
+    """Shin window (frames), ThermalMonoDepth default 3"""
+    three_channel: bool = False
+    """replicate gray into 3 channels"""
+    report: bool = False
+    """write report.json + contact sheet comparing all methods"""
+    report_frames: int = 60
+    """contiguous frames (from the middle) the report compares on"""
+    sheet_columns: int = 4
+    """frames shown per method in the contact sheet"""
+    nuc: bool = True
+    """scene-based removal of residual fixed-pattern noise (nuc.py)"""
+    nuc_sigma: float = 4.0
+    """px, high-pass scale of the pattern estimate"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

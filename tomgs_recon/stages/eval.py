@@ -42,13 +42,20 @@ from tomgs_recon.stages import checks
 
 @dataclass
 class EvalConfig:
-    gt: str | None = None            # ground-truth file; default WS/groundtruth.txt when present
-    gt_format: str = "auto"          # tum | kitti | euroc | auto
-    align: str = "sim3"              # Sim(3) Umeyama, the monocular protocol (evo -as)
-    max_time_diff: float = 0.02      # s, association tolerance of estimate and ground truth
-    lpips: bool = True               # compute LPIPS when its weights are present locally
-    sheet_frames: int = 6            # rows of the contact sheet
-    gt_temperature: str | None = None  # folder of ground-truth temperature images (kelvin .npy per frame)
+    gt: str | None = None
+    """ground-truth file; default WS/groundtruth.txt when present"""
+    gt_format: str = "auto"
+    """tum | kitti | euroc | auto"""
+    align: str = "sim3"
+    """Sim(3) Umeyama, the monocular protocol (evo -as)"""
+    max_time_diff: float = 0.02
+    """s, association tolerance of estimate and ground truth"""
+    lpips: bool = True
+    """compute LPIPS when its weights are present locally"""
+    sheet_frames: int = 6
+    """rows of the contact sheet"""
+    gt_temperature: str | None = None
+    """folder of ground-truth temperature images (kelvin .npy per frame)"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

@@ -40,15 +40,24 @@ EXPORT_KINDS = ("colmap", "ply", "traj")
 
 @dataclass
 class ExportConfig:
-    kind: str                      # colmap | ply | traj
+    kind: str
+    """colmap | ply | traj"""
     out: str
-    layout: str = "dc"             # ply: dc (SH degree 0, 14 floats + extras) | full (62-float graphdeco)
-    colormap: str = "gray"         # ply: colour of the map's value (gray | inferno | ironbow | magma | ...)
-    traj_format: str = "tum"       # traj: tum | kitti
-    max_points: int = 100_000      # colmap: cap on exported 3D points
-    min_opacity: float = 0.5       # colmap: Gaussians below this opacity are not exported as points
-    include_frozen: bool = False   # colmap: also export flat-field (repeated) frames
-    overwrite: bool = False        # replace an OUT that tomgs did not write (never a workspace)
+    """output path (outside the workspace)"""
+    layout: str = "dc"
+    """ply: dc (SH degree 0, 14 floats + extras) | full (62-float graphdeco)"""
+    colormap: str = "gray"
+    """ply: colour of the map's value (gray | inferno | ironbow | magma | ...)"""
+    traj_format: str = "tum"
+    """traj: tum | kitti"""
+    max_points: int = 100_000
+    """colmap: cap on exported 3D points"""
+    min_opacity: float = 0.5
+    """colmap: Gaussians below this opacity are not exported as points"""
+    include_frozen: bool = False
+    """colmap: also export flat-field (repeated) frames"""
+    overwrite: bool = False
+    """replace an OUT that tomgs did not write (never a workspace)"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

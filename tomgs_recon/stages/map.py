@@ -80,28 +80,42 @@ _log = logging.getLogger("tomgs")
 class MapStageConfig:
     """``tomgs map`` options (mapper defaults documented in :class:`MapConfig`)."""
 
-    use_prior: bool = True        # fill high-error pixels with the aligned prior (eq. 13)
-    support_gap: int = 4          # support views: tracked non-keyframes added so that mapping views
-    #   are at most this many frames apart (photometric only; mapping/keyframes.support_frames; 0 = off)
-    holdout_every: int = HELDOUT_EVERY  # every N-th frame never trains the map: the held-out views that
-    #   render/eval score (stages/common.is_heldout; 0 = train on every keyframe)
-    target: str = "enhanced"      # what the map fits: enhanced (the 8-bit frames; best on the paper's
-    #   protocol, bench/RESULTS.md) | radiometric (the NUC-corrected counts in one sequence-wide
-    #   normalisation: a PLY right on its own; 14/16-bit input only) | auto (radiometric when 16-bit)
-    sensor_field_px: int = 32     # radiometric: cells of one camera-fixed gain/offset field shared by all
-    #   frames (housing offset and shading the high-pass NUC leaves; 0 = none)
-    nuc: bool = True              # radiometric: remove the fixed pattern (as `tomgs enhance`), estimated
-    #   without the held-out frames
-    kelvin_per_count: float | None = None  # linear temperature calibration (e.g. FLIR TLinear 0.01 K/count)
-    kelvin_offset: float = 0.0    # ... kelvin at 0 counts
-    two_point: tuple[float, float, float, float] | None = None  # (counts_a, kelvin_a, counts_b, kelvin_b):
-    #   calibration from two surfaces of known temperature (replaces kelvin_per_count / offset)
+    use_prior: bool = True
+    """fill high-error pixels with the aligned prior (eq. 13)"""
+    support_gap: int = 4
+    """support views: tracked non-keyframes added so that mapping views are at most this many frames apart
+    (photometric only; mapping/keyframes.support_frames; 0 = off)"""
+    holdout_every: int = HELDOUT_EVERY
+    """every N-th frame never trains the map: the held-out views that render/eval score
+    (stages/common.is_heldout; 0 = train on every keyframe)"""
+    target: str = "enhanced"
+    """what the map fits: enhanced (the 8-bit frames; best on the paper's protocol, bench/RESULTS.md) |
+    radiometric (the NUC-corrected counts in one sequence-wide normalisation: a PLY right on its own;
+    14/16-bit input only) | auto (radiometric when 16-bit)"""
+    sensor_field_px: int = 32
+    """radiometric: cells of one camera-fixed gain/offset field shared by all frames (housing offset and
+    shading the high-pass NUC leaves; 0 = none)"""
+    nuc: bool = True
+    """radiometric: remove the fixed pattern (as `tomgs enhance`), estimated without the held-out frames"""
+    kelvin_per_count: float | None = None
+    """linear temperature calibration (e.g. FLIR TLinear 0.01 K/count)"""
+    kelvin_offset: float = 0.0
+    """... kelvin at 0 counts"""
+    two_point: tuple[float, float, float, float] | None = None
+    """(counts_a, kelvin_a, counts_b, kelvin_b): calibration from two surfaces of known temperature
+    (replaces kelvin_per_count / offset)"""
     progress: bool = True
-    ray: bool = False             # --ray: map the submaps as parallel Ray tasks (local, or RAY_ADDRESS / ray_address)
-    ray_address: str | None = None  # --ray-address: a Ray cluster to join (with ray)
+    """show a progress bar"""
+    ray: bool = False
+    """--ray: map the submaps as parallel Ray tasks (local, or RAY_ADDRESS / ray_address)"""
+    ray_address: str | None = None
+    """--ray-address: a Ray cluster to join (with ray)"""
     mapper: MapConfig = field(default_factory=MapConfig)
+    """the mapper (mapping/map_config.py)"""
     proxy: ProxyDepthConfig = field(default_factory=ProxyDepthConfig)
-    submaps: SubmapConfig = field(default_factory=SubmapConfig)  # --submaps auto|N (1 = one map)
+    """proxy depth (eqs. 12-13)"""
+    submaps: SubmapConfig = field(default_factory=SubmapConfig)
+    """--submaps auto|N (1 = one map)"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""
@@ -226,16 +240,21 @@ def _loss_curve_png(path: Path, log: dict) -> None:
 class _Outcome:
     """What the mapping produced, single map or merged submaps, in the shape the writers take."""
 
-    arrays: dict                  # PLY arrays (GaussianModel.to_ply_arrays)
+    arrays: dict
+    """PLY arrays (GaussianModel.to_ply_arrays)"""
     n_gaussians: int
-    used: list[int]               # frame indices of the kept mapping views
+    used: list[int]
+    """frame indices of the kept mapping views"""
     dropped: list[int]
     support_used: list[int]
-    log: dict                     # train log (JSON-able)
-    appearance: np.ndarray | None  # [len(used), 2, gh, gw]
+    log: dict
+    """train log (JSON-able)"""
+    appearance: np.ndarray | None
+    """[len(used), 2, gh, gw]"""
     cell_px: int = 0
     field: np.ndarray | None = None
-    drift: np.ndarray | None = None  # [len(used)]
+    drift: np.ndarray | None = None
+    """[len(used)]"""
 
 
 def _map_single(ws: Workspace, cfg: MapStageConfig, kfs, support, T_all, imgs, proxies, valids, cam,

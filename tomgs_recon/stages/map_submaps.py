@@ -56,17 +56,25 @@ class SubmapTask:
 
     ws_root: str
     index: int
-    count: int                       # submaps in this run (progress label)
-    views: list[int]                 # frame indices in time order: keyframes and support views
-    support: list[bool]              # per view: photometric-only support view
-    T_cw: np.ndarray                 # [V,4,4] fixed poses of the views
+    count: int
+    """submaps in this run (progress label)"""
+    views: list[int]
+    """frame indices in time order: keyframes and support views"""
+    support: list[bool]
+    """per view: photometric-only support view"""
+    T_cw: np.ndarray
+    """[V,4,4] fixed poses of the views"""
     camera: PinholeCamera
     mapper: MapConfig
-    key: str                         # fingerprint: result.npz / checkpoint.npz with another key are stale
-    radiometry: Radiometry | None = None   # radiometric target: the sequence-wide normalisation ...
-    pattern: np.ndarray | None = None      # ... and fixed pattern (None: enhanced frames)
+    key: str
+    """fingerprint: result.npz / checkpoint.npz with another key are stale"""
+    radiometry: Radiometry | None = None
+    """radiometric target: the sequence-wide normalisation ..."""
+    pattern: np.ndarray | None = None
+    """... and fixed pattern (None: enhanced frames)"""
     pixel_mask: np.ndarray | None = None
-    force: bool = False              # map again even if a finished result has this key
+    force: bool = False
+    """map again even if a finished result has this key"""
     progress: bool = True
 
 

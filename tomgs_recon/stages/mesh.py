@@ -31,13 +31,21 @@ from tomgs_recon.stages import checks
 @dataclass
 class MeshConfig:
     tsdf: TSDFConfig = field(default_factory=TSDFConfig)
+    """TSDF fusion"""
     cleanup: CleanupConfig = field(default_factory=CleanupConfig)
-    min_alpha: float = 0.7          # rendered depth is used where the map is this opaque
+    """pymeshlab clean-up and decimation"""
+    min_alpha: float = 0.7
+    """rendered depth is used where the map is this opaque"""
     poisson: bool = False
+    """also a screened-Poisson mesh from the Gaussian centres"""
     poisson_depth: int = 9
+    """octree depth of the Poisson reconstruction"""
     backend: str = "auto"
-    colormap: str = "gray"          # radiometric maps: vertex colour of the map's value (gray | inferno | ironbow | ...)
-    depth_rel_tol: float = 0.03     # radiometric vertex values: a view sees a vertex within this relative depth
+    """rasterizer backend: auto | cpu | torch | gsplat"""
+    colormap: str = "gray"
+    """radiometric maps: vertex colour of the map's value (gray | inferno | ironbow | ...)"""
+    depth_rel_tol: float = 0.03
+    """radiometric vertex values: a view sees a vertex within this relative depth"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

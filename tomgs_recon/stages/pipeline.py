@@ -26,10 +26,15 @@ STAGE_ORDER = ("ingest", "enhance", "depth", "track", "map", "render", "eval", "
 @dataclass
 class PipelineConfig:
     input: str
-    mesh: bool = False                       # also extract a TSDF mesh
-    depth_model: str = "auto"                # auto: `external` from INPUT/prior when present, else none
-    overrides: dict[str, dict] = field(default_factory=dict)  # stage -> {config field: value}
+    """raw input (as for tomgs ingest)"""
+    mesh: bool = False
+    """also extract a TSDF mesh"""
+    depth_model: str = "auto"
+    """auto: `external` from INPUT/prior when present, else none"""
+    overrides: dict[str, dict] = field(default_factory=dict)
+    """stage -> {config field: value}"""
     force: bool = False
+    """redo every stage"""
 
 
 def stage_module(name: str):

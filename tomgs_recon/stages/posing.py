@@ -40,10 +40,14 @@ METHODS = ("auto", "flow", "sfm")
 class PoseSet:
     """Poses of some frames plus sparse structure, ready to be written as ``tracking/``."""
 
-    T_cw: np.ndarray                    # (N, 4, 4), NaN where not posed
-    points_xyz: np.ndarray              # (M, 3)
-    points_gray: np.ndarray             # (M,) uint8
-    observations: list                  # per frame (uv [k,2], point index [k]) or None
+    T_cw: np.ndarray
+    """(N, 4, 4), NaN where not posed"""
+    points_xyz: np.ndarray
+    """(M, 3)"""
+    points_gray: np.ndarray
+    """(M,) uint8"""
+    observations: list
+    """per frame (uv [k,2], point index [k]) or None"""
     figures: dict = field(default_factory=dict)
 
     @property

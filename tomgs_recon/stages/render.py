@@ -54,16 +54,26 @@ RENDER_MARKER = ".tomgs-render.json"  # marks a --out folder that tomgs render w
 
 @dataclass
 class RenderConfig:
-    every: int = 5                 # held-out protocol: every 5th non-mapping frame (MonoGS eval)
-    poses: str | None = None       # TUM file or COLMAP model dir to render instead
-    out: str | None = None         # output folder for --poses renders (default WS/renders_custom)
-    video: bool = False            # MP4 flythrough along the full trajectory
+    every: int = 5
+    """held-out protocol: every 5th non-mapping frame (MonoGS eval)"""
+    poses: str | None = None
+    """TUM file or COLMAP model dir to render instead"""
+    out: str | None = None
+    """output folder for --poses renders (default WS/renders_custom)"""
+    video: bool = False
+    """MP4 flythrough along the full trajectory"""
     video_fps: float = 15.0
-    overwrite: bool = False        # --out: replace a folder that tomgs did not write (never a workspace)
-    backend: str = "auto"          # rasterizer backend: auto | cpu | torch | gsplat
-    bg: float = 0.0                # background gray
-    appearance: bool = True        # held-out renders with the keyframe appearance interpolated in time
-    colormap: str = "inferno"      # radiometric previews: gray | inferno | ironbow | magma | plasma | viridis | turbo
+    """frame rate of the flythrough video"""
+    overwrite: bool = False
+    """--out: replace a folder that tomgs did not write (never a workspace)"""
+    backend: str = "auto"
+    """rasterizer backend: auto | cpu | torch | gsplat"""
+    bg: float = 0.0
+    """background gray"""
+    appearance: bool = True
+    """held-out renders with the keyframe appearance interpolated in time"""
+    colormap: str = "inferno"
+    """radiometric previews: gray | inferno | ironbow | magma | plasma | viridis | turbo"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

@@ -47,11 +47,17 @@ class SimulateConfig:
     """Stage options on top of :class:`SimConfig` (file formats, what to write)."""
 
     sim: SimConfig = field(default_factory=SimConfig)
-    prior_format: str = "npy"        # "npy" float32 or "png16" (value = png / scale, see meta.json)
-    depth_every: int = 1             # write GT depth for every k-th frame (1 = all); keeps samples small
-    depth_preview: bool = False      # colour PNG beside each depth .npy
-    temperature: bool = False        # write per-pixel ground-truth temperature (kelvin, float32 .npy)
-    command: str = ""                # the command line, recorded in README.md
+    """what to simulate"""
+    prior_format: str = "npy"
+    """'npy' float32 or 'png16' (value = png / scale, see meta.json)"""
+    depth_every: int = 1
+    """write GT depth for every k-th frame (1 = all); keeps samples small"""
+    depth_preview: bool = False
+    """colour PNG beside each depth .npy"""
+    temperature: bool = False
+    """write per-pixel ground-truth temperature (kelvin, float32 .npy)"""
+    command: str = ""
+    """the command line, recorded in README.md"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

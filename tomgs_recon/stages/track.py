@@ -55,18 +55,29 @@ class TrackConfig:
     """``tomgs track`` options; the algorithm's parameters (operator, weights, device, use_prior, ...)
     are in ``tracker``."""
 
-    point_stride: int = 4             # subsample keyframe depth every N pixels for points3D
-    text: bool = False                # COLMAP text instead of binary
-    tracking_image: str = "local"     # local (normalised raw counts) | enhanced (the 8-bit enhanced frames)
-    nuc: bool = True                  # scene-based fixed-pattern removal of the raw frames (as enhance)
+    point_stride: int = 4
+    """subsample keyframe depth every N pixels for points3D"""
+    text: bool = False
+    """COLMAP text instead of binary"""
+    tracking_image: str = "local"
+    """local (normalised raw counts) | enhanced (the 8-bit enhanced frames)"""
+    nuc: bool = True
+    """scene-based fixed-pattern removal of the raw frames (as enhance)"""
     local_image: TrackingImageConfig = field(default_factory=TrackingImageConfig)
+    """the tracker's own locally normalised image of the raw counts"""
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
-    method: str = "auto"              # auto (sfm for photo sets, else flow; sfm when flow loses many
-    #   frames) | flow | sfm (pycolmap on the enhanced frames); stages/posing.py
-    from_colmap: str | None = None    # import poses from this COLMAP model folder instead of tracking
-    from_tum: str | None = None       # import poses from this TUM file (matched by timestamp)
+    """the flow tracker (TIO: frontend, backend, DSO, filler)"""
+    method: str = "auto"
+    """auto (sfm for photo sets, else flow; sfm when flow loses many frames) | flow | sfm (pycolmap on the
+    enhanced frames); stages/posing.py"""
+    from_colmap: str | None = None
+    """import poses from this COLMAP model folder instead of tracking"""
+    from_tum: str | None = None
+    """import poses from this TUM file (matched by timestamp)"""
     sfm: SfmConfig = field(default_factory=SfmConfig)
-    choice: MethodChoice = field(default_factory=MethodChoice)  # --method auto thresholds
+    """pycolmap posing (--method sfm / auto)"""
+    choice: MethodChoice = field(default_factory=MethodChoice)
+    """--method auto thresholds"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

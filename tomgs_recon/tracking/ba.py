@@ -27,18 +27,26 @@ DISP_MIN = 1e-3  # DROID clamps disparities at 0.001
 class BAOptions:
     """Solver settings of one update (DROID frontend defaults, docs/odometry.md §2.4)."""
 
-    ba_iters: int = 2             # Gauss-Newton iterations per update (DROID itrs=2)
-    lm: float = 1e-4              # multiplicative pose damping (frontend 1e-4, backend 1e-5)
-    ep: float = 0.1               # additive pose damping (frontend 0.1, backend 1e-2)
-    disp_damping: float = 1e-3    # disparity damping eta when the operator gives none (DROID 0.2*eta+1e-7)
-    weight_scale: float = 1e-3    # confidence -> BA weight (DROID x0.001)
-    robust_delta: float | None = 1.0  # Huber threshold in grid px on the reprojection residual
-    sparse_threshold: int = 150   # above this many free poses solve the reduced system sparse
-    outlier_dof: float = 5.0      # before each graph update, cells are down-weighted by a Student-t
-                                  # weight of their rigid reprojection residual with this many
-                                  # degrees of freedom and a per-edge scale (student_t_weights;
-                                  # DVO's 5); 0 = off (Huber alone). Read by FactorGraph.update only
-    outlier_min_scale: float = 0.1  # grid px: floor of that per-edge residual scale
+    ba_iters: int = 2
+    """Gauss-Newton iterations per update (DROID itrs=2)"""
+    lm: float = 1e-4
+    """multiplicative pose damping (frontend 1e-4, backend 1e-5)"""
+    ep: float = 0.1
+    """additive pose damping (frontend 0.1, backend 1e-2)"""
+    disp_damping: float = 1e-3
+    """disparity damping eta when the operator gives none (DROID 0.2*eta+1e-7)"""
+    weight_scale: float = 1e-3
+    """confidence -> BA weight (DROID x0.001)"""
+    robust_delta: float | None = 1.0
+    """Huber threshold in grid px on the reprojection residual"""
+    sparse_threshold: int = 150
+    """above this many free poses solve the reduced system sparse"""
+    outlier_dof: float = 5.0
+    """before each graph update, cells are down-weighted by a Student-t weight of their rigid reprojection
+    residual with this many degrees of freedom and a per-edge scale (student_t_weights; DVO's 5); 0 = off
+    (Huber alone). Read by FactorGraph.update only"""
+    outlier_min_scale: float = 0.1
+    """grid px: floor of that per-edge residual scale"""
 
 
 @dataclass

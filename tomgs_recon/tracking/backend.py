@@ -28,15 +28,25 @@ class BackendConfig:
     """Global BA parameters (DROID backend values, docs/odometry.md §2.5)."""
 
     enabled: bool = True
-    thresh: float = 22.0          # proximity edges below this frame distance (grid px, DROID 22)
-    radius: int = 2               # temporal edges |i - j| <= radius (DROID 2)
-    nms: int = 3                  # suppression radius around chosen edges (DROID 3)
-    max_factor_mult: int = 16     # at most 16 * K edges (DROID)
-    beta: float = 0.3             # frame-distance mix (DROID 0.3)
-    reference_grid_width: int = 64  # thresh scales by w / this (as the frontend's thresholds)
-    steps1: int = 7               # first round of updates (DROID 7)
-    steps2: int = 12              # second round (DROID 12)
+    """run the global BA over all keyframes after the frontend"""
+    thresh: float = 22.0
+    """proximity edges below this frame distance (grid px, DROID 22)"""
+    radius: int = 2
+    """temporal edges |i - j| <= radius (DROID 2)"""
+    nms: int = 3
+    """suppression radius around chosen edges (DROID 3)"""
+    max_factor_mult: int = 16
+    """at most 16 * K edges (DROID)"""
+    beta: float = 0.3
+    """frame-distance mix (DROID 0.3)"""
+    reference_grid_width: int = 64
+    """thresh scales by w / this (as the frontend's thresholds)"""
+    steps1: int = 7
+    """first round of updates (DROID 7)"""
+    steps2: int = 12
+    """second round (DROID 12)"""
     ba: BAOptions = field(default_factory=lambda: BAOptions(lm=1e-5, ep=1e-2))
+    """solver of the global BA (DROID backend damping lm 1e-5, ep 1e-2)"""
 
 
 def rescale_mean_disparity(graph: FactorGraph) -> float:

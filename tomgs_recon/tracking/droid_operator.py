@@ -118,9 +118,11 @@ def droid_normalize(images_u8: np.ndarray, bgr: bool = True) -> torch.Tensor:
 class DroidSize:
     """Result of DROID's sizing rule for one input size."""
 
-    resize_w: int   # size after resizing to ~DROID_AREA with the aspect kept
+    resize_w: int
+    """size after resizing to ~DROID_AREA with the aspect kept"""
     resize_h: int
-    crop_w: int     # after cropping bottom/right to multiples of 8
+    crop_w: int
+    """after cropping bottom/right to multiples of 8"""
     crop_h: int
 
 
@@ -173,28 +175,42 @@ def droid_grid_intrinsics(camera: PinholeCamera) -> tuple[float, float, float, f
 class DroidOperatorConfig:
     """Settings of the ``droid`` operator."""
 
-    weights: str | None = None   # path to droid.pth (required unless a net is passed in)
-    device: str = "cpu"          # "cpu" or "cuda"
-    motion_clamp: float = 64.0   # flow-encoder input clamp, docs/odometry.md §2.1 (+-64)
-    encode_batch: int = 8        # frames per encoder call (bounds memory)
-    corr_half: bool = False      # store correlation pyramids in float16 (DROID does on GPU)
+    weights: str | None = None
+    """path to droid.pth (required unless a net is passed in)"""
+    device: str = "cpu"
+    """'cpu' or 'cuda'"""
+    motion_clamp: float = 64.0
+    """flow-encoder input clamp, docs/odometry.md §2.1 (+-64)"""
+    encode_batch: int = 8
+    """frames per encoder call (bounds memory)"""
+    corr_half: bool = False
+    """store correlation pyramids in float16 (DROID does on GPU)"""
 
 
 @dataclass
 class _Edge:
-    pyramid: list                # levels of [1, h*w, h_l, w_l]
-    net: torch.Tensor            # [128, h, w] GRU hidden state
-    target: torch.Tensor         # [h, w, 2] last target (initially the first reprojection)
+    pyramid: list
+    """levels of [1, h*w, h_l, w_l]"""
+    net: torch.Tensor
+    """[128, h, w] GRU hidden state"""
+    target: torch.Tensor
+    """[h, w, 2] last target (initially the first reprojection)"""
 
 
 @dataclass
 class _Frame:
-    fmap: torch.Tensor           # [128, h, w] matching features
-    net: torch.Tensor            # [128, h, w] tanh(context) - initial hidden state of its edges
-    inp: torch.Tensor            # [128, h, w] relu(context) - GRU input of its edges
-    mask: torch.Tensor | None    # [h, w] static-mask fraction of each grid cell (None = all valid)
-    eta: torch.Tensor | None = None      # [h, w] last GraphAgg damping
-    upmask: torch.Tensor | None = None   # [576, h, w] last convex upsampling mask
+    fmap: torch.Tensor
+    """[128, h, w] matching features"""
+    net: torch.Tensor
+    """[128, h, w] tanh(context) - initial hidden state of its edges"""
+    inp: torch.Tensor
+    """[128, h, w] relu(context) - GRU input of its edges"""
+    mask: torch.Tensor | None
+    """[h, w] static-mask fraction of each grid cell (None = all valid)"""
+    eta: torch.Tensor | None = None
+    """[h, w] last GraphAgg damping"""
+    upmask: torch.Tensor | None = None
+    """[576, h, w] last convex upsampling mask"""
 
 
 class DroidOperator(UpdateOperator):

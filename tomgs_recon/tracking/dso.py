@@ -41,25 +41,41 @@ from tomgs_recon.tracking.projective import iproj, projective_transform
 class DSOConfig:
     """DSO parameters (GlORIE-SLAM values, docs/odometry.md §3)."""
 
-    alpha1: float = 0.01        # prior weight on high-error (inconsistent) pixels (paper alpha1)
-    alpha2: float = 0.1         # prior gradient weight on consistent pixels (paper alpha2)
-    consistent_hessian: float = 1.0  # Hessian weight of consistent pixels (GlORIE BA_with_scale_shift)
-    eta: float = 0.03           # consistency tolerance x mean depth (GlORIE 0.01; Huai thermal 0.03)
-    visible_num: int = 2        # neighbours that must agree (GlORIE visible_num)
-    neighbours: int = 3         # keyframes on each side checked (GlORIE: 6 in total)
-    max_depth_ratio: float = 3.0  # valid only below 3x the median valid depth
-    mono_thres: float = 0.1     # bad frame if mean |residual| / mean disparity > this (§ 3.2)
-    min_valid: float = 0.5      # bad frame if fewer valid pixels than this fraction (§ 3.2)
-    min_prior: float = 1e-6     # prior disparities below this are dropped (§ 3.3)
-    fit_iters: int = 5          # Cauchy-reweighted rounds of the scale/shift fit (0 = plain least squares)
-    fit_ref: float = 0.05       # keyframe weight 1 / (1 + (fit spread / fit_ref)^2)
-    min_keyframe_weight: float = 0.1  # below this the keyframe's prior is off (fit spread > 3 x fit_ref)
-    pixel_k: float = 3.0        # consistent pixels: weight 1 / (1 + (residual / (pixel_k x spread))^2)
-    sequence_bad_fraction: float = 0.5  # more fitted keyframes bad than this: layer off for the sequence
-    sequence_min_fits: int = 4  # ... judged once this many keyframes have been fitted
-    alternate: bool = False     # True: the DSO step replaces every other DBA update (paper); False: it
-                                # follows the DBA update (replacing halves the pose updates and raises
-                                # ATE: bench/RESULTS.md "Parameter notes")
+    alpha1: float = 0.01
+    """prior weight on high-error (inconsistent) pixels (paper alpha1)"""
+    alpha2: float = 0.1
+    """prior gradient weight on consistent pixels (paper alpha2)"""
+    consistent_hessian: float = 1.0
+    """Hessian weight of consistent pixels (GlORIE BA_with_scale_shift)"""
+    eta: float = 0.03
+    """consistency tolerance x mean depth (GlORIE 0.01; Huai thermal 0.03)"""
+    visible_num: int = 2
+    """neighbours that must agree (GlORIE visible_num)"""
+    neighbours: int = 3
+    """keyframes on each side checked (GlORIE: 6 in total)"""
+    max_depth_ratio: float = 3.0
+    """valid only below 3x the median valid depth"""
+    mono_thres: float = 0.1
+    """bad frame if mean |residual| / mean disparity > this (§ 3.2)"""
+    min_valid: float = 0.5
+    """bad frame if fewer valid pixels than this fraction (§ 3.2)"""
+    min_prior: float = 1e-6
+    """prior disparities below this are dropped (§ 3.3)"""
+    fit_iters: int = 5
+    """Cauchy-reweighted rounds of the scale/shift fit (0 = plain least squares)"""
+    fit_ref: float = 0.05
+    """keyframe weight 1 / (1 + (fit spread / fit_ref)^2)"""
+    min_keyframe_weight: float = 0.1
+    """below this the keyframe's prior is off (fit spread > 3 x fit_ref)"""
+    pixel_k: float = 3.0
+    """consistent pixels: weight 1 / (1 + (residual / (pixel_k x spread))^2)"""
+    sequence_bad_fraction: float = 0.5
+    """more fitted keyframes bad than this: layer off for the sequence"""
+    sequence_min_fits: int = 4
+    """... judged once this many keyframes have been fitted"""
+    alternate: bool = False
+    """True: the DSO step replaces every other DBA update (paper); False: it follows the DBA update
+    (replacing halves the pose updates and raises ATE: bench/RESULTS.md 'Parameter notes')"""
 
     @classmethod
     def paper(cls) -> "DSOConfig":

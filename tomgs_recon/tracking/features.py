@@ -33,22 +33,33 @@ class FeatureConfig:
     """Sparse-feature parameters (project values)."""
 
     enabled: bool = True
-    detector: str = "orb"          # orb | sift (OpenCV); orb: ~4 ms per 160x128 frame
-    n_features: int = 1000         # ORB/SIFT keypoints per frame
-    ratio: float = 0.9             # ratio test on the two nearest descriptors (0.8: 20 matches across
-                                   # 0.4 m and 10 degrees at 160x128, 0.9: 80; RANSAC removes the rest)
-    count_ratio: float = 0.8       # the stricter test when matches are only counted (no RANSAC
-                                   # after it): at 0.9 a covered lens's noise matched as often as
-                                   # the scene
-    ransac_px: float = 2.0         # RANSAC inlier threshold, pixels at the working resolution
-    min_inliers: int = 25          # fewer verified matches: no estimate
-    min_inlier_ratio: float = 0.35  # inliers / matches below this: no estimate
-    min_parallax_deg: float = 0.5  # below: pure rotation, the homography gives the rotation
-    max_point_gap: float = 0.1     # relocalisation: median distance of the segment's points mapped
-                                   # by the similarity from the earlier ones, relative to depth
-    link_min_inliers: int = 15     # relocalisation PnP: fewer inliers, no link (160x128, 10 degrees
-                                   # and 0.4 m apart: 15-20 of ~80 matches are right, GT depth)
+    """sparse-feature pose seeds and relocalisation on"""
+    detector: str = "orb"
+    """orb | sift (OpenCV); orb: ~4 ms per 160x128 frame"""
+    n_features: int = 1000
+    """ORB/SIFT keypoints per frame"""
+    ratio: float = 0.9
+    """ratio test on the two nearest descriptors (0.8: 20 matches across 0.4 m and 10 degrees at 160x128,
+    0.9: 80; RANSAC removes the rest)"""
+    count_ratio: float = 0.8
+    """the stricter test when matches are only counted (no RANSAC after it): at 0.9 a covered lens's noise
+    matched as often as the scene"""
+    ransac_px: float = 2.0
+    """RANSAC inlier threshold, pixels at the working resolution"""
+    min_inliers: int = 25
+    """fewer verified matches: no estimate"""
+    min_inlier_ratio: float = 0.35
+    """inliers / matches below this: no estimate"""
+    min_parallax_deg: float = 0.5
+    """below: pure rotation, the homography gives the rotation"""
+    max_point_gap: float = 0.1
+    """relocalisation: median distance of the segment's points mapped by the similarity from the earlier
+    ones, relative to depth"""
+    link_min_inliers: int = 15
+    """relocalisation PnP: fewer inliers, no link (160x128, 10 degrees and 0.4 m apart: 15-20 of ~80 matches
+    are right, GT depth)"""
     link_min_inlier_ratio: float = 0.15
+    """relocalisation PnP: fewer inliers per match than this, no link"""
 
 
 def grid_to_pixel_intrinsics(intr) -> np.ndarray:

@@ -30,13 +30,18 @@ from tomgs_recon.tracking.projective import projective_transform
 class FillerConfig:
     """Filler parameters (DROID values where cited)."""
 
-    refine: bool = True        # motion-only refinement after interpolation
-    updates: int = 6           # operator updates per chunk (DROID 6, GlORIE 12)
-    chunk: int = 16            # frames per batch (DROID 16)
+    refine: bool = True
+    """motion-only refinement after interpolation"""
+    updates: int = 6
+    """operator updates per chunk (DROID 6, GlORIE 12)"""
+    chunk: int = 16
+    """frames per batch (DROID 16)"""
     ba: BAOptions = field(default_factory=lambda: BAOptions(ba_iters=1))
     """Solver of each update: one Gauss-Newton iteration, frontend damping and Huber threshold."""
-    max_rms: float = 1.5       # grid px: refined residual above this -> keep the interpolation
-    min_weight: float = 0.02   # mean grid confidence below this -> keep the interpolation
+    max_rms: float = 1.5
+    """grid px: refined residual above this -> keep the interpolation"""
+    min_weight: float = 0.02
+    """mean grid confidence below this -> keep the interpolation"""
     smooth_weight: float = 300.0
     """Acceleration prior (:func:`acceleration_prior`) over a chunk's frames and the keyframes around
     them, this times the chunk's median diagonal data curvature (0 = off: each frame refined on its

@@ -32,34 +32,51 @@ _PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
 class FlowOperatorConfig:
     """Parameters of the dense-flow operator (project values, tuned on simulated sequences)."""
 
-    preset: str = "medium"          # OpenCV DIS preset: ultrafast | fast | medium
-    finest_scale: int = 1           # DIS finest pyramid level (0 = full resolution, 1 = half)
-    patch_size: int = 12            # DIS patch size (px)
-    patch_stride: int = 6           # DIS patch stride (px)
-    variational_iters: int = 5      # DIS variational refinement iterations
-    presmooth: float = 1.0          # px: Gaussian blur of the frames before DIS (sensor noise)
-    highpass_sigma: float = 5.0     # px: DIS sees I - G_sigma * I (0 = off). Removes the camera-fixed
-                                    # low frequencies (vignetting bowl, smooth drift) that pull the
-                                    # flow towards zero (bench/RESULTS.md "Parameter notes")
-    highpass_gain: float = 2.0      # gray-level gain of the high-passed frame around 128 (8-bit range)
-    warp_init: bool = True          # warp I_j by the reprojection and estimate the residual flow
-                                    # (else: DIS started from the reprojection flow)
-    refine_thresh: float = 0.75     # grid px the reprojection must move to re-estimate a cached flow
-    photo_sigma: float = 12.0       # gray levels: photometric error scale of the confidence
-    grad_ref: float = 3.0           # gray levels / px: gradient magnitude giving confidence 0.5
-    fb_sigma: float = 0.7           # px: forward-backward error scale of the confidence
-    blur_sigma: float = 2.0         # px: Gaussian pre-blur of the frames for the confidence terms
-    border: int = 2                 # px: targets closer than this to the border get weight 0
-    global_init: bool = True        # phase-correlation translation as an alternative DIS start (see
-                                    # DenseFlow.shifted_init): DIS alone fails beyond ~20-25 px at
-                                    # 320x256 (bench/RESULTS.md "Parameter notes")
-    global_min_response: float = 0.1  # phase-correlation peak below this: no alternative start
-    global_min_shift: float = 3.0   # px: a residual global shift below this is left to DIS
-    motion_extrapolate: bool = True  # the motion filter's chained DIS start is also tried scaled
-                                    # by the frames since the keyframe (FlowOperator.frame_motion)
-    threads: int = 2                # edges estimated concurrently (Python threads, one DIS
-                                    # instance each; OpenCV releases the GIL). Results do not
-                                    # depend on it: every edge's flow is computed on its own
+    preset: str = "medium"
+    """OpenCV DIS preset: ultrafast | fast | medium"""
+    finest_scale: int = 1
+    """DIS finest pyramid level (0 = full resolution, 1 = half)"""
+    patch_size: int = 12
+    """DIS patch size (px)"""
+    patch_stride: int = 6
+    """DIS patch stride (px)"""
+    variational_iters: int = 5
+    """DIS variational refinement iterations"""
+    presmooth: float = 1.0
+    """px: Gaussian blur of the frames before DIS (sensor noise)"""
+    highpass_sigma: float = 5.0
+    """px: DIS sees I - G_sigma * I (0 = off). Removes the camera-fixed low frequencies (vignetting bowl,
+    smooth drift) that pull the flow towards zero (bench/RESULTS.md 'Parameter notes')"""
+    highpass_gain: float = 2.0
+    """gray-level gain of the high-passed frame around 128 (8-bit range)"""
+    warp_init: bool = True
+    """warp I_j by the reprojection and estimate the residual flow (else: DIS started from the reprojection
+    flow)"""
+    refine_thresh: float = 0.75
+    """grid px the reprojection must move to re-estimate a cached flow"""
+    photo_sigma: float = 12.0
+    """gray levels: photometric error scale of the confidence"""
+    grad_ref: float = 3.0
+    """gray levels / px: gradient magnitude giving confidence 0.5"""
+    fb_sigma: float = 0.7
+    """px: forward-backward error scale of the confidence"""
+    blur_sigma: float = 2.0
+    """px: Gaussian pre-blur of the frames for the confidence terms"""
+    border: int = 2
+    """px: targets closer than this to the border get weight 0"""
+    global_init: bool = True
+    """phase-correlation translation as an alternative DIS start (see DenseFlow.shifted_init): DIS alone
+    fails beyond ~20-25 px at 320x256 (bench/RESULTS.md 'Parameter notes')"""
+    global_min_response: float = 0.1
+    """phase-correlation peak below this: no alternative start"""
+    global_min_shift: float = 3.0
+    """px: a residual global shift below this is left to DIS"""
+    motion_extrapolate: bool = True
+    """the motion filter's chained DIS start is also tried scaled by the frames since the keyframe
+    (FlowOperator.frame_motion)"""
+    threads: int = 2
+    """edges estimated concurrently (Python threads, one DIS instance each; OpenCV releases the GIL).
+    Results do not depend on it: every edge's flow is computed on its own"""
 
 
 def _pool(x: np.ndarray, h: int, w: int) -> np.ndarray:

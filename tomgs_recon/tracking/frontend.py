@@ -34,74 +34,99 @@ from tomgs_recon.tracking.two_view import TwoViewConfig, essential_pose
 class FrontendConfig:
     """Frontend parameters; thresholds in 1/8-grid pixels (docs/odometry.md §2.5)."""
 
-    filter_thresh: float = 2.4     # motion filter: new keyframe above this mean flow (DROID demo 2.4)
-    keyframe_thresh: float = 4.0   # redundancy: remove t1-2 if d(t1-3, t1-2) below (DROID demo 4.0)
-    warmup: int = 8                # keyframes before the window starts moving (DROID demo 8)
-    window: int = 25               # frontend_window: poses optimised / edges kept active (DROID 25)
-    radius: int = 2                # link each new keyframe both ways to radius + 1 previous (DROID 2)
-    beta: float = 0.3              # frame distance mix full / translation-only flow (DROID 0.3)
-    iters1: int = 3                # updates after adding a keyframe (DROID 2025: 3; 2021: 4)
-    iters2: int = 2                # updates after the redundancy test (DROID: 2)
-    init_iters: int = 8            # updates at initialisation (DROID: 8)
-    motion_damping: float = 0.5    # damped constant-velocity initialisation (DROID eval scripts 0.5)
-    flow_init: bool = True         # when the motion-model guess of a new keyframe fails, retry
-                                   # from a pose fitted to the motion filter's flow (operators that
-                                   # keep it; project addition) before the previous pose; as the
-                                   # first guess it was worse (bench/RESULTS.md, parameter notes)
-    flow_init_iters: int = 8       # Gauss-Newton iterations of that fit
-    reference_grid_width: int = 64  # thresholds are for DROID's 512-px-wide input (64 grid columns);
-                                    # they scale by w / reference_grid_width (0 disables scaling)
-    max_interval: int = 12         # frames: a frame this far after the last keyframe is a keyframe
-                                   # candidate whatever its mean flow (0 = DROID: flow decides
-                                   # alone; the redundancy test below may still remove it): forward
-                                   # motion keeps the mean flow small near the focus of expansion
-                                   # (bench/RESULTS.md, parameter notes)
-    final_keyframe: bool = True    # the last informative frame becomes a keyframe candidate
-                                   # whatever its motion (project addition): frames after the last
-                                   # keyframe otherwise have a keyframe on one side only, and the
-                                   # filler extrapolates them
+    filter_thresh: float = 2.4
+    """motion filter: new keyframe above this mean flow (DROID demo 2.4)"""
+    keyframe_thresh: float = 4.0
+    """redundancy: remove t1-2 if d(t1-3, t1-2) below (DROID demo 4.0)"""
+    warmup: int = 8
+    """keyframes before the window starts moving (DROID demo 8)"""
+    window: int = 25
+    """frontend_window: poses optimised / edges kept active (DROID 25)"""
+    radius: int = 2
+    """link each new keyframe both ways to radius + 1 previous (DROID 2)"""
+    beta: float = 0.3
+    """frame distance mix full / translation-only flow (DROID 0.3)"""
+    iters1: int = 3
+    """updates after adding a keyframe (DROID 2025: 3; 2021: 4)"""
+    iters2: int = 2
+    """updates after the redundancy test (DROID: 2)"""
+    init_iters: int = 8
+    """updates at initialisation (DROID: 8)"""
+    motion_damping: float = 0.5
+    """damped constant-velocity initialisation (DROID eval scripts 0.5)"""
+    flow_init: bool = True
+    """when the motion-model guess of a new keyframe fails, retry from a pose fitted to the motion filter's
+    flow (operators that keep it; project addition) before the previous pose; as the first guess it was
+    worse (bench/RESULTS.md, parameter notes)"""
+    flow_init_iters: int = 8
+    """Gauss-Newton iterations of that fit"""
+    reference_grid_width: int = 64
+    """thresholds are for DROID's 512-px-wide input (64 grid columns); they scale by w /
+    reference_grid_width (0 disables scaling)"""
+    max_interval: int = 12
+    """frames: a frame this far after the last keyframe is a keyframe candidate whatever its mean flow (0 =
+    DROID: flow decides alone; the redundancy test below may still remove it): forward motion keeps the mean
+    flow small near the focus of expansion (bench/RESULTS.md, parameter notes)"""
+    final_keyframe: bool = True
+    """the last informative frame becomes a keyframe candidate whatever its motion (project addition):
+    frames after the last keyframe otherwise have a keyframe on one side only, and the filler extrapolates
+    them"""
     ba: BAOptions = field(default_factory=BAOptions)
-    two_view: TwoViewConfig = field(default_factory=TwoViewConfig)  # essential-matrix start of
-                                   # each segment's second keyframe (project addition, two_view.py)
-    features: ft.FeatureConfig = field(default_factory=ft.FeatureConfig)  # sparse-feature pose
-                                   # seeds and relocalisation (features.py, project addition)
-    feature_seed: bool = True      # a failed motion-model guess is retried from the feature pose
-    link_keyframes: int = 6        # a new segment tries to relocalise its first this many keyframes
-                                   # against the earlier ones (0 = never: segments stay apart)
-    link_candidates: int = 30      # earlier keyframes matched per try (the last 10 before the loss
-                                   # plus evenly spread others)
-    link_iters: int = 4            # updates of the new segment against the linked keyframe
-    verify_ratio: float = 0.1      # a new keyframe needs this fraction of the recent keyframes'
-                                   # median count of descriptor matches with their predecessor
-                                   # (and verify_min_matches): dense flow accepted frames of a
-                                   # covered lens (sensor noise, 4-10 matches against 70-160 for
-                                   # the scene at 160x128; a box crossing 40 % of the view: 12-22;
-                                   # project measurement). 0 = no check
+    """solver of each frontend update (DROID frontend values)"""
+    two_view: TwoViewConfig = field(default_factory=TwoViewConfig)
+    """essential-matrix start of each segment's second keyframe (project addition, two_view.py)"""
+    features: ft.FeatureConfig = field(default_factory=ft.FeatureConfig)
+    """sparse-feature pose seeds and relocalisation (features.py, project addition)"""
+    feature_seed: bool = True
+    """a failed motion-model guess is retried from the feature pose"""
+    link_keyframes: int = 6
+    """a new segment tries to relocalise its first this many keyframes against the earlier ones (0 = never:
+    segments stay apart)"""
+    link_candidates: int = 30
+    """earlier keyframes matched per try (the last 10 before the loss plus evenly spread others)"""
+    link_iters: int = 4
+    """updates of the new segment against the linked keyframe"""
+    verify_ratio: float = 0.1
+    """a new keyframe needs this fraction of the recent keyframes' median count of descriptor matches with
+    their predecessor (and verify_min_matches): dense flow accepted frames of a covered lens (sensor noise,
+    4-10 matches against 70-160 for the scene at 160x128; a box crossing 40 % of the view: 12-22; project
+    measurement). 0 = no check"""
     verify_min_matches: int = 10
+    """a new keyframe needs at least this many descriptor matches (with verify_ratio)"""
 
 
 @dataclass
 class FailureConfig:
     """Divergence detection (project values)."""
 
-    max_rms: float = 2.0           # grid px: confidence-weighted residual RMS above -> divergence
-    min_conf_fraction: float = 0.05  # fraction of grid cells of the new keyframe's edges with weight > 0.1
-    max_scale_change: float = 5.0  # median-disparity ratio of new vs previous keyframe beyond -> collapse
-    max_failed_fraction: float = 0.25  # more frames in failed ranges than this -> TrackingFailure
-    restart_after: int = 3         # consecutive failed keyframe candidates before a new segment
-                                   # may start (see Frontend._restart; 0 = never restart)
-    restart_min_texture: float = 0.5  # a restart frame needs this fraction of the keyframes' median
-                                   # texture_score (simulated scenes 0.43-0.62, a smooth warm
-                                   # occluder 0.04-0.05: project measurement)
+    max_rms: float = 2.0
+    """grid px: confidence-weighted residual RMS above -> divergence"""
+    min_conf_fraction: float = 0.05
+    """fraction of grid cells of the new keyframe's edges with weight > 0.1"""
+    max_scale_change: float = 5.0
+    """median-disparity ratio of new vs previous keyframe beyond -> collapse"""
+    max_failed_fraction: float = 0.25
+    """more frames in failed ranges than this -> TrackingFailure"""
+    restart_after: int = 3
+    """consecutive failed keyframe candidates before a new segment may start (see Frontend._restart; 0 =
+    never restart)"""
+    restart_min_texture: float = 0.5
+    """a restart frame needs this fraction of the keyframes' median texture_score (simulated scenes
+    0.43-0.62, a smooth warm occluder 0.04-0.05: project measurement)"""
 
 
 @dataclass
 class FrontendResult:
-    failures: list = field(default_factory=list)   # [(first_frame, last_frame, reason)]
-    restarts: list = field(default_factory=list)   # frames where a new segment was started
-    two_view: list = field(default_factory=list)   # second keyframes started from the essential matrix
-    feature_seeds: list = field(default_factory=list)  # keyframes whose accepted start was the feature pose
-    links: list = field(default_factory=list)      # relocalisations: dict(frame, to_frame, inliers, scale)
+    failures: list = field(default_factory=list)
+    """[(first_frame, last_frame, reason)]"""
+    restarts: list = field(default_factory=list)
+    """frames where a new segment was started"""
+    two_view: list = field(default_factory=list)
+    """second keyframes started from the essential matrix"""
+    feature_seeds: list = field(default_factory=list)
+    """keyframes whose accepted start was the feature pose"""
+    links: list = field(default_factory=list)
+    """relocalisations: dict(frame, to_frame, inliers, scale)"""
 
 
 def texture_score(image: np.ndarray, grad_ref: float = 3.0, sigma: float = 2.0) -> float:

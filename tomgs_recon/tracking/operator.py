@@ -27,9 +27,12 @@ import torch
 class UpdateOut:
     """Operator output for E edges on an (h, w) grid."""
 
-    target: torch.Tensor            # [E, h, w, 2] corrected target coordinates of i's pixels in j
-    weight: torch.Tensor            # [E, h, w, 2] confidences in [0, 1] (x and y separately)
-    eta: torch.Tensor | None = None  # [E, h, w] damping from the operator (DROID GraphAgg) or None
+    target: torch.Tensor
+    """[E, h, w, 2] corrected target coordinates of i's pixels in j"""
+    weight: torch.Tensor
+    """[E, h, w, 2] confidences in [0, 1] (x and y separately)"""
+    eta: torch.Tensor | None = None
+    """[E, h, w] damping from the operator (DROID GraphAgg) or None"""
 
 
 class UpdateOperator(ABC):

@@ -38,12 +38,18 @@ import numpy as np
 class TrackingImageConfig:
     """Parameters of :func:`tracking_image` (pixels at the working size, 320x256 by default)."""
 
-    mean_sigma: float = 6.0        # px: Gaussian scale of the local mean (the high-pass cut-off)
-    contrast_sigma: float = 12.0   # px: Gaussian scale of the local RMS contrast
-    outlier_k: float = 4.0         # |d| > k * median|d|: left out of the local statistics (hot objects)
-    floor_frac: float = 0.25       # eps = this * the frame's median local contrast (flat regions stay flat)
-    out_gain: float = 24.0         # gray levels per unit of normalised contrast
-    clip_at: float = 4.0           # normalised contrast where the tanh soft clip saturates
+    mean_sigma: float = 6.0
+    """px: Gaussian scale of the local mean (the high-pass cut-off)"""
+    contrast_sigma: float = 12.0
+    """px: Gaussian scale of the local RMS contrast"""
+    outlier_k: float = 4.0
+    """|d| > k * median|d|: left out of the local statistics (hot objects)"""
+    floor_frac: float = 0.25
+    """eps = this * the frame's median local contrast (flat regions stay flat)"""
+    out_gain: float = 24.0
+    """gray levels per unit of normalised contrast"""
+    clip_at: float = 4.0
+    """normalised contrast where the tanh soft clip saturates"""
 
 
 def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:

@@ -27,12 +27,18 @@ class TwoViewConfig:
     """Essential-matrix initialisation (project values)."""
 
     enabled: bool = True
-    min_weight: float = 0.1        # grid cells with a lower confidence are not used
-    min_points: int = 40           # fewer usable cells: no estimate
-    ransac_px: float = 0.25        # RANSAC inlier threshold in grid px (2 px at full resolution)
-    min_inliers: float = 0.5       # inlier fraction below this: no estimate
-    min_parallax_deg: float = 0.5  # median rotation-compensated parallax angle of the inliers
-                                   # (ORB-SLAM's initialiser asks for ~1 degree on sparse features)
+    """essential-matrix start of each segment's second keyframe"""
+    min_weight: float = 0.1
+    """grid cells with a lower confidence are not used"""
+    min_points: int = 40
+    """fewer usable cells: no estimate"""
+    ransac_px: float = 0.25
+    """RANSAC inlier threshold in grid px (2 px at full resolution)"""
+    min_inliers: float = 0.5
+    """inlier fraction below this: no estimate"""
+    min_parallax_deg: float = 0.5
+    """median rotation-compensated parallax angle of the inliers (ORB-SLAM's initialiser asks for ~1 degree
+    on sparse features)"""
 
 
 def essential_pose(target: np.ndarray, weight: np.ndarray, intr: tuple[float, float, float, float],
