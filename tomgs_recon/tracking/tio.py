@@ -23,6 +23,7 @@ from tomgs_recon.tracking.filler import FillerConfig, fill_trajectory
 from tomgs_recon.tracking.flow_operator import FlowOperator, FlowOperatorConfig, remove_static_pattern
 from tomgs_recon.tracking.frontend import FailureConfig, Frontend, FrontendConfig
 from tomgs_recon.tracking.graph import FactorGraph
+from tomgs_recon.tracking.loop_closure import LoopClosureConfig, close_loops
 from tomgs_recon.tracking.operator import UpdateOperator
 
 
@@ -45,6 +46,7 @@ class TrackerConfig:
     #   (12, GlORIE-SLAM's value, gives the same ATE: bench/RESULTS.md "filler updates")
     dso: DSOConfig = field(default_factory=DSOConfig)
     failure: FailureConfig = field(default_factory=FailureConfig)
+    loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)  # revisits (loop_closure.py)
 
 
 @dataclass
@@ -182,6 +184,8 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
     fe = _run_frontend(graph, images, no_info, prior_grid, cfg, progress)
     t_front = time.perf_counter()
     comps = fe.components()
+    loops = close_loops(graph, fe.images, comps, cfg.loop, cfg.frontend.features)
+    t_loop = time.perf_counter()
     back = global_ba(graph, cfg.backend, components=comps) if graph.K >= 3 else {"backend_edges": 0}
     t_back = time.perf_counter()
     T_cw, fill = fill_trajectory(graph, images, ts, no_info, cfg.filler)
@@ -197,7 +201,8 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         "iterations": int(graph.stats.iterations),
         "s_per_frame": round((time.perf_counter() - t_start) / N, 4),
         "frontend_s": round(t_front - t_start, 2),
-        "backend_s": round(t_back - t_front, 2),
+        "loop_s": round(t_loop - t_front, 2),
+        "backend_s": round(t_back - t_loop, 2),
         "filler_s": round(t_fill - t_back, 2),
         **_failure_figures(fe, failures, failed_frames, kf_comp, frame_comp, no_info),
         "filler_refined": fill["refined"],
@@ -207,6 +212,9 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         "operator": op.name,
         "consistent_fraction": round(float(cons.mean()) if cons.size else 0.0, 3),
         "backend_rms": back.get("backend_rms"),
+        "loop_candidates": loops["loop_candidates"],
+        "loops_rejected": loops["loops_rejected"],
+        "loops": loops["loops"],
     }
     if hasattr(op, "flow_calls"):
         figures["flow_calls"] = int(op.flow_calls)
