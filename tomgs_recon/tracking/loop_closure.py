@@ -68,8 +68,11 @@ class LoopClosureConfig:
     sigma_rotation_deg: float = 0.5  # pose graph: error scale of an edge's rotation
     sigma_translation_step: float = 0.05  # ... of its translation, in mean keyframe steps
     sigma_log_scale: float = 0.01   # ... of its log scale
-    max_residual_deg: float = 3.0   # a loop whose rotation error stays above this after the solve is dropped
-    max_residual_step: float = 1.0  # ... or whose translation error stays above this many keyframe steps
+    loop_weight: float = 10.0       # pose graph: a loop edge's weight over an odometry edge's (one
+                                    # verified view against the many small errors of a chain)
+    max_residual_deg: float = 3.0   # a loop whose rotation differs from the others' prediction by more is dropped
+    max_residual_step: float = 2.0  # ... or whose position does by more than this many keyframe steps
+    max_loops: int = 8              # loops kept for the pose graph (most PnP inliers first)
     pose_graph_iters: int = 100     # least-squares function evaluations of the pose graph
 
 
@@ -200,13 +203,15 @@ def edge_errors(M: np.ndarray, Sa: np.ndarray, Sb: np.ndarray) -> np.ndarray:
 
 
 def pose_graph(S0: np.ndarray, edges: list[tuple[int, int, np.ndarray]], fixed: set[int],
-               sigmas: tuple[float, float, float], iters: int = 100) -> np.ndarray:
+               sigmas: tuple[float, float, float], iters: int = 100,
+               weights: np.ndarray | None = None) -> np.ndarray:
     """Sim(3) world-to-camera transforms (K, 4, 4) minimising the edge errors (scipy's sparse
     trust-region least squares).
 
     ``S0`` (K, 4, 4) the start (keyframes in ``fixed`` stay there: the gauge), ``edges``
     ``(a, b, M_ab)`` with M_ab the measured transform from a's camera to b's, ``sigmas`` the
-    scales of the rotation (rad), translation and log-scale errors."""
+    scales of the rotation (rad), translation and log-scale errors, ``weights`` (E,) an extra
+    factor per edge (default 1)."""
     K = len(S0)
     free = np.array([k for k in range(K) if k not in fixed], np.int64)
     if not len(free) or not edges:
@@ -214,6 +219,7 @@ def pose_graph(S0: np.ndarray, edges: list[tuple[int, int, np.ndarray]], fixed: 
     col = np.full(K, -1, np.int64)
     col[free] = np.arange(len(free))
     w = 1.0 / np.repeat(np.asarray(sigmas, float), [3, 3, 1])
+    w = w[None] * (np.ones(len(edges)) if weights is None else np.asarray(weights, float))[:, None]
     A = np.array([a for a, _, _ in edges])
     B = np.array([b for _, b, _ in edges])
     M = np.stack([m for _, _, m in edges])
@@ -240,31 +246,40 @@ def correct_poses(T: np.ndarray, comp: np.ndarray, loops: list[tuple[int, int, n
                   step: float, cfg: LoopClosureConfig) -> tuple[np.ndarray, list[int]]:
     """Pose-graph correction of the keyframe poses ``T`` (K, 4, 4) by ``loops`` [(i, j, M_ij)]:
     odometry edges between keyframes up to ``odometry_span`` apart (their tracked relative
-    poses), one fixed keyframe per component with loops (its first), keyframes of the other
-    components fixed. A loop whose error stays above ``max_residual_deg`` or
-    ``max_residual_step`` keyframe steps after the solve disagrees with the others and the
-    odometry: the worst such loop is dropped and the graph solved again. Returns the similarities
-    (K, 4, 4) and the indices of the kept loops."""
+    poses), the loops weighted ``loop_weight``, one fixed keyframe per component with loops (its
+    first), keyframes of the other components fixed.
+
+    With two loops or more, each is checked against the graph of the others: its measured
+    transform is compared with the one that graph predicts (leave-one-out), and the loop that
+    disagrees most, by more than ``max_residual_deg`` or ``max_residual_step`` keyframe steps, is
+    dropped; repeated until the rest agree. (A heavily weighted loop is always satisfied by the
+    solve itself, so its own residual would say nothing.) Returns the similarities (K, 4, 4) and
+    the indices of the kept loops."""
     K = len(T)
     odo = [(a, b, T[b] @ np.linalg.inv(T[a])) for a in range(K)
            for b in range(a + 1, min(K, a + cfg.odometry_span + 1)) if comp[a] == comp[b]]
     sigmas = (np.radians(cfg.sigma_rotation_deg), cfg.sigma_translation_step * max(step, 1e-9), cfg.sigma_log_scale)
-    kept = list(range(len(loops)))
-    S = T.copy()
-    while kept:
-        cs = {int(comp[loops[n][0]]) for n in kept}
+
+    def solve(use: list[int]) -> np.ndarray:
+        cs = {int(comp[loops[n][0]]) for n in use}
         fixed = {k for k in range(K) if int(comp[k]) not in cs}
         fixed |= {int(np.flatnonzero(comp == c)[0]) for c in cs}
-        S = pose_graph(T, odo + [loops[n] for n in kept], fixed, sigmas, cfg.pose_graph_iters)
-        li = np.array([loops[n][0] for n in kept])
-        lj = np.array([loops[n][1] for n in kept])
-        err = edge_errors(np.stack([loops[n][2] for n in kept]), S[li], S[lj])
-        over = np.maximum(np.degrees(np.linalg.norm(err[:, :3], axis=1)) / cfg.max_residual_deg,
-                          np.linalg.norm(err[:, 3:6], axis=1) / (cfg.max_residual_step * max(step, 1e-9)))
-        if over.max() <= 1.0:
+        wts = np.r_[np.ones(len(odo)), np.full(len(use), cfg.loop_weight)]
+        return pose_graph(T, odo + [loops[n] for n in use], fixed, sigmas, cfg.pose_graph_iters, wts)
+
+    def disagreement(n: int, S: np.ndarray) -> float:
+        i, j, M = loops[n]
+        e = edge_errors(M[None], S[[i]], S[[j]])[0]
+        return max(np.degrees(np.linalg.norm(e[:3])) / cfg.max_residual_deg,
+                   np.linalg.norm(e[3:6]) / (cfg.max_residual_step * max(step, 1e-9)))
+
+    kept = list(range(len(loops)))
+    while len(kept) >= 2:
+        over = [disagreement(n, solve([m for m in kept if m != n])) for n in kept]
+        if max(over) <= 1.0:
             break
         kept.pop(int(np.argmax(over)))
-    return (S if kept else T.copy()), kept
+    return (solve(kept) if kept else T.copy()), kept
 
 
 # --- the driver on a factor graph --------------------------------------------------------------
@@ -319,7 +334,8 @@ def close_loops(graph: FactorGraph, images: dict[int, np.ndarray], components: l
             best[j] = (i, r[0], r[1])
     if not best:
         return figures
-    found = [(i, j, M, info) for j, (i, M, info) in sorted(best.items())]
+    found = sorted(((i, j, M, info) for j, (i, M, info) in best.items()), key=lambda x: -x[3]["inliers"])
+    found = sorted(found[:cfg.max_loops], key=lambda x: x[1])
     S_new, kept = correct_poses(T, comp, [(i, j, M) for i, j, M, _ in found], step, cfg)
     figures["loops_rejected"] = len(found) - len(kept)
     if not kept:
