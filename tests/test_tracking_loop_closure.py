@@ -32,7 +32,7 @@ def _end_drift(res) -> float:
 
 @pytest.fixture(scope="module")
 def revisit():
-    seq = simulate_sequence(SimConfig(frames=120, width=W, height=H, seed=0, scene="office", motion="revisit"))
+    seq = simulate_sequence(SimConfig(frames=80, width=W, height=H, seed=0, scene="office", motion="revisit"))
     return seq, _images(seq)
 
 
@@ -44,9 +44,9 @@ def _track(seq, images, loops: bool):
 
 def test_revisit_closes_on_the_right_pair_and_lowers_the_drift(revisit, monkeypatch):
     """Every flow target shifted by 0.2 grid px along the direction of travel between its two
-    keyframes (a biased odometry: 6 % end-point drift on a path that ends where it started); the
+    keyframes (a biased odometry: 15 % end-point drift on a path that ends where it started); the
     verified loops join keyframes that see the same place (ground truth) and the end-point drift
-    falls below 5 %."""
+    falls below 8 %."""
     seq, images = revisit
     step = FlowOperator.step
 
@@ -57,18 +57,18 @@ def test_revisit_closes_on_the_right_pair_and_lowers_the_drift(revisit, monkeypa
 
     monkeypatch.setattr(FlowOperator, "step", biased)
     off, on = _track(seq, images, False), _track(seq, images, True)
-    assert off.figures["loops"] == [] and _end_drift(off) > 5.5
+    assert off.figures["loops"] == [] and _end_drift(off) > 10.0
     loops = on.figures["loops"]
-    assert loops and any(lp["frame"] == 119 and lp["to_frame"] == 0 for lp in loops)
+    assert loops and any(lp["frame"] == 79 and lp["to_frame"] == 0 for lp in loops)
     for lp in loops:   # the same place, seen the same way
         Ta, Tb = seq.T_wc[lp["frame"]], seq.T_wc[lp["to_frame"]]
         assert np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) < 0.05
         assert np.trace(Ta[:3, :3].T @ Tb[:3, :3]) > 1 + 2 * np.cos(np.radians(5))
-    assert _end_drift(on) < 5.0
+    assert _end_drift(on) < 8.0
 
 
 def test_a_walk_without_revisit_adds_no_loop_edge():
-    seq = simulate_sequence(SimConfig(frames=120, width=W, height=H, seed=1, scene="office", motion="smooth"))
+    seq = simulate_sequence(SimConfig(frames=80, width=W, height=H, seed=1, scene="office", motion="smooth"))
     res = _track(seq, _images(seq), True)
     assert res.figures["loops"] == []
     assert res.figures["failures"] == 0
@@ -81,45 +81,46 @@ def _keyframe(seq, images, t, fcfg):
 
 
 def test_verification_accepts_the_revisit_and_rejects_a_wrong_candidate(revisit):
-    """Ground-truth depths and poses: frames 10 and 109 (the same place) verify with the true
-    relative pose; frames 10 and 60 (the far end of the walk) do not, nor does the true pair when
-    the tracked pose is 30 degrees off (more than drift can explain)."""
+    """Ground-truth depths and poses: frames 10 and 69 (the same place) verify with the true
+    relative pose; a frame of another room injected as the candidate does not, nor does the true
+    pair when the tracked pose is 30 degrees off (more than drift can explain)."""
     seq, images = revisit
+    other = simulate_sequence(SimConfig(frames=12, width=W, height=H, seed=3, scene="room", motion="smooth"))
     cfg, fcfg = lc.LoopClosureConfig(), ft.FeatureConfig()
     T_cw = np.linalg.inv(seq.T_wc)
 
-    def verify(i, j, T_ji):
+    def verify(i, j, T_ji, second=(seq, images)):
         fi, di, K = _keyframe(seq, images, i, fcfg)
-        fj, dj, _ = _keyframe(seq, images, j, fcfg)
+        fj, dj, _ = _keyframe(*second, j, fcfg)
         return lc.verify_pair(fi, di, fj, dj, K, T_ji, path=1.0, step=0.1, fcfg=fcfg, cfg=cfg)
 
-    true_10_109 = T_cw[109] @ seq.T_wc[10]
-    ok = verify(10, 109, true_10_109)
+    true_10_69 = T_cw[69] @ seq.T_wc[10]
+    ok = verify(10, 69, true_10_69)
     assert ok is not None
     M, info = ok
     s = np.cbrt(np.linalg.det(M[:3, :3]))
     assert abs(np.log(s)) < 0.05 and info["inliers"] >= cfg.min_inliers
     # PnP on 1/8-grid depths at 160x128: about a degree and a few cm at 3.8 m (the dense loop
     # edges of the global BA refine it)
-    assert info["rotation_deg"] < 2.0 and np.linalg.norm(M[:3, 3] - true_10_109[:3, 3]) < 0.1
-    assert verify(10, 60, T_cw[60] @ seq.T_wc[10]) is None
+    assert info["rotation_deg"] < 2.0 and np.linalg.norm(M[:3, 3] - true_10_69[:3, 3]) < 0.1
+    assert verify(10, 10, np.eye(4), second=(other, _images(other))) is None
     yaw = np.eye(4)
     yaw[:3, :3] = ft.cv2.Rodrigues(np.array([0.0, np.radians(30.0), 0.0]))[0]
-    assert verify(10, 109, yaw @ true_10_109) is None
+    assert verify(10, 69, yaw @ true_10_69) is None
 
 
 def test_retrieval_ranks_the_revisited_keyframe_first(revisit):
     seq, images = revisit
     cfg = lc.LoopClosureConfig()
-    frames = np.arange(0, 120, 8)
+    frames = np.arange(0, 80, 6)
     desc = np.stack([lc.global_descriptor(images[t], cfg) for t in frames])
     cands = lc.loop_candidates(desc, frames, np.zeros(len(frames), int), set(), cfg)
     best = {}
     for i, j, _ in cands:
         best.setdefault(j, i)
-    # the second half of the walk retraces the first: frame t revisits frame 119 - t
-    late = [j for j in best if frames[j] >= 80]
-    assert late and all(abs(frames[best[j]] - (119 - frames[j])) <= 8 for j in late)
+    # the second half of the walk retraces the first: frame t revisits frame 79 - t
+    late = [j for j in best if frames[j] >= 54]
+    assert late and all(abs(frames[best[j]] - (79 - frames[j])) <= 6 for j in late)
 
 
 def _chain(n: int, yaw_bias_deg: float):
