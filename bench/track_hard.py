@@ -4,13 +4,16 @@
     python bench/track_hard.py --cases "room smooth" "room aggressive"    # the usual sequences
     python bench/track_hard.py --seeds 0 1 2 3 4 5 6 7 8 --variants features   # worst case of 9
     python bench/track_hard.py --cases pan --scenes room office corridor       # 3 scenes x seeds
+    python bench/track_hard.py --cases revisit --scenes room office corridor --frames 240 \
+        --variants features "no loops"                                         # loop closure on / off
 
 Cases (:data:`HARD_CASES`, simulated with ``tomgs_recon.simulate``): fast pans (yaw ~100 deg/s
 with bursts to 300 deg/s at 30 fps), forward driving at 6 m/s along the corridor with a moving
 object crossing the view, a moving object in the room, an out-and-back revisit of the office, and
 a covered lens (frames 40-65 of 120 see a uniform scene through the sensor). Each seed is tracked
 with the default tracker and with its sparse-feature layer off (no feature pose seeds, no keyframe
-verification, no relocalisation; ``no_feature_layer``) in the same process, on the locally
+verification, no relocalisation; ``no_feature_layer``) and, with ``--variants "no loops"``,
+without loop closure (``no_loop_closure``) in the same process, on the locally
 normalised NUC-corrected raw frames (what ``tomgs track`` sees). Reports per case the mean and the
 worst ATE of the main component after Sim(3) alignment in % of the whole path, the fraction of
 frames in the main component (mean and worst), the most components, the slowest wall time per
@@ -53,10 +56,18 @@ def no_feature_layer() -> TrackerConfig:
     cfg.frontend.feature_seed = False
     cfg.frontend.link_keyframes = 0
     cfg.frontend.verify_ratio = 0.0
+    cfg.loop.enabled = False       # loop closure verifies with the same features
     return cfg
 
 
-VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer}
+def no_loop_closure() -> TrackerConfig:
+    """The default tracker without loop closure (tracking/loop_closure.py)."""
+    cfg = TrackerConfig()
+    cfg.loop.enabled = False
+    return cfg
+
+
+VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer, "no loops": no_loop_closure}
 
 
 def main(argv=None) -> int:
@@ -103,7 +114,8 @@ def main(argv=None) -> int:
                 rows.append((name, variant, seed, pct, float(main_c.mean()), res.figures["components"], dt, cpu))
                 print(f"{name:13s} {scene:8s} seed {seed} {variant:11s} ATE {pct:.2f} % of {full:.2f} m, main component "
                       f"{100 * main_c.mean():.0f} % of frames, {res.figures['components']} comp., restarts "
-                      f"{res.figures['restarts']}, links {len(res.figures['links'])}, {dt:.3f} s/frame ({cpu:.3f} CPU)",
+                      f"{res.figures['restarts']}, links {len(res.figures['links'])}, loops "
+                      f"{len(res.figures['loops'])}, {dt:.3f} s/frame ({cpu:.3f} CPU)",
                       flush=True)
     where = f", scenes {' '.join(args.scenes)}" if args.scenes else ""
     lines = [f"### Hard cases ({W}x{H}, {args.frames} frames, seeds {' '.join(map(str, args.seeds))}{where})", "",
