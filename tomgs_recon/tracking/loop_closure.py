@@ -12,29 +12,31 @@ on the way. After the frontend, before the backend:
    thumbnail keeps the layout of the scene's texture, costs ~0.1 ms per keyframe and needs no
    vocabulary (an ORB bag of words would have to be trained on the sequence itself); it only
    ranks candidates, verification decides. Candidates are earlier keyframes of the same
-   component at least ``min_keyframe_gap`` keyframes and ``min_frame_gap`` frames back (outside
-   the frontend window) with no edge to the query yet.
+   component at least ``min_keyframe_gap`` keyframes and ``min_frame_gap`` frames back that share
+   no edge with the query yet (so no pair the frontend window already holds).
 2. **Verification** (:func:`verify_pair`): ORB matches of the two keyframes, the earlier one's
    lifted to 3-D with its depths, PnP RANSAC (:func:`features.locate`), the similarity between
    the two keyframes' depth gauges (:func:`features.sim3_between`: depth ratio, Umeyama's scale,
    point gap). Accepted only with ``min_inliers`` inliers and a pose that differs from the
    tracked relative pose by no more than drift can explain (``max_rotation_deg``,
    ``max_drift`` of the path travelled between the two).
-3. **Correction** (:func:`pose_graph`): the drifted poses cannot start the dense edge of a loop
-   (its flow would start tens of pixels off, where the flow operator's confidence vanishes), so
-   the keyframes are first moved by a Sim(3) pose graph: the tracked relative poses of
-   neighbouring keyframes as odometry edges, the verified loops as loop edges (scipy's sparse
-   least squares); a loop whose residual stays large afterwards is dropped and the graph solved
-   again. Each keyframe's pose and disparity take its similarity (as ORB-SLAM's essential graph).
+3. **Correction** (:func:`pose_graph`, :func:`correct_poses`): a dense edge is linearised at
+   the current poses, its flow searched from the current reprojection, and one edge across a
+   drifted loop would have to pull the whole drift back through the BA against every temporal
+   edge. So the keyframes are first moved by a Sim(3) pose graph (as ORB-SLAM's essential
+   graph): the tracked relative poses of neighbouring keyframes as odometry edges, the verified
+   loops as heavier loop edges (scipy's sparse least squares), a loop that disagrees with the
+   others dropped (leave-one-out). Each keyframe's pose and disparity take its similarity.
 4. **Dense edges**: every kept loop becomes an edge pair of the factor graph; the global BA
    (backend.py, which re-estimates every edge held) then runs across them with the flow
-   operator's correlation and confidence as for any other edge.
+   operator's correlation and confidence as for any other edge, and its proximity edges
+   (frame distance) now also find the revisited keyframes that the correction brought close.
 
 :func:`close_loops` runs 1-4 on a :class:`FactorGraph` in memory (no file access).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -63,7 +65,7 @@ class LoopClosureConfig:
     min_inlier_ratio: float = 0.3   # PnP inliers / lifted matches to accept a loop
     max_rotation_deg: float = 20.0  # verified vs tracked relative rotation: more is not drift
     max_drift: float = 0.5          # verified vs tracked relative position, over the path between them
-    min_drift_abs: float = 0.05     # ... plus this, over the mean keyframe step of the sequence
+    min_drift_abs: float = 0.05     # ... plus this many mean keyframe steps
     odometry_span: int = 2          # pose graph: odometry edges between keyframes up to this many apart
     sigma_rotation_deg: float = 0.5  # pose graph: error scale of an edge's rotation
     sigma_translation_step: float = 0.05  # ... of its translation, in mean keyframe steps
@@ -118,15 +120,6 @@ def _sim(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return S
 
 
-def _sim_inv(S: np.ndarray) -> np.ndarray:
-    sR = S[:3, :3]
-    s2 = float((sR[:, 0] ** 2).sum())
-    Si = np.eye(4)
-    Si[:3, :3] = sR.T / s2
-    Si[:3, 3] = -Si[:3, :3] @ S[:3, 3]
-    return Si
-
-
 def _split(S: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     s = float(np.cbrt(np.linalg.det(S[:3, :3])))
     return s, S[:3, :3] / s, S[:3, 3]
@@ -143,8 +136,7 @@ def verify_pair(feat_i: ft.Features, disp_i: np.ndarray, feat_j: ft.Features, di
     length between the two in the tracked gauge and ``step`` the mean keyframe step (both for
     the drift bound)."""
     X_i, ok_i = ft.lift(feat_i.pts, disp_i, K)
-    vcfg = ft.FeatureConfig(**{**fcfg.__dict__, "link_min_inliers": cfg.min_inliers,
-                               "link_min_inlier_ratio": cfg.min_inlier_ratio})
+    vcfg = replace(fcfg, link_min_inliers=cfg.min_inliers, link_min_inlier_ratio=cfg.min_inlier_ratio)
     r = ft.locate(feat_i, X_i, ok_i, feat_j, K, vcfg)
     if r is None:
         return None
@@ -154,7 +146,7 @@ def verify_pair(feat_i: ft.Features, disp_i: np.ndarray, feat_j: ft.Features, di
     if sim is None:
         return None
     s, R, t = sim                          # X_i = s R X_j + t
-    M_ij = _sim_inv(_sim(s, R, t))
+    M_ij = _inv(_sim(s, R, t)[None])[0]
     # the verified pose against the tracked one: their difference is the drift the loop corrects
     dR = T_ji[:3, :3] @ T_ji_tracked[:3, :3].T
     rot = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
