@@ -1,8 +1,9 @@
 """TIO: thermal-inertial-free odometry of the paper (§ II-A) -- ``track_sequence``.
 
-Frontend (motion filter, keyframes, local DBA + DSO) -> loop closure (revisits, :mod:`.loop_closure`)
--> backend (global DBA + DSO) -> trajectory filler (every frame posed). The update operator is pluggable (:mod:`.operator`): the default
-checkpoint-free ``flow`` operator or the ``droid`` network. Pure arrays in, arrays out.
+Frontend (motion filter, keyframes, local DBA + DSO) -> loop closure (revisits,
+:mod:`.loop_closure`) -> backend (global DBA + DSO) -> trajectory filler (every frame posed). The
+update operator is pluggable (:mod:`.operator`): the default checkpoint-free ``flow`` operator or
+the ``droid`` network. Pure arrays in, arrays out.
 """
 from __future__ import annotations
 
