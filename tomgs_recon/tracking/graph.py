@@ -137,6 +137,14 @@ class FactorGraph:
         self.theta, self.gamma = self.theta.clone(), self.gamma.clone()
         self.theta[seg], self.gamma[seg] = self.theta[seg] / s, self.gamma[seg] / s
 
+    def place_keyframes(self, poses: torch.Tensor, s: torch.Tensor) -> None:
+        """Place every keyframe at ``poses`` (K, 4, 4) with its disparity and DSO affine times
+        ``s`` (K,): each keyframe under a similarity of its own (a loop-closure correction)."""
+        self.poses = poses.to(self.poses.dtype).clone()
+        self.disps = self.disps * s.to(self.disps.dtype)[:, None, None]
+        self.theta = self.theta * s.to(self.theta.dtype)
+        self.gamma = self.gamma * s.to(self.gamma.dtype)
+
     def rescale(self, s: float) -> None:
         """Scale the map by ``s`` (translations times ``s``, disparities and their DSO affine over
         ``s``): the reprojections stay the same."""

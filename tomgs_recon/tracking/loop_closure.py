@@ -342,10 +342,7 @@ def close_loops(graph: FactorGraph, images: dict[int, np.ndarray], components: l
         P[:3, :3], P[:3, 3] = R, t / s
         poses[k] = torch.from_numpy(P)
         scale[k] = s
-    graph.poses = poses
-    graph.disps = graph.disps * scale[:, None, None]
-    graph.theta = graph.theta * scale
-    graph.gamma = graph.gamma * scale
+    graph.place_keyframes(poses, scale)
     graph.add_edges([(i, j) for i, j, _, _ in kept] + [(j, i) for i, j, _, _ in kept])
     figures["loops"] = [{"frame": int(frames[j]), "to_frame": int(frames[i]), **info}
                         for i, j, _, info in kept]
