@@ -55,27 +55,48 @@ class LoopClosureConfig:
     """Loop-closure parameters (project values; bench/RESULTS.md "Loop closure")."""
 
     enabled: bool = True
-    thumb_width: int = 32           # retrieval thumbnail width in px (height by the aspect ratio)
-    thumb_blur: float = 0.5         # Gaussian blur before shrinking, in thumbnail px (small shifts)
-    min_keyframe_gap: int = 3       # candidates at least this many keyframes earlier
-    min_frame_gap: int = 30         # ... and this many frames earlier
-    candidates: int = 3             # best-ranked earlier keyframes verified per keyframe
-    min_similarity: float = 0.6     # thumbnail correlation below this: not a candidate
-    min_inliers: int = 40           # PnP inliers to accept a loop
-    min_inlier_ratio: float = 0.3   # PnP inliers / lifted matches to accept a loop
-    max_rotation_deg: float = 20.0  # verified vs tracked relative rotation: more is not drift
-    max_drift: float = 0.5          # verified vs tracked relative position, over the path between them
-    min_drift_abs: float = 0.05     # ... plus this many mean keyframe steps
-    odometry_span: int = 2          # pose graph: odometry edges between keyframes up to this many apart
-    sigma_rotation_deg: float = 0.5  # pose graph: error scale of an edge's rotation
-    sigma_translation_step: float = 0.05  # ... of its translation, in mean keyframe steps
-    sigma_log_scale: float = 0.01   # ... of its log scale
-    loop_weight: float = 10.0       # pose graph: a loop edge's weight over an odometry edge's (one
-                                    # verified view against the many small errors of a chain)
-    max_residual_deg: float = 3.0   # a loop whose rotation differs from the others' prediction by more is dropped
-    max_residual_step: float = 2.0  # ... or whose position does by more than this many keyframe steps
-    max_loops: int = 8              # loops kept for the pose graph (most PnP inliers first)
-    pose_graph_iters: int = 100     # least-squares function evaluations of the pose graph
+    """loop closure on revisits (off: the trajectory without it)"""
+    thumb_width: int = 32
+    """retrieval thumbnail width in px (height by the aspect ratio)"""
+    thumb_blur: float = 0.5
+    """Gaussian blur before shrinking, in thumbnail px (small shifts)"""
+    min_keyframe_gap: int = 3
+    """candidates at least this many keyframes earlier"""
+    min_frame_gap: int = 30
+    """... and this many frames earlier"""
+    candidates: int = 3
+    """best-ranked earlier keyframes verified per keyframe"""
+    min_similarity: float = 0.6
+    """thumbnail correlation below this: not a candidate"""
+    min_inliers: int = 40
+    """PnP inliers to accept a loop"""
+    min_inlier_ratio: float = 0.3
+    """PnP inliers / lifted matches to accept a loop"""
+    max_rotation_deg: float = 20.0
+    """verified vs tracked relative rotation: more is not drift"""
+    max_drift: float = 0.5
+    """verified vs tracked relative position, over the path between them"""
+    min_drift_abs: float = 0.05
+    """... plus this many mean keyframe steps"""
+    odometry_span: int = 2
+    """pose graph: odometry edges between keyframes up to this many apart"""
+    sigma_rotation_deg: float = 0.5
+    """pose graph: error scale of an edge's rotation"""
+    sigma_translation_step: float = 0.05
+    """... of its translation, in mean keyframe steps"""
+    sigma_log_scale: float = 0.01
+    """... of its log scale"""
+    loop_weight: float = 10.0
+    """pose graph: a loop edge's weight over an odometry edge's (one verified view against the many small
+    errors of a chain)"""
+    max_residual_deg: float = 3.0
+    """a loop whose rotation differs from the others' prediction by more is dropped"""
+    max_residual_step: float = 2.0
+    """... or whose position does by more than this many keyframe steps"""
+    max_loops: int = 8
+    """loops kept for the pose graph (most PnP inliers first)"""
+    pose_graph_iters: int = 100
+    """least-squares function evaluations of the pose graph"""
 
 
 # --- retrieval -------------------------------------------------------------------------------

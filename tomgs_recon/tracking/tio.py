@@ -33,38 +33,60 @@ from tomgs_recon.tracking.operator import UpdateOperator
 class TrackerConfig:
     """Every tracker parameter, grouped by component (defaults cite DROID/GlORIE values)."""
 
-    operator: str = "flow"              # "flow" (default, checkpoint-free) | "droid"
-    weights: str | None = None          # droid.pth for the droid operator
-    device: str = "cpu"                 # droid operator device
-    use_prior: bool = True              # DSO layer when priors are given
-    min_frame_std: float = 1.0          # gray levels: frames flatter than this carry no information
-    static_pattern_sigma: float = 4.0   # px: high-pass scale of the fixed-pattern removal (0 = off)
-    static_pattern_min_frames: int = 20  # fewer frames: no pattern removal (median unreliable)
-    torch_threads: int = 1              # intra-op threads while tracking (small tensors: 1 is fastest)
+    operator: str = "flow"
+    """'flow' (default, checkpoint-free) | 'droid'"""
+    weights: str | None = None
+    """droid.pth for the droid operator"""
+    device: str = "cpu"
+    """droid operator device"""
+    use_prior: bool = True
+    """DSO layer when priors are given"""
+    min_frame_std: float = 1.0
+    """gray levels: frames flatter than this carry no information"""
+    static_pattern_sigma: float = 4.0
+    """px: high-pass scale of the fixed-pattern removal (0 = off)"""
+    static_pattern_min_frames: int = 20
+    """fewer frames: no pattern removal (median unreliable)"""
+    torch_threads: int = 1
+    """intra-op threads while tracking (small tensors: 1 is fastest)"""
     flow: FlowOperatorConfig = field(default_factory=FlowOperatorConfig)
+    """the flow update operator (DIS flow + confidences)"""
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    """keyframe selection and the local window (DROID frontend)"""
     backend: BackendConfig = field(default_factory=BackendConfig)
-    filler: FillerConfig = field(default_factory=FillerConfig)  # DROID's 6 motion-only updates per chunk
-    #   (12, GlORIE-SLAM's value, gives the same ATE: bench/RESULTS.md "filler updates")
+    """the global BA over all keyframes (DROID backend)"""
+    filler: FillerConfig = field(default_factory=FillerConfig)
+    """DROID's 6 motion-only updates per chunk (12, GlORIE-SLAM's value, gives the same ATE:
+    bench/RESULTS.md 'filler updates')"""
     dso: DSOConfig = field(default_factory=DSOConfig)
+    """the DSO layer fusing the depth prior (eqs. 3-4)"""
     failure: FailureConfig = field(default_factory=FailureConfig)
-    loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)  # revisits (loop_closure.py)
+    """when a segment is declared lost and tracking restarts"""
+    loop: LoopClosureConfig = field(default_factory=LoopClosureConfig)
+    """revisits (loop_closure.py)"""
 
 
 @dataclass
 class TrackResult:
     """Tracking output (see docs/ARCHITECTURE.md, Tracking)."""
 
-    T_cw: np.ndarray          # (N, 4, 4) world-to-camera, every frame
-    keyframes: np.ndarray     # (K,) frame indices
-    kf_depth: np.ndarray      # (K, H, W) z-depth at working resolution (0 = invalid)
-    kf_valid: np.ndarray      # (K, H, W) bool multi-view-consistent mask
+    T_cw: np.ndarray
+    """(N, 4, 4) world-to-camera, every frame"""
+    keyframes: np.ndarray
+    """(K,) frame indices"""
+    kf_depth: np.ndarray
+    """(K, H, W) z-depth at working resolution (0 = invalid)"""
+    kf_valid: np.ndarray
+    """(K, H, W) bool multi-view-consistent mask"""
     figures: dict
-    failures: list = field(default_factory=list)  # [(first_frame, last_frame, reason)]
+    failures: list = field(default_factory=list)
+    """[(first_frame, last_frame, reason)]"""
     # connected components (see :func:`frame_components`): 0 is the one with the most frames;
     # frames of -1 are not posed (lost between two components that could not be linked)
-    kf_component: np.ndarray | None = None        # (K,) component of each keyframe
-    frame_component: np.ndarray | None = None     # (N,) component of each frame, -1 = not posed
+    kf_component: np.ndarray | None = None
+    """(K,) component of each keyframe"""
+    frame_component: np.ndarray | None = None
+    """(N,) component of each frame, -1 = not posed"""
 
 
 def make_operator(cfg: TrackerConfig) -> UpdateOperator:
