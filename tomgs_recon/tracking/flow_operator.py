@@ -99,19 +99,28 @@ def _pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     return g
 
 
+def estimate_static_pattern(frame_at, n: int, sigma: float = 4.0, max_samples: int = 100,
+                            min_frames: int = 20) -> np.ndarray | None:
+    """The camera-fixed pattern (microbolometer FPN: column stripes, pixel offsets) of ``n`` 8-bit
+    frames, ``frame_at(i)`` the i-th: the temporal median of each frame's high-pass
+    ``I - G_sigma * I`` over up to ``max_samples`` evenly spaced frames (only those are read). A
+    moving camera averages the scene out of the median while the sensor pattern stays; left in, the
+    pattern pulls the flow towards zero. None when skipped (too few frames or ``sigma`` <= 0)."""
+    if n < min_frames or sigma <= 0:
+        return None
+    idx = np.linspace(0, n - 1, min(n, max_samples)).round().astype(int)
+    hp = np.stack([f - cv2.GaussianBlur(f, (0, 0), sigma)
+                   for f in (np.asarray(frame_at(int(i))).astype(np.float32) for i in idx)])
+    return np.median(hp, axis=0)
+
+
 def remove_static_pattern(images: np.ndarray, sigma: float = 4.0, max_samples: int = 100,
                           min_frames: int = 20) -> tuple[np.ndarray, float]:
-    """Subtract the camera-fixed pattern (microbolometer FPN: column stripes, pixel offsets) from
-    8-bit frames (N, H, W): the temporal median of each frame's high-pass ``I - G_sigma * I``
-    over up to ``max_samples`` evenly spaced frames. A moving camera averages the scene out of
-    the median while the sensor pattern stays; left in, the pattern pulls the flow towards zero.
-    Returns the corrected frames and the pattern's standard deviation (0 when skipped)."""
-    n = len(images)
-    if n < min_frames or sigma <= 0:
+    """Frames (N, H, W) 8-bit with :func:`estimate_static_pattern` subtracted, and the pattern's
+    standard deviation (0 when skipped)."""
+    pattern = estimate_static_pattern(images.__getitem__, len(images), sigma, max_samples, min_frames)
+    if pattern is None:
         return images, 0.0
-    idx = np.linspace(0, n - 1, min(n, max_samples)).round().astype(int)
-    hp = np.stack([f - cv2.GaussianBlur(f, (0, 0), sigma) for f in images[idx].astype(np.float32)])
-    pattern = np.median(hp, axis=0)
     out = np.clip(images.astype(np.float32) - pattern[None], 0, 255).round().astype(np.uint8)
     return out, float(pattern.std())
 

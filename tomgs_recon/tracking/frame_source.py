@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections import OrderedDict
 from typing import Callable, Sequence
 
-import cv2
 import numpy as np
 
 
@@ -114,16 +113,11 @@ def frame_std(images) -> np.ndarray:
 
 def static_pattern(images: FrameSource, sigma: float = 4.0, max_samples: int = 100,
                    min_frames: int = 20) -> np.ndarray | None:
-    """The camera-fixed pattern of 8-bit frames as ``flow_operator.remove_static_pattern``
-    estimates it (temporal median of each sampled frame's high-pass ``I - G_sigma * I`` over up to
-    ``max_samples`` evenly spaced frames), reading only the sampled frames; None when skipped."""
-    n = len(images)
-    if n < min_frames or sigma <= 0:
-        return None
-    idx = np.linspace(0, n - 1, min(n, max_samples)).round().astype(int)
-    hp = np.stack([f - cv2.GaussianBlur(f, (0, 0), sigma)
-                   for f in (images.frame(int(i)).astype(np.float32) for i in idx)])
-    return np.median(hp, axis=0)
+    """:func:`~tomgs_recon.tracking.flow_operator.estimate_static_pattern` of a source, reading
+    only the sampled frames; None when skipped."""
+    from tomgs_recon.tracking.flow_operator import estimate_static_pattern
+
+    return estimate_static_pattern(images.frame, len(images), sigma, max_samples, min_frames)
 
 
 def remove_static_pattern_lazy(images: FrameSource, sigma: float = 4.0, max_samples: int = 100,
