@@ -94,25 +94,31 @@ def _jitter(frames: np.ndarray, seed: int) -> np.ndarray:
 
 
 def test_random_per_frame_gain_and_offset_tracks_within_1_5x_of_the_unmodified_ate():
-    """8-bit frames with a random gain 0.8-1.2 and offset +-20 gray levels each: tracked on their
-    tracking images, the ATE stays within 1.5x of the unmodified sequence's (measured 0.90-0.99x
-    over four draws; on the 8-bit frames themselves 1.0-1.66x)."""
+    """8-bit frames with a random gain 0.8-1.2 and offset +-20 gray levels each, through what
+    ``tomgs track`` does with 8-bit inputs (scene-based NUC, then the tracking image): over three
+    draws the worst ATE stays within 1.5x of the unmodified sequence's (measured 0.96-0.98x; on
+    the 8-bit frames themselves 1.0-1.66x)."""
     from tomgs_recon.enhance import enhance_sequence
+    from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
     from tomgs_recon.evaluation.ate import ate
     from tomgs_recon.simulate import SimConfig, simulate_sequence
     from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
     s = simulate_sequence(SimConfig(frames=40, width=320, height=256, motion="smooth", seed=1))
     frames8 = np.stack(enhance_sequence(list(s.raw)))
-    jumped = _jitter(frames8, 100)
-    assert np.abs(np.diff(jumped.reshape(40, -1).mean(1))).max() > 10   # brightness really jumps
 
     def run(frames):
-        r = track_sequence(tracking_images(frames), s.camera, s.timestamps, s.frozen, None, None,
-                           TrackerConfig())
+        pattern, _ = estimate_fixed_pattern(list(frames), NUCConfig())
+        images = tracking_images([apply_fixed_pattern(f, pattern) for f in frames])
+        r = track_sequence(images, s.camera, s.timestamps, s.frozen, None, None, TrackerConfig())
         assert np.isfinite(r.T_cw).all()
         return ate(camera_to_world(r.T_cw)[:, :3, 3], s.T_wc[:, :3, 3]).rmse
 
-    base, jit = run(frames8), run(jumped)
+    base = run(frames8)
     path = np.linalg.norm(np.diff(s.T_wc[:, :3, 3], axis=0), axis=1).sum()
     assert base < 0.03 * path
-    assert jit <= 1.5 * base, (jit, base)
+    ratios = []
+    for seed in (100, 101, 102):
+        jumped = _jitter(frames8, seed)
+        assert np.abs(np.diff(jumped.reshape(40, -1).mean(1))).max() > 10   # brightness really jumps
+        ratios.append(run(jumped) / base)
+    assert max(ratios) <= 1.5, ratios
