@@ -12,7 +12,9 @@ counts, or with ``--agc`` 8-bit frames stretched each on its own (1/99 % percent
 automatic-gain camera writes them). The start is the ``--fov-deg`` guess (ingest's default 45 deg
 for the simulator's 76 deg lens). Printed per case: the method (sfm or the guess), focal error
 against the simulator's camera, frames registered, residual and seconds; then the worst case and
-mean over the cases where SfM ran, and the number that fell back to the guess.
+mean over the cases where SfM ran, and the number that fell back to the guess; the "rise" column is
+the reprojection error's rise with the focal length held 5 % off the estimate (``weak`` below
+``SelfCalibConfig.min_focal_rise_pct``), and the worst case is repeated over the unflagged cases.
 """
 from __future__ import annotations
 
@@ -48,7 +50,8 @@ def case(scene: str, seed: int, motion: str, size: tuple[int, int], args) -> dic
     return {"scene": scene, "seed": seed, "motion": motion, "size": f"{size[0]}x{size[1]}", "method": sc.method,
             "focal": sc.focal, "true": sim.camera.fx, "err_pct": err, "registered": len(sc.registered),
             "used": len(sc.frames_used), "residual": sc.residual_px, "k1": sc.radial[0] if sc.radial else 0.0,
-            "seconds": dt, "reason": sc.reason, "estimator": f"{sc.method} ({sc.figures.get('features', '-')})"}
+            "seconds": dt, "reason": sc.reason, "estimator": f"{sc.method} ({sc.figures.get('features', '-')})",
+            "rise": sc.figures.get("focal_rise_pct", float("nan")), "weak": sc.weak_focal}
 
 
 def main(argv=None) -> int:
@@ -66,8 +69,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     rows = []
-    print("| scene | seed | motion | size | method | focal (px) | true | error | registered | residual | k1 | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| scene | seed | motion | size | method | focal (px) | true | error | registered | residual | k1 | "
+          "rise at 5 % off | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for scene, seed, motion, size in itertools.product(args.scenes.split(","), [int(s) for s in args.seeds.split(",")],
                                                        args.motions.split(","), sizes):
         r = case(scene, seed, motion, size, args)
@@ -75,12 +79,18 @@ def main(argv=None) -> int:
         note = f" ({r['reason']})" if r["reason"] else ""
         print(f"| {scene} | {seed} | {motion} | {r['size']} | {r['estimator']}{note} | {r['focal']:.1f} | "
               f"{r['true']:.1f} | {r['err_pct']:+.2f} % | {r['registered']}/{r['used']} | {r['residual']:.2f} | "
-              f"{r['k1']:+.3f} | {r['seconds']:.0f} |", flush=True)
+              f"{r['k1']:+.3f} | {r['rise']:.2f} %{' (weak)' if r['weak'] else ''} | {r['seconds']:.0f} |", flush=True)
     ok = [r for r in rows if r["method"] == "sfm"]
     errs = np.array([abs(r["err_pct"]) for r in rows])
     print(f"\n{len(ok)}/{len(rows)} self-calibrated (the rest fell back to the guess); |focal error| over all "
           f"cases: worst {errs.max():.2f} %, mean {errs.mean():.2f} %; within 2 %: {(errs <= 2).sum()}/{len(rows)}; "
           f"seconds mean {np.mean([r['seconds'] for r in rows]):.0f}")
+    strong = [r for r in ok if not r["weak"]]
+    if strong:
+        e = np.array([abs(r["err_pct"]) for r in strong])
+        print(f"not flagged weakly constrained: {len(strong)}/{len(ok)}, worst {e.max():.2f} %, within 2 %: "
+              f"{(e <= 2).sum()}/{len(strong)}; flagged: "
+              + ", ".join(f"{r['scene']} {r['seed']} {r['motion']} {r['err_pct']:+.2f} %" for r in ok if r["weak"]))
     return 0
 
 

@@ -70,6 +70,9 @@ def calibration_record(sc: SelfCalibration) -> dict:
     rec["start_fov_deg"] = sc.figures.get("fov_deg")
     if "fov_deg_estimated" in sc.figures:
         rec["fov_deg"] = sc.figures["fov_deg_estimated"]
+    if "focal_rise_pct" in sc.figures:
+        rec["focal_profile"] = {"step": sc.figures["profile_step"], "residual_px": sc.figures["focal_profile"],
+                                "rise_pct": sc.figures["focal_rise_pct"], "weak": sc.figures["focal_weak"]}
     return rec
 
 

@@ -193,6 +193,9 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
         if not selfcal.ok:
             _warn(f"{seq.where}: no calibration file; using a {cfg.fov_deg:g} deg field-of-view guess "
                   f"(f={selfcal.focal:.1f} px, no distortion): {selfcal.reason}", notes)
+        elif selfcal.weak_focal:
+            _warn(f"{seq.where}: {selfcal.summary()}: little rotation in the frames used; give a calibration "
+                  f"file (--calib) where the focal length matters", notes)
     for note in getattr(seq, "notes", []):
         _warn(note, notes)
     gt = traj_io.read_groundtruth(gt_path, cfg.gt_format) if gt_path is not None else None

@@ -26,13 +26,14 @@ polynomial in normalised coordinates.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
 from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
-from tomgs_recon.tracking.sfm import SfmConfig, run_sfm
+from tomgs_recon.tracking.sfm import SfmConfig, held_focal_error, run_sfm
 from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_image
 
 FEATURES = ("local", "clahe")
@@ -55,6 +56,10 @@ class SelfCalibConfig:
     nuc: bool = True                  # remove the camera-fixed pattern before the feature images
     sfm: SfmConfig = field(default_factory=lambda: SfmConfig(max_features=2048))  # 2048 SIFT features:
     #   matching ~4x cheaper than 4096; DUNR, 40 frames: focal 769.4 px (+0.3 %) vs 772.8 (+0.7 %)
+    profile_step: float = 0.05        # the estimate is re-adjusted with the focal length held this fraction
+    #   lower and higher (0 = skip): the rise of the reprojection error says how well the data fix it
+    min_focal_rise_pct: float = 0.1   # %: a smaller rise flags the focal length weakly constrained (forward
+    #   corridor walks: 0.01 % at 5 % off, the estimate then 5 % out; room walks 0.4 %)
 
 
 @dataclass
@@ -83,8 +88,18 @@ class SelfCalibration:
             return (f"guess f={self.focal:.1f} px ({self.figures.get('fov_deg', '?')} deg field of view), "
                     f"no distortion: {self.reason}")
         k = ", ".join(f"k{i + 1} {v:+.4f}" for i, v in enumerate(self.radial))
+        weak = ""
+        if self.weak_focal:
+            weak = (f"; focal length weakly constrained (error +{self.figures['focal_rise_pct']:.2f} % with it "
+                    f"{100 * self.figures['profile_step']:.0f} % off)")
         return (f"self-calibrated f={self.focal:.1f} px ({k}), residual {self.residual_px:.2f} px, "
-                f"{len(self.registered)}/{len(self.frames_used)} frames registered")
+                f"{len(self.registered)}/{len(self.frames_used)} frames registered{weak}")
+
+    @property
+    def weak_focal(self) -> bool:
+        """The reprojection error barely changes with the focal length held off the estimate (see
+        :attr:`SelfCalibConfig.min_focal_rise_pct`): the sequence does not fix it well."""
+        return bool(self.figures.get("focal_weak", False))
 
 
 def fov_focal(width: int, fov_deg: float) -> float:
@@ -159,9 +174,26 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
         return g
     focal = float(res.params[0]) / s
     radial = res.radial
+    if cfg.profile_step > 0 and res.model is not None:
+        figs.update(focal_profile(res, cfg.profile_step, cfg.min_focal_rise_pct, s))
     return SelfCalibration(w, h, focal, float(cx), float(cy), radial, "sfm",
                            float(res.reproj_error) / s, idx, reg,
                            figures={**figs, "fov_deg_estimated": round(math.degrees(2 * math.atan(0.5 * w / focal)), 2)})
+
+
+def focal_profile(res, step: float, min_rise_pct: float, scale: float = 1.0) -> dict:
+    """Figures of the reprojection error with the focal length held ``step`` below and above the
+    estimate of the SfM result ``res`` (:func:`tomgs_recon.tracking.sfm.held_focal_error`): the
+    smaller rise in %, and whether it is below ``min_rise_pct`` (weakly constrained). Focal length
+    is observable from rotation; a forward walk leaves it, the radial terms and the lateral scale of
+    the scene nearly interchangeable (simulated corridor: the error at 5 % off within 0.01 % of the
+    minimum's, the estimate itself 5 % out)."""
+    t0 = time.perf_counter()
+    errs = [(m, held_focal_error(res.model, m)) for m in (1.0 - step, 1.0 + step)]
+    rise = min(100.0 * (e / res.reproj_error - 1.0) for _, e in errs)
+    return {"profile_step": step, "focal_profile": [[round(m, 4), round(e / scale, 4)] for m, e in errs],
+            "focal_rise_pct": round(rise, 3), "focal_weak": bool(rise < min_rise_pct),
+            "profile_s": round(time.perf_counter() - t0, 1)}
 
 
 def _feature_frames(frames, kind: str, width: int, mask, cfg: SelfCalibConfig):

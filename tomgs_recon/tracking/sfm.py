@@ -60,6 +60,7 @@ class SfmResult:
     observations: list = field(default_factory=list)  # per frame (uv [k,2] px, point index [k]) or None
     reproj_error: float = float("nan")  # mean reprojection error (px)
     figures: dict = field(default_factory=dict)
+    model: object = None              # the pycolmap Reconstruction itself (in memory; for held_focal_error)
 
     @property
     def focal(self) -> float:
@@ -156,7 +157,31 @@ def run_sfm(images, camera_model: str, params, refine: bool, cfg: SfmConfig | No
         return SfmResult(nan, np.zeros(n, bool), camera_model, np.asarray(params, np.float64),
                          np.zeros((0, 3)), np.zeros(0, np.uint8), [None] * n, figures=figures)
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
-    return _result(rec, names, feats, camera_model, figures)
+    res = _result(rec, names, feats, camera_model, figures)
+    res.model = rec
+    return res
+
+
+def held_focal_error(rec, multiple: float) -> float:
+    """Mean reprojection error (px) of a copy of the reconstruction ``rec`` bundle-adjusted with its
+    focal length held at ``multiple`` times its own (poses, points and radial terms free, principal
+    point fixed): how much the data resist that focal length. Under forward motion focal length,
+    radial terms and the scene's lateral scale are nearly interchangeable, and the rise is then
+    near zero."""
+    pycolmap = _pycolmap()
+    copy = pycolmap.Reconstruction(rec)
+    for cam in copy.cameras.values():
+        p = [float(v) for v in cam.params]
+        for i in cam.focal_length_idxs():
+            p[i] *= multiple
+        cam.params = p
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    opts.refine_focal_length = False
+    opts.refine_extra_params = True
+    opts.refine_principal_point = False
+    pycolmap.bundle_adjustment(copy, opts)
+    return float(copy.compute_mean_reprojection_error())
 
 
 def _features_and_matches(root: Path, feats, names, camera_model, params, cfg: SfmConfig, mask):
