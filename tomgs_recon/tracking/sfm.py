@@ -180,7 +180,14 @@ def held_focal_error(rec, multiple: float) -> float:
     opts.refine_focal_length = False
     opts.refine_extra_params = True
     opts.refine_principal_point = False
-    pycolmap.bundle_adjustment(copy, opts)
+    # the adjuster itself rather than pycolmap.bundle_adjustment, which logs at INFO whatever the
+    # log level; the same global adjustment (every registered image, two poses fixing the gauge)
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in copy.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(opts, config, copy).solve()
+    copy.update_point_3d_errors()
     return float(copy.compute_mean_reprojection_error())
 
 
