@@ -37,9 +37,12 @@ SOURCE = "self-calibration"
 class CalibrateConfig:
     """``tomgs calibrate`` options (algorithm defaults in :class:`SelfCalibConfig`)."""
 
-    model: str = "RADIAL"       # RADIAL (f, k1, k2) | SIMPLE_RADIAL (f, k1); principal point fixed
-    max_frames: int = 40        # evenly strided subset of at most this many frames
-    fov_deg: float | None = None  # start (horizontal field of view); default: the current camera.json focal
+    model: str = "RADIAL"
+    """RADIAL (f, k1, k2) | SIMPLE_RADIAL (f, k1); principal point fixed"""
+    max_frames: int = 40
+    """evenly strided subset of at most this many frames"""
+    fov_deg: float | None = None
+    """start (horizontal field of view); default: the current camera.json focal"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

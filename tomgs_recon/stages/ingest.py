@@ -47,19 +47,31 @@ GT_NAMES = ("groundtruth.txt", "groundtruth.csv", "gt.txt", "poses_thermal.txt")
 @dataclass
 class IngestConfig:
     input: str
-    calib: str | None = None     # calibration file; default: one found in INPUT (calib.yaml, ...)
-    topic: str | None = None     # bag image topic; default: RRXIO thermal topic or the only image topic
-    resize: str = "320x256"      # working resolution WxH (the paper's 320x256); "native" keeps the input size
-    mask: str | None = None      # static mask image of the input size (0 = ignore)
-    fps: float | None = None     # frame rate when the input has no timestamps; default a nominal 30 Hz (warned)
-    frames: str | None = None    # "A:B": input frames A (inclusive) to B (exclusive), either side optional
-    stride: int = 1              # keep every N-th of those frames (the kept frames keep their own times)
-    gt: str | None = None        # ground truth (TUM, KITTI or EuRoC CSV); default: INPUT/groundtruth.txt,
-                                 # VIVID poses_thermal.txt or RRXIO <seq>_gt.csv when present
-    gt_format: str = "auto"      # auto | tum | kitti | euroc
-    self_calibrate: bool = True  # no calibration file: estimate focal + radial distortion from the frames
-    fov_deg: float = 45.0        # no calibration file: horizontal field-of-view guess (self-calibration's
-                                 # start; used as the camera when self-calibration fails or is off)
+    """raw input: image/sequence folder, bag, video file or multi-page TIFF"""
+    calib: str | None = None
+    """calibration file; default: one found in INPUT (calib.yaml, ...)"""
+    topic: str | None = None
+    """bag image topic; default: RRXIO thermal topic or the only image topic"""
+    resize: str = "320x256"
+    """working resolution WxH (the paper's 320x256); 'native' keeps the input size"""
+    mask: str | None = None
+    """static mask image of the input size (0 = ignore)"""
+    fps: float | None = None
+    """frame rate when the input has no timestamps; default a nominal 30 Hz (warned)"""
+    frames: str | None = None
+    """'A:B': input frames A (inclusive) to B (exclusive), either side optional"""
+    stride: int = 1
+    """keep every N-th of those frames (the kept frames keep their own times)"""
+    gt: str | None = None
+    """ground truth (TUM, KITTI or EuRoC CSV); default: INPUT/groundtruth.txt, VIVID poses_thermal.txt or
+    RRXIO <seq>_gt.csv when present"""
+    gt_format: str = "auto"
+    """auto | tum | kitti | euroc"""
+    self_calibrate: bool = True
+    """no calibration file: estimate focal + radial distortion from the frames"""
+    fov_deg: float = 45.0
+    """no calibration file: horizontal field-of-view guess (self-calibration's start; used as the camera
+    when self-calibration fails or is off)"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""

@@ -43,23 +43,34 @@ FEATURES = ("local", "clahe")
 class SelfCalibConfig:
     """Self-calibration parameters (project values)."""
 
-    model: str = "RADIAL"             # RADIAL (f, k1, k2) | SIMPLE_RADIAL (f, k1)
-    fov_deg: float = 45.0             # horizontal field-of-view guess: SfM's start, the fallback if SfM fails
-    #   (COLMAP's default start, focal 1.2 x the larger side, is ~45 deg)
-    max_frames: int = 40              # evenly strided subset of at most this many frames
-    max_width: int = 1024             # wider frames are shrunk first (focal scaled back); at 320 px
-    #   instead of DUNR's native 640 the focal came out 4 % high
-    min_registered: float = 0.5       # SfM must register this share of the subset (and >= 5 frames)
-    min_frame_std: float = 1.0        # counts: flatter frames (dead, lens cap) are left out of the subset
-    features: str = "both"            # both | local (fixed pattern removed, tracker's normalised image) |
-    #   clahe (CLAHE of the frames as they are); one kind alone: the other is tried if it registers too few
-    nuc: bool = True                  # remove the camera-fixed pattern before the feature images
-    sfm: SfmConfig = field(default_factory=lambda: SfmConfig(max_features=2048))  # 2048 SIFT features:
-    #   matching ~4x cheaper than 4096; DUNR, 40 frames: focal 769.4 px (+0.3 %) vs 772.8 (+0.7 %)
-    profile_step: float = 0.05        # the estimate is re-adjusted with the focal length held this fraction
-    #   lower and higher (0 = skip): the rise of the reprojection error says how well the data fix it
-    min_focal_rise_pct: float = 0.1   # %: a smaller rise flags the focal length weakly constrained (forward
-    #   corridor walks: 0.01 % at 5 % off, the estimate then 5 % out; room walks 0.4 %)
+    model: str = "RADIAL"
+    """RADIAL (f, k1, k2) | SIMPLE_RADIAL (f, k1)"""
+    fov_deg: float = 45.0
+    """horizontal field-of-view guess: SfM's start, the fallback if SfM fails (COLMAP's default start, focal
+    1.2 x the larger side, is ~45 deg)"""
+    max_frames: int = 40
+    """evenly strided subset of at most this many frames"""
+    max_width: int = 1024
+    """wider frames are shrunk first (focal scaled back); at 320 px instead of DUNR's native 640 the focal
+    came out 4 % high"""
+    min_registered: float = 0.5
+    """SfM must register this share of the subset (and >= 5 frames)"""
+    min_frame_std: float = 1.0
+    """counts: flatter frames (dead, lens cap) are left out of the subset"""
+    features: str = "both"
+    """both | local (fixed pattern removed, tracker's normalised image) | clahe (CLAHE of the frames as they
+    are); one kind alone: the other is tried if it registers too few"""
+    nuc: bool = True
+    """remove the camera-fixed pattern before the feature images"""
+    sfm: SfmConfig = field(default_factory=lambda: SfmConfig(max_features=2048))
+    """2048 SIFT features: matching ~4x cheaper than 4096; DUNR, 40 frames: focal 769.4 px (+0.3 %) vs 772.8
+    (+0.7 %)"""
+    profile_step: float = 0.05
+    """the estimate is re-adjusted with the focal length held this fraction lower and higher (0 = skip): the
+    rise of the reprojection error says how well the data fix it"""
+    min_focal_rise_pct: float = 0.1
+    """%: a smaller rise flags the focal length weakly constrained (forward corridor walks: 0.01 % at 5 %
+    off, the estimate then 5 % out; room walks 0.4 %)"""
 
 
 @dataclass
@@ -68,15 +79,22 @@ class SelfCalibration:
 
     width: int
     height: int
-    focal: float                      # fx = fy (px)
+    focal: float
+    """fx = fy (px)"""
     cx: float
     cy: float
-    radial: list[float]               # k1[, k2]
-    method: str                       # "sfm" | "fov-guess"
-    residual_px: float                # mean reprojection error (px at full size; nan for the guess)
-    frames_used: list[int]            # frame indices the SfM ran on
-    registered: list[int]             # ... and those it registered
-    reason: str = ""                  # why the guess was used (method "fov-guess")
+    radial: list[float]
+    """k1[, k2]"""
+    method: str
+    """'sfm' | 'fov-guess'"""
+    residual_px: float
+    """mean reprojection error (px at full size; nan for the guess)"""
+    frames_used: list[int]
+    """frame indices the SfM ran on"""
+    registered: list[int]
+    """... and those it registered"""
+    reason: str = ""
+    """why the guess was used (method 'fov-guess')"""
     figures: dict = field(default_factory=dict)
 
     @property

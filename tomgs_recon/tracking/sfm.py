@@ -33,34 +33,54 @@ CAMERA_MODELS = ("PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 class SfmConfig:
     """pycolmap SfM parameters (COLMAP defaults unless stated)."""
 
-    max_features: int = 4096          # SIFT features per image (COLMAP 8192; half keeps 2-core matching ~3x faster)
-    exhaustive_max: int = 80          # sets up to this many frames: all pairs are matched
-    sequential_overlap: int = 12      # larger sets: each frame against the next 12 (+ quadratic overlap)
-    clahe_clip: float = 2.0           # CLAHE clip limit of the feature images (thermal frames are low-contrast)
-    clahe_tiles: int = 8              # CLAHE tile grid
-    init_min_num_inliers: int = 50    # two-view initialisation inliers (COLMAP 100; thermal frames give fewer)
-    init_min_tri_angle: float = 4.0   # deg, two-view initialisation parallax (COLMAP 16: simulated walks
-    #   with frames 0.5-1 s apart then found no initial pair in 5 of 12 runs; 4 found one in all but 2)
-    abs_pose_min_num_inliers: int = 20  # registration inliers (COLMAP 30)
-    min_model_size: int = 3           # smaller models are discarded (COLMAP 10; short sets need fewer)
-    seed: int = 0                     # RANSAC / mapper seed
-    threads: int = -1                 # pycolmap threads (-1 = all cores)
+    max_features: int = 4096
+    """SIFT features per image (COLMAP 8192; half keeps 2-core matching ~3x faster)"""
+    exhaustive_max: int = 80
+    """sets up to this many frames: all pairs are matched"""
+    sequential_overlap: int = 12
+    """larger sets: each frame against the next 12 (+ quadratic overlap)"""
+    clahe_clip: float = 2.0
+    """CLAHE clip limit of the feature images (thermal frames are low-contrast)"""
+    clahe_tiles: int = 8
+    """CLAHE tile grid"""
+    init_min_num_inliers: int = 50
+    """two-view initialisation inliers (COLMAP 100; thermal frames give fewer)"""
+    init_min_tri_angle: float = 4.0
+    """deg, two-view initialisation parallax (COLMAP 16: simulated walks with frames 0.5-1 s apart then
+    found no initial pair in 5 of 12 runs; 4 found one in all but 2)"""
+    abs_pose_min_num_inliers: int = 20
+    """registration inliers (COLMAP 30)"""
+    min_model_size: int = 3
+    """smaller models are discarded (COLMAP 10; short sets need fewer)"""
+    seed: int = 0
+    """RANSAC / mapper seed"""
+    threads: int = -1
+    """pycolmap threads (-1 = all cores)"""
 
 
 @dataclass
 class SfmResult:
     """Poses and structure of the largest model; unregistered frames have NaN poses."""
 
-    T_cw: np.ndarray                  # (N, 4, 4) world-to-camera, NaN where not registered
-    registered: np.ndarray            # (N,) bool
-    camera_model: str                 # COLMAP model name of the (refined) camera
-    params: np.ndarray                # its parameters, OpenCV pixel convention (cx, cy without +0.5)
-    points_xyz: np.ndarray            # (M, 3) world points
-    points_gray: np.ndarray           # (M,) uint8 gray from the feature images
-    observations: list = field(default_factory=list)  # per frame (uv [k,2] px, point index [k]) or None
-    reproj_error: float = float("nan")  # mean reprojection error (px)
+    T_cw: np.ndarray
+    """(N, 4, 4) world-to-camera, NaN where not registered"""
+    registered: np.ndarray
+    """(N,) bool"""
+    camera_model: str
+    """COLMAP model name of the (refined) camera"""
+    params: np.ndarray
+    """its parameters, OpenCV pixel convention (cx, cy without +0.5)"""
+    points_xyz: np.ndarray
+    """(M, 3) world points"""
+    points_gray: np.ndarray
+    """(M,) uint8 gray from the feature images"""
+    observations: list = field(default_factory=list)
+    """per frame (uv [k,2] px, point index [k]) or None"""
+    reproj_error: float = float("nan")
+    """mean reprojection error (px)"""
     figures: dict = field(default_factory=dict)
-    model: object = None              # the pycolmap Reconstruction itself (in memory; for held_focal_error)
+    model: object = None
+    """the pycolmap Reconstruction itself (in memory; for held_focal_error)"""
 
     @property
     def focal(self) -> float:
@@ -395,10 +415,14 @@ class MethodChoice:
     """Thresholds of ``--method auto`` (project values; DUNR photo survey: 4.6-6 s, ~20 % of the
     width between frames; 30 fps video: 0.03 s, < 2 %)."""
 
-    max_video_dt: float = 0.5         # s: median frame interval above this -> photo set (sfm)
-    max_motion_frac: float = 0.08     # median displacement above this fraction of the width -> sfm
-    min_tracked: float = 0.5          # fewer LK tracks surviving than this -> frames barely overlap -> sfm
-    fallback_lost_fraction: float = 0.1  # flow tracker lost more than this share -> retry with sfm
+    max_video_dt: float = 0.5
+    """s: median frame interval above this -> photo set (sfm)"""
+    max_motion_frac: float = 0.08
+    """median displacement above this fraction of the width -> sfm"""
+    min_tracked: float = 0.5
+    """fewer LK tracks surviving than this -> frames barely overlap -> sfm"""
+    fallback_lost_fraction: float = 0.1
+    """flow tracker lost more than this share -> retry with sfm"""
 
 
 def choose_method(timestamps: np.ndarray, images, cfg: MethodChoice | None = None) -> tuple[str, str]:
