@@ -23,7 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -45,23 +45,12 @@ from tomgs_recon.stages.progress import progress_bar
 
 
 @dataclass
-class EnhanceConfig:
+class EnhanceConfig(EnhanceOptions):
+    """The stage's options: every method's options (:class:`EnhanceOptions`, inherited so they are
+    declared once) plus the method, the report and the fixed-pattern removal."""
+
     method: str = "fieldscale"
     """fieldscale | shin | clahe | minmax | percentile | fixed"""
-    t_les: float = 100.0
-    """Fieldscale T_LES; paper 100 (reference code default 400)"""
-    iterations: int = 7
-    """Fieldscale message passing rounds (reference 7)"""
-    gamma: float = 1.5
-    """Fieldscale gamma (reference 1.5)"""
-    clahe: bool = True
-    """Fieldscale CLAHE 2.0/8x8; on as in the paper reproduction"""
-    reference: bool = False
-    """reproduce the published Fieldscale code (its quirks) exactly"""
-    per_frame: bool = False
-    """disable the sequence-mode field EMA (0.1 new / 0.9 previous)"""
-    window: int = 3
-    """Shin window (frames), ThermalMonoDepth default 3"""
     three_channel: bool = False
     """replicate gray into 3 channels"""
     report: bool = False
@@ -79,13 +68,17 @@ class EnhanceConfig:
         """Raise ``InputError`` naming the first option with an invalid value."""
         checks.one_of("method", self.method, METHODS)
         checks.at_least("window", self.window, 1)
+        checks.at_least("bins", self.bins, 2)
+        checks.within("lo_pct", self.lo_pct, 0.0, 100.0)
+        checks.within("hi_pct", self.hi_pct, 0.0, 100.0)
+        if self.lo_pct >= self.hi_pct:
+            raise InputError(f"lo_pct {self.lo_pct} must be below hi_pct {self.hi_pct}")
         checks.at_least("report_frames", self.report_frames, 1)
         checks.at_least("sheet_columns", self.sheet_columns, 1)
 
     def options(self) -> EnhanceOptions:
-        return EnhanceOptions(t_les=self.t_les, iterations=self.iterations, gamma=self.gamma,
-                              clahe=self.clahe, reference=self.reference, per_frame=self.per_frame,
-                              window=self.window)
+        """The method options alone."""
+        return EnhanceOptions(**{f.name: getattr(self, f.name) for f in fields(EnhanceOptions)})
 
 
 class RawFrames:
