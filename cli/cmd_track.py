@@ -29,6 +29,8 @@ def command(
                                                     help="redundant-keyframe threshold",
                                                     show_default=str(_D.tracker.frontend.keyframe_thresh)),
     no_backend: bool = typer.Option(False, "--no-backend", help="skip the final global BA"),
+    no_loop_closure: bool = typer.Option(False, "--no-loop-closure", help="no loop closure on revisits "
+                                         "(retrieval, verification, pose graph before the global BA)"),
     text: bool = typer.Option(False, "--text", help="write the COLMAP model as text"),
     method: str = typer.Option(_D.method, "--method", help="auto (sfm for photo sets, flow for video, sfm when "
                                "flow loses many frames) | flow | sfm (pycolmap SfM on the enhanced frames)"),
@@ -53,4 +55,6 @@ def command(
         cfg.tracker.frontend.keyframe_thresh = keyframe_thresh
     if no_backend:
         cfg.tracker.backend.enabled = False
+    if no_loop_closure:
+        cfg.tracker.loop.enabled = False
     print_result(run(Workspace(ws), cfg, force=force))

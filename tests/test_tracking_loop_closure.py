@@ -154,3 +154,18 @@ def test_pose_graph_removes_a_chains_drift_and_drops_an_inconsistent_loop():
     Sc = np.linalg.inv(S)
     end_after = np.linalg.norm(Sc[15][:3, 3] - np.linalg.inv(T[15])[:3, 3])
     assert end_before > 0.05 and end_after < 0.25 * end_before
+
+
+def test_track_cli_switches_loop_closure_off(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    import tomgs_recon.stages.track as track_stage
+    from tomgs_cli.app import app
+
+    seen = []
+    monkeypatch.setattr(track_stage, "run", lambda ws, cfg, force=False: seen.append(cfg))
+    monkeypatch.setattr("tomgs_cli.cmd_track.print_result", lambda res: None)
+    for args, on in (([], True), (["--no-loop-closure"], False)):
+        r = CliRunner().invoke(app, ["track", str(tmp_path / "ws"), *args])
+        assert r.exit_code == 0, r.output
+        assert seen[-1].tracker.loop.enabled is on
