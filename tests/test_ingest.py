@@ -323,3 +323,16 @@ def test_kill9_mid_ingest_leaves_nothing_finished(tmp_path):
     res = ingest(tmp_path / "seq", ws, "--resize", "native")
     assert res.exit_code == 0, res.output
     assert len(read_frames(Workspace(ws))) == 40 and not list(ws.glob(".raw.dir-*"))
+
+
+def test_rerun_with_the_input_spelt_relative_or_absolute_is_up_to_date(tmp_path, monkeypatch):
+    """The ingest fingerprint uses resolved paths: the same input named relative to the current
+    folder or absolute (as `tomgs batch` names it) is the same ingest."""
+    make_sequence(tmp_path / "seq")
+    monkeypatch.chdir(tmp_path)
+    res = ingest(Path("seq"), Path("ws"))
+    assert res.exit_code == 0, res.output
+    res = ingest(tmp_path / "seq", tmp_path / "ws")
+    assert res.exit_code == 0 and "skipped" in res.output, res.output
+    man = json.loads((tmp_path / "ws" / "manifest.json").read_text())["stages"]["ingest"]
+    assert man["params"]["input"] == str((tmp_path / "seq").resolve())

@@ -318,7 +318,11 @@ def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
     inputs += ([calib_path] if calib_path else []) + ([Path(cfg.mask)] if cfg.mask else []) + ([gt_path] if gt_path else [])
     outputs = [ws.frames_json, ws.camera_json, ws.raw_dir] + ([ws.mask_png] if cfg.mask else []) + \
         ([ws.gt_trajectory] if gt_path else [])
-    params = {**asdict(cfg), "resolved_calib": str(calib_path) if calib_path else "self-calibration", "resolved_gt": str(gt_path) if gt_path else None,
+    inputs = [Path(p).resolve() for p in inputs]   # the same files by any spelling of their paths
+    params = {**asdict(cfg), **{k: str(Path(v).resolve()) for k in ("input", "calib", "mask", "gt")
+                                if (v := getattr(cfg, k)) is not None},
+              "resolved_calib": str(Path(calib_path).resolve()) if calib_path else "self-calibration",
+              "resolved_gt": str(Path(gt_path).resolve()) if gt_path else None,
               "topic_used": getattr(seq, "topic", None)}
     check_workspace_root(ws.root)  # never write into a folder that tomgs did not make
     return run_stage(ws, "ingest", params, inputs=inputs, outputs=outputs,
