@@ -72,11 +72,40 @@ def test_too_few_fit_pixels_falls_back_to_tracked():
     depth, _ = _scene()
     valid = np.zeros_like(depth, bool)
     valid[0, :50] = True
-    r = proxy_depth(depth, valid, depth * 0.5, "depth")
-    assert not r.used_prior and r.valid.sum() == 50
+    r = proxy_depth(depth, valid, depth * 0.5, "depth", ProxyDepthConfig(unverified_fallback=False))
+    assert not r.used_prior and r.valid.sum() == 50 and not r.unverified
+
+
+@pytest.mark.parametrize("prior", [None, "depth"])
+def test_no_consistent_pixel_uses_the_tracked_depth_unverified(prior):
+    """A keyframe of a slow or short clip has no multi-view-consistent pixel: without the fallback
+    the map would start from nothing; with it, every pixel with a tracked depth is used and marked."""
+    depth, _ = _scene()
+    depth[:4] = 0.0                                        # no tracked depth there
+    none = np.zeros_like(depth, bool)
+    p = None if prior is None else depth * 0.5 + 0.1
+    off = proxy_depth(depth, none, p, "depth", ProxyDepthConfig(unverified_fallback=False))
+    assert off.valid.sum() == 0 and not off.unverified
+    r = proxy_depth(depth, none, p, "depth")
+    assert r.unverified and np.array_equal(r.valid, depth > 0)
+    assert np.array_equal(r.depth[depth > 0], depth[depth > 0]) and np.all(r.depth[:4] == 0)
 
 
 def test_bad_kind_raises():
     depth, valid = _scene()
     with pytest.raises(ValueError):
         proxy_depth(depth, valid, depth, "metric")
+
+
+def test_the_map_stage_stops_with_the_reason_when_no_keyframe_has_depth(tmp_path, caplog):
+    from tomgs_formats.workspace import Workspace
+    from tomgs_recon.errors import TrackingFailure
+    from tomgs_recon.stages.map import _check_proxy_depth
+    ws = Workspace(tmp_path)
+    fits = [{"index": 3, "unverified": True, "valid_fraction": 0.0},
+            {"index": 8, "unverified": False, "valid_fraction": 0.0}]
+    with pytest.raises(TrackingFailure, match="none of the 2 mapping keyframes has a valid depth pixel"):
+        _check_proxy_depth(ws, [3, 8], fits)
+    fits[0]["valid_fraction"] = 0.9
+    _check_proxy_depth(ws, [3, 8], fits)
+    assert "1 of 2 keyframes have too few multi-view-consistent" in caplog.text

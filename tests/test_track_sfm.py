@@ -127,3 +127,23 @@ def test_heldout_frames_never_train_the_map(sfm_ws):
     used = set(doc["frames"]) | set(doc["support"]) | set(doc["dropped"])
     assert used and not [i for i in used if i % 5 == 0]
     assert heldout_indices(ws) == [i for i in range(0, N, 5)]
+
+
+def test_registered_frames_that_observe_no_point_are_left_out(monkeypatch, caplog):
+    """A tiny-baseline set can come back "registered" with its points filtered away (4 frames, 2
+    points, no observation): such poses rest on nothing and must not be written as posed."""
+    import numpy as np
+    from tomgs_recon.geometry.camera import PinholeCamera
+    from tomgs_recon.stages import posing
+    from tomgs_recon.tracking.sfm import SfmConfig, SfmResult
+
+    n = 4
+    uv = lambda k: (np.zeros((k, 2)), np.arange(k))  # noqa: E731
+    res = SfmResult(np.tile(np.eye(4), (n, 1, 1)), np.array([True, True, True, False]), "PINHOLE",
+                    np.zeros(4), np.zeros((40, 3)), np.zeros(40, np.uint8),
+                    observations=[uv(40), uv(3), None, None])
+    monkeypatch.setattr(posing, "run_sfm", lambda *a, **k: res)
+    cam = PinholeCamera(100.0, 100.0, 40.0, 30.0, 80, 60)
+    pose = posing.sfm_poses(np.zeros((n, 60, 80), np.uint8), cam, np.ones(n, bool), None, SfmConfig())
+    assert pose.posed.tolist() == [True, False, False, False]
+    assert "2 registered frames observe fewer than 10 model points" in caplog.text

@@ -287,3 +287,19 @@ def test_grid_intrinsics_follow_each_operators_convention():
     assert (cx, cy) == ((159.5 + 0.5) / 8 - 0.5, (127.5 + 0.5) / 8 - 0.5)   # cell centred on its 8x8 block
     fx, fy, cx, cy = grid_intrinsics(cam, "droid").tolist()
     assert (fx, cx, cy) == (50.0, 159.5 / 8, 127.5 / 8)                   # DROID: plain K/8
+
+
+def test_a_clip_too_slow_for_a_second_keyframe_is_posed_from_its_last_frame():
+    """12 frames, 3.5 cm and ~1 degree in all: the motion filter never passes its threshold, so the
+    sequence's last frame is offered as the second keyframe (without that the run fails with
+    "no camera motion could be measured"), and every frame is posed close to the truth."""
+    from tomgs_recon.enhance import enhance_sequence
+    from tomgs_recon.simulate import SimConfig, simulate_sequence
+    s = simulate_sequence(SimConfig(frames=12, width=128, height=96, seed=1))
+    e = np.stack(enhance_sequence(list(s.raw)))
+    r = track_sequence(e, s.camera, s.timestamps, s.frozen, None, None, TrackerConfig())
+    assert r.keyframes.tolist() == [0, 11] and np.isfinite(r.T_cw).all()
+    ref = s.T_wc[:, :3, 3]
+    path = np.linalg.norm(np.diff(ref, axis=0), axis=1).sum()
+    assert path < 0.05
+    assert _umeyama_ate(camera_to_world(r.T_cw)[:, :3, 3], ref) < 0.1 * path

@@ -133,7 +133,7 @@ class GaussianModel:
             "opacity_logits": self.opacity_logits.detach().cpu().numpy().astype(np.float32),
             "gray": self.gray.detach().clamp(0, 1).cpu().numpy().astype(np.float32),
         }
-        ok = np.all([np.isfinite(v.reshape(len(v), -1)).all(axis=1) for v in d.values()], axis=0)
+        ok = np.all([np.isfinite(v.reshape(v.shape[0], -1)).all(axis=1) for v in d.values()], axis=0)
         return d if ok.all() else {k: v[ok] for k, v in d.items()}
 
     @classmethod

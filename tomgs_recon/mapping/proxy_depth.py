@@ -23,6 +23,12 @@ values and non-positive / non-finite values are dropped; the valid mask is erode
 the fit).
 
 Without a prior the proxy depth is the tracked depth with the high-error pixels set to 0 (invalid).
+
+A keyframe with fewer than ``min_fit_pixels`` multi-view-consistent pixels (a short or slow clip:
+the baseline is too small for the consistency test) would give the map nothing to start from.
+With ``unverified_fallback`` its tracked depth is then taken on every pixel where it is positive,
+as fit target and fill alike, and the result says so (``unverified``): the map starts from the
+tracker's estimate and the photometric loss refines it.
 All functions are pure (arrays in, arrays out).
 """
 from __future__ import annotations
@@ -47,6 +53,8 @@ class ProxyDepthConfig:
     """cv2.inpaint Navier-Stokes radius 3 (Splat-SLAM)"""
     min_fit_pixels: int = MIN_FIT_PIXELS
     """below this the prior is not used (tracked depth only)"""
+    unverified_fallback: bool = True
+    """below ``min_fit_pixels`` consistent pixels, use the tracked depth unverified on every pixel"""
 
 
 @dataclass
@@ -63,6 +71,8 @@ class ProxyDepthResult:
     """mean |fit residual| on the fit pixels, relative to their mean target"""
     fit_pixels: int
     used_prior: bool
+    unverified: bool = False
+    """the tracked depth was used without its multi-view-consistency mask (too few consistent pixels)"""
 
 
 def clean_prior(prior: np.ndarray, cfg: ProxyDepthConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -137,10 +147,13 @@ def proxy_depth(tracked_depth: np.ndarray, tracked_valid: np.ndarray, prior: np.
     v = np.asarray(tracked_valid, dtype=bool) & np.isfinite(d) & (d > 0)
     if v.shape != d.shape:
         raise ValueError(f"valid mask shape {v.shape} != depth shape {d.shape}")
+    unverified = bool(cfg.unverified_fallback and int(v.sum()) < cfg.min_fit_pixels)
+    if unverified:
+        v = np.isfinite(d) & (d > 0)
     base = np.where(v, d, 0.0).astype(np.float32)
     nan = float("nan")
     if prior is None:
-        return ProxyDepthResult(base, v.copy(), nan, nan, nan, 0, False)
+        return ProxyDepthResult(base, v.copy(), nan, nan, nan, 0, False, unverified)
     if prior_kind not in ("depth", "disparity"):
         raise ValueError(f"prior kind must be 'depth' or 'disparity', got {prior_kind!r}")
     p = np.asarray(prior, dtype=np.float32)
@@ -150,14 +163,14 @@ def proxy_depth(tracked_depth: np.ndarray, tracked_valid: np.ndarray, prior: np.
     fit = v & p_valid
     n_fit = int(fit.sum())
     if n_fit < cfg.min_fit_pixels:
-        return ProxyDepthResult(base, v.copy(), nan, nan, nan, n_fit, False)
+        return ProxyDepthResult(base, v.copy(), nan, nan, nan, n_fit, False, unverified)
     target = d[fit] if prior_kind == "depth" else 1.0 / d[fit]
     try:
         theta, gamma = fit_scale_shift(p_clean[fit], target)
     except ValueError:
-        return ProxyDepthResult(base, v.copy(), nan, nan, nan, n_fit, False)
+        return ProxyDepthResult(base, v.copy(), nan, nan, nan, n_fit, False, unverified)
     if not (np.isfinite(theta) and np.isfinite(gamma)) or theta <= 0:
-        return ProxyDepthResult(base, v.copy(), theta, gamma, nan, n_fit, False)
+        return ProxyDepthResult(base, v.copy(), theta, gamma, nan, n_fit, False, unverified)
     aligned = theta * p_clean + gamma
     resid = float(np.abs(aligned[fit] - target).mean() / max(float(np.abs(target).mean()), 1e-12))
     if prior_kind == "disparity":
@@ -166,4 +179,4 @@ def proxy_depth(tracked_depth: np.ndarray, tracked_valid: np.ndarray, prior: np.
     else:
         fill = np.where(aligned > 0, aligned, 0.0)
     out = np.where(v, d, fill).astype(np.float32)
-    return ProxyDepthResult(out, out > 0, theta, gamma, resid, n_fit, True)
+    return ProxyDepthResult(out, out > 0, theta, gamma, resid, n_fit, True, unverified)

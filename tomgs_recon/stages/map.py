@@ -58,7 +58,7 @@ from tomgs_formats.radiometry import write_float_image, write_radiometry
 from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_formats.submaps import remove_submaps
 from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp
-from tomgs_recon.errors import InputError, MissingArtifactError, TomgsError
+from tomgs_recon.errors import InputError, MissingArtifactError, TomgsError, TrackingFailure
 from tomgs_recon.evaluation import plots
 from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.mapping.mapper import MapConfig, train_map
@@ -336,6 +336,19 @@ def _map_submaps(ws: Workspace, cfg: MapStageConfig, n_sub: int, kfs, support, T
                     merged["sensor_field"], merged["drift"])
 
 
+
+def _check_proxy_depth(ws: Workspace, kfs: list[int], fits: list[dict]) -> None:
+    """Warn about keyframes whose tracked depth is used unverified; stop with the reason when no
+    keyframe has any depth to start the map from (an empty map is not an artifact to write)."""
+    unverified = [f["index"] for f in fits if f["unverified"]]
+    if unverified:
+        _log.warning(f"map: {len(unverified)} of {len(kfs)} keyframes have too few multi-view-consistent "
+                    f"depth pixels (baseline too small?); their tracked depth is used unverified")
+    if not any(f["valid_fraction"] > 0 for f in fits):
+        raise TrackingFailure(f"map: none of the {len(kfs)} mapping keyframes has a valid depth pixel in "
+                              f"{ws.tracking_depth_dir} (too few tracked points to start a map); "
+                              f"track a longer stretch of the recording or one with more motion")
+
 def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -> StageResult:
     cfg = cfg or MapStageConfig()
     cfg.check()
@@ -409,8 +422,9 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
             proxies.append(r.depth); valids.append(r.valid)
             fin = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731  (JSON has no NaN)
             fits.append({"index": k, "scale": fin(r.scale), "shift": fin(r.shift), "residual": fin(r.residual),
-                         "fit_pixels": r.fit_pixels, "used_prior": r.used_prior,
+                         "fit_pixels": r.fit_pixels, "used_prior": r.used_prior, "unverified": r.unverified,
                          "valid_fraction": float(r.valid.mean())})
+        _check_proxy_depth(ws, kfs, fits)
         clean_stale_tmp(ws.root)
         with atomic_dir(ws.proxy_depth_dir) as tmp:
             for k, dmap, vm in zip(kfs, proxies, valids):

@@ -111,10 +111,19 @@ def sfm_poses(images: np.ndarray, camera, usable: np.ndarray, mask, cfg: SfmConf
     n = len(images)
     T = np.full((n, 4, 4), np.nan)
     obs: list = [None] * n
+    weak = []
     for k, i in enumerate(sel):
-        if res.registered[k]:
-            T[i] = res.T_cw[k]
-            obs[i] = res.observations[k]
+        if not res.registered[k]:
+            continue
+        o = res.observations[k] if k < len(res.observations) else None
+        if o is None or len(o[1]) < cfg.min_frame_points:
+            weak.append(int(i))     # registered, but after the final filtering it sees (almost) no point
+            continue
+        T[i] = res.T_cw[k]
+        obs[i] = o
+    if weak:
+        log.warning(f"track (sfm): {len(weak)} registered frames observe fewer than {cfg.min_frame_points} "
+                    f"model points and are left out (frames {_ranges(weak)})")
     figs = {"sfm_" + k: v for k, v in res.figures.items() if k in ("matching", "models", "features_s",
                                                                    "matching_s", "mapping_s", "reproj_error_px")}
     return PoseSet(T, res.points_xyz, res.points_gray, obs, figs)

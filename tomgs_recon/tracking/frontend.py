@@ -238,11 +238,12 @@ class Frontend:
 
     def finish(self, t: int, image: np.ndarray, prior: torch.Tensor | None) -> bool:
         """End of the sequence: offer its last informative frame ``t`` as a keyframe (motion filter
-        bypassed, divergence checks as usual) when ``final_keyframe`` is set and ``t`` is not one.
-        Returns True when it became a keyframe. A rejected candidate is not a lost range: the state
+        bypassed, divergence checks as usual) when ``final_keyframe`` is set and ``t`` is not one,
+        also as the second keyframe of a clip whose motion never passed the filter (short or slow
+        clips would otherwise have one keyframe and no poses). Returns True when it became a keyframe. A rejected candidate is not a lost range: the state
         is restored and the frames after the last keyframe are left to the filler, as without it."""
         g = self.g
-        if not self.cfg.final_keyframe or g.K < 2 or t <= g.frames[-1] or self.pending is not None:
+        if not self.cfg.final_keyframe or g.K < 1 or t <= g.frames[-1] or self.pending is not None:
             return False
         n_fail = len(self.result.failures)
         ok = self._candidate(t, image, prior, force=True) == "ok"

@@ -52,6 +52,8 @@ class SfmConfig:
     """registration inliers (COLMAP 30)"""
     min_model_size: int = 3
     """smaller models are discarded (COLMAP 10; short sets need fewer)"""
+    min_frame_points: int = 10
+    """a registered frame observing fewer model points is left out (its pose rests on nothing)"""
     seed: int = 0
     """RANSAC / mapper seed"""
     threads: int = -1
