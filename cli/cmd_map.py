@@ -35,6 +35,8 @@ def command(
                                                    show_default=str(_D.mapper.final_iterations)),
     coarse: Optional[int] = typer.Option(None, "--coarse", help="keyframe iterations render at 1/N resolution (1 = full size)",
                                          show_default=str(_D.mapper.coarse_factor)),
+    strategy: str = typer.Option(_D.mapper.densification, "--strategy", help="densification: tomgs (AbsGS + MonoGS) | "
+                                 "gsplat-default | gsplat-mcmc (gsplat's own strategies; needs gsplat, mcmc also CUDA)"),
     max_gaussians: Optional[int] = typer.Option(None, "--max-gaussians", help="cap on the number of Gaussians",
                                                 show_default=str(_D.mapper.strategy.max_gaussians)),
     no_prior: bool = typer.Option(False, "--no-prior", help="ignore WS/priors (proxy depth = tracked depth, high-error pixels masked)"),
@@ -80,7 +82,7 @@ def command(
     from tomgs_formats.workspace import Workspace
     from tomgs_recon.stages.map import run
 
-    mc = MapConfig(backend=backend, seed=seed, covis_filter=not no_covis)
+    mc = MapConfig(backend=backend, seed=seed, covis_filter=not no_covis, densification=strategy)
     if iterations is not None:
         mc.iters_per_keyframe = iterations
     if init_iterations is not None:

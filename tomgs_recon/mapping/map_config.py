@@ -94,6 +94,9 @@ class MapConfig:
     """random seed of view sampling and spawning"""
     loss: LossWeights = field(default_factory=LossWeights)
     """weights of the loss (eq. 11)"""
+    densification: str = "tomgs"
+    """densification strategy: tomgs (AbsGS + MonoGS, mapping/strategy.py) | gsplat-default | gsplat-mcmc
+    (gsplat's own strategies, mapping/strategy_gsplat.py; the mcmc one needs CUDA)"""
     strategy: StrategyConfig = field(default_factory=StrategyConfig)
     """densification and pruning (AbsGS / MonoGS values)"""
     appearance: AppearanceConfig = field(default_factory=AppearanceConfig)

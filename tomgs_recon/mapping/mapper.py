@@ -11,7 +11,8 @@ Loop (poses fixed, no pose refinement):
    (:func:`update_window`: overlap-coefficient cutoff, then DSO-style distance criterion).
 3. ``iters_per_keyframe`` optimisation iterations; each renders ``views_per_iter`` window keyframes
    (the newest always) plus ``random_past`` random older keyframes and minimises eq. (11) plus the
-   isotropic regulariser; AbsGS densify/prune every ``densify_every`` iterations. With
+   isotropic regulariser; AbsGS densify/prune every ``densify_every`` iterations (or gsplat's
+   own strategy, ``MapConfig.densification``: :mod:`.strategy_gsplat`). With
    ``coarse_factor`` f > 1 these iterations render at 1/f resolution against area-averaged images
    (coarse-to-fine: each costs ~1/3 at f = 2, so twice as many fit the same time).
 4. After the keyframe's iterations: window visibility, MonoGS observation-count prune.
@@ -49,7 +50,7 @@ from tomgs_recon.mapping.losses import isotropic_loss, map_alone_l1, mapping_los
 from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.mapping.schedule import plateaued, refinement_plan
-from tomgs_recon.mapping.strategy import (AbsGSStrategy, apply_params, make_optimizer, model_optimizers,
+from tomgs_recon.mapping.strategy import (apply_params, make_optimizer, make_strategy, model_optimizers,
                                           model_params, state_for_checkpoint)
 
 
@@ -111,7 +112,8 @@ class Mapper:
         self.opt_field = self._field_optimizer()
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        self.strategy = AbsGSStrategy(cfg.strategy, cfg.densify_every, cfg.densify_from, self.gen)
+        self.strategy = make_strategy(cfg.densification, cfg.strategy, cfg.densify_every, cfg.densify_from,
+                                      self.gen, self.device)
         self.strategy_state = self.strategy.initialize_state(self.extent)
         self.next_cand = 0            # next tracker keyframe to consider
         self.kept: list[int] = []     # accepted keyframes (indices into the K inputs)

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import torch
 
+from tomgs_recon.errors import InputError
 from tomgs_recon.mapping.gaussians import PARAM_NAMES, GaussianModel
 from tomgs_recon.mapping.strategy_ops import (Optimizers, Params, append_rows, duplicate_rows, remove_rows,
                                                split_rows)
@@ -61,6 +62,23 @@ class StrategyConfig:
     """... and it was created by one of the 3 newest keyframes"""
     max_gaussians: int = 300_000
     """hard cap (bounded memory; MonoGS #7/#31, gsplat #488)"""
+
+
+STRATEGIES = ("tomgs", "gsplat-default", "gsplat-mcmc")
+"""``MapConfig.densification`` values: this module's AbsGS/MonoGS strategy, or gsplat's own
+``DefaultStrategy`` / ``MCMCStrategy`` (:mod:`.strategy_gsplat`)"""
+
+
+def make_strategy(kind: str, cfg: StrategyConfig, refine_every: int, refine_start: int,
+                  generator: torch.Generator | None = None, device: torch.device | str = "cpu"):
+    """The mapper's densification strategy for ``kind`` (one of :data:`STRATEGIES`)."""
+    if kind not in STRATEGIES:
+        raise InputError(f"--strategy {kind}: choose {', '.join(STRATEGIES)}")
+    if kind == "tomgs":
+        return AbsGSStrategy(cfg, refine_every, refine_start, generator)
+    from tomgs_recon.mapping.strategy_gsplat import GsplatStrategy, gsplat_strategy
+    return GsplatStrategy(gsplat_strategy(kind, cfg, refine_every, refine_start), cfg, generator, device,
+                          refine_every)
 
 
 def make_optimizer(model: GaussianModel, lrs: dict[str, float]) -> torch.optim.Adam:

@@ -30,6 +30,13 @@ def _n_rows(params: Params) -> int:
     return int(next(iter(params.values())).shape[0]) if params else 0
 
 
+def groups_of(opt: torch.optim.Optimizer | None, name: str, tensor: torch.Tensor) -> list[dict]:
+    """The parameter groups of ``opt`` that hold ``tensor``: found by identity or by ``"name"``."""
+    if opt is None:
+        return []
+    return [g for g in opt.param_groups if g["params"][0] is tensor or g.get("name") == name]
+
+
 def _edit(params: Params, optimizers: Optimizers, state: dict | None,
           rows: Callable[[torch.Tensor], torch.Tensor], new: Params | None) -> None:
     """Replace every row tensor ``t`` by ``cat(rows(t), new)`` (moments and stats: zero rows for ``new``)."""
@@ -46,9 +53,7 @@ def _edit(params: Params, optimizers: Optimizers, state: dict | None,
     for name, old in list(params.items()):
         fresh = extend(old.detach(), None if new is None else new[name]).requires_grad_(old.requires_grad)
         opt = optimizers.get(name)
-        for group in (opt.param_groups if opt is not None else []):
-            if group["params"][0] is not old and group.get("name") != name:
-                continue
+        for group in groups_of(opt, name, old):
             held = group["params"][0]
             fresh.requires_grad_(True)
             st = opt.state.pop(held, None)

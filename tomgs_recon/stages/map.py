@@ -67,6 +67,7 @@ from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
 from tomgs_recon.mapping.submaps import SubmapConfig, submap_count
 from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
 from tomgs_recon.mapping.radiometry import fit_normalisation, two_point_calibration
+from tomgs_recon.mapping.strategy import STRATEGIES
 from tomgs_recon.stages.common import HELDOUT_EVERY, is_heldout
 from tomgs_recon.stages.progress import progress_bar
 from tomgs_recon.stages import checks
@@ -126,6 +127,7 @@ class MapStageConfig:
         checks.positive("kelvin_per_count", self.kelvin_per_count, allow_none=True)
         checks.one_of("--appearance", self.mapper.appearance.model, ("global", "grid"))
         checks.at_least("--coarse", self.mapper.coarse_factor, 1)
+        checks.one_of("--strategy", self.mapper.densification, STRATEGIES)
         try:
             self.submaps.check()
         except ValueError as e:
@@ -357,6 +359,8 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
         params.pop(how)
     if str(cfg.submaps.count) == "1":   # one map: the parameters (and so the fingerprint) of a plain run
         params.pop("submaps")
+    if cfg.mapper.densification == "tomgs":   # the default strategy: a plain run's fingerprint as before
+        params["mapper"].pop("densification")
     inputs = [ws.frames_json, ws.camera_json, ws.raw_dir, ws.enhanced_dir, ws.tracking_dir, ws.mask_png]
     if cfg.use_prior and ws.priors_dir.exists():
         inputs.append(ws.priors_dir)
