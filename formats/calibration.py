@@ -46,7 +46,7 @@ import numpy as np
 
 from tomgs_formats.workspace import write_text_atomic
 from tomgs_recon.errors import InputError
-from tomgs_recon.geometry.camera import PinholeCamera
+from tomgs_recon.geometry.camera import Intrinsics, PinholeCamera
 
 DISTORTION_MODELS = ("none", "radtan", "equidistant")
 _ALIASES = {
@@ -62,22 +62,17 @@ CALIB_NAMES = ("calib.yaml", "calibration.yaml", "camera_info.yaml", "calib_ther
 _NOT_CALIB = ("metadata.yaml",)  # rosbag2 metadata sits beside the bag
 
 
-@dataclass
-class Calibration:
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
+@dataclass(frozen=True)
+class Calibration(Intrinsics):
+    """Intrinsics as the calibration file states them, with the lens distortion (``.pinhole``: the
+    same numbers without it; :func:`build_undistorter` gives the camera after undistortion)."""
+
     distortion_model: str = "none"
+    """none | radtan | equidistant (aliases normalised by the readers)"""
     distortion: list[float] = field(default_factory=list)
     """radtan k1 k2 p1 p2 [k3..]; equidistant k1..k4"""
     source: str = ""
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+    """the file (and layout) it was read from"""
 
     @property
     def D(self) -> np.ndarray:

@@ -220,20 +220,35 @@ def find_times_file(img_dir: Path, input_root: Path) -> Path | None:
 
 # --- the folder sequence ---------------------------------------------------------------------
 @dataclass
-class ImageFolderSequence:
-    folder: Path
-    paths: list[Path]
+class TimedFrames:
+    """A :class:`FrameSequence` whose timestamps are known when it is opened (folders, TIFF stacks,
+    videos): one per selected frame."""
+
+    path: Path
+    """the input (folder of frames, TIFF file, video file)"""
     timestamps: np.ndarray
+    """seconds, one per selected frame"""
     time_source: str
-    notes: list[str] = field(default_factory=list)
-    kind: str = "folder"
+    """where the timestamps come from (a file, --fps, nominal rate)"""
+    notes: list[str] = field(default_factory=list, kw_only=True)
+    """warnings for the user"""
+    kind: str = field(default="", kw_only=True)
+    """input kind named in messages and the manifest"""
 
     @property
     def where(self) -> str:
-        return str(self.folder)
+        return str(self.path)
 
     def __len__(self) -> int:
-        return len(self.paths)
+        return len(self.timestamps)
+
+
+@dataclass
+class ImageFolderSequence(TimedFrames):
+    paths: list[Path] = field(default_factory=list)
+    """one image file per selected frame"""
+    kind: str = field(default="folder", kw_only=True)
+    """input kind"""
 
     def iter_frames(self) -> Iterator[tuple[float, str, np.ndarray]]:
         for t, p in zip(self.timestamps, self.paths):
@@ -274,7 +289,7 @@ def open_image_folder(input_path: str | Path, fps: float | None = None,
     if select is not None and not select.is_all:
         idx = list(select.indices(len(paths)))
         paths, ts = [paths[i] for i in idx], ts[idx]
-    return ImageFolderSequence(img_dir, paths, ts, source, notes)
+    return ImageFolderSequence(img_dir, ts, source, paths=paths, notes=notes)
 
 
 def check_increasing(ts: np.ndarray, where: str, labels: list[str] | None = None) -> None:

@@ -12,27 +12,18 @@ from typing import Iterator
 
 import numpy as np
 
-from tomgs_formats.imagefolder import (TIME_FILES, FrameSelection, check_increasing, nominal_times,
-                                       parse_time_lines)
+from tomgs_formats.imagefolder import (TIME_FILES, FrameSelection, TimedFrames, check_increasing,
+                                       nominal_times, parse_time_lines)
 from tomgs_formats.images import tiff_frame, tiff_frames
 from tomgs_recon.errors import InputError
 
 
 @dataclass
-class TiffStackSequence:
-    path: Path
-    pages: list[int]
-    timestamps: np.ndarray
-    time_source: str
-    notes: list[str] = field(default_factory=list)
-    kind: str = "tiff-stack"
-
-    @property
-    def where(self) -> str:
-        return str(self.path)
-
-    def __len__(self) -> int:
-        return len(self.pages)
+class TiffStackSequence(TimedFrames):
+    pages: list[int] = field(default_factory=list)
+    """the selected pages (indices into the first series)"""
+    kind: str = field(default="tiff-stack", kw_only=True)
+    """input kind"""
 
     def iter_frames(self) -> Iterator[tuple[float, str, np.ndarray]]:
         import tifffile
@@ -66,4 +57,4 @@ def open_tiff_stack(path: str | Path, fps: float | None = None,
         ts, source = nominal_times(n, fps, str(path), notes, "a TIFF stack without times.txt")
     check_increasing(ts, source, None)
     idx = list((select or FrameSelection()).indices(n))
-    return TiffStackSequence(path, idx, ts[idx], source, notes)
+    return TiffStackSequence(path, ts[idx], source, pages=idx, notes=notes)

@@ -21,7 +21,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from tomgs_formats.imagefolder import FrameSelection, nominal_times
+from tomgs_formats.imagefolder import FrameSelection, TimedFrames, nominal_times
 from tomgs_formats.images import quiet_opencv
 from tomgs_recon.errors import InputError
 
@@ -82,30 +82,20 @@ def _av_gray(frame) -> np.ndarray:
 
 
 @dataclass
-class VideoSequence:
-    path: Path
-    backend: str
+class VideoSequence(TimedFrames):
+    backend: str = "opencv"
     """'opencv' | 'opencv-raw16' | 'pyav'"""
-    bits: int
-    frames: list[int]
+    bits: int = 8
+    """bits per pixel of the decoded frames"""
+    frames: list[int] = field(default_factory=list)
     """selected frame indices"""
-    timestamps: np.ndarray
-    """of the selected frames"""
-    total: int
+    total: int = 0
     """decoded frames in the file"""
-    time_source: str
-    notes: list[str] = field(default_factory=list)
-    kind: str = "video"
+    kind: str = field(default="video", kw_only=True)
+    """input kind"""
 
     def __post_init__(self):
         self._wanted = set(self.frames)
-
-    @property
-    def where(self) -> str:
-        return str(self.path)
-
-    def __len__(self) -> int:
-        return len(self.frames)
 
     def iter_frames(self) -> Iterator[tuple[float, str, np.ndarray]]:
         if not self.frames:
@@ -232,7 +222,8 @@ def open_video(path: str | Path, fps: float | None = None, select: FrameSelectio
         raise InputError(f"{path}: no decodable video frames")
     ts, source = _time_axis(times, rate, fps, path, notes)
     idx = list((select or FrameSelection()).indices(len(ts)))
-    return VideoSequence(path, backend, 16 if bits > 8 else 8, idx, ts[idx], len(ts), source, notes)
+    return VideoSequence(path, ts[idx], source, backend=backend, bits=16 if bits > 8 else 8, frames=idx,
+                         total=len(ts), notes=notes)
 
 
 def _tag_text(tag: bytes) -> str:

@@ -102,7 +102,7 @@ def test_vivid_layout_datetime_lines(tmp_path):
     (root / "Thermal" / "timestamps.txt").write_text(
         "2019-11-04 17:31:04.500000\n2019-11-04 17:31:04.550000\n2019-11-04 17:31:04.600000\n")
     seq = open_image_folder(root)
-    assert seq.folder == root / "Thermal" / "data"
+    assert seq.path == root / "Thermal" / "data"
     np.testing.assert_allclose(np.diff(seq.timestamps), [0.05, 0.05], atol=1e-6)
 
 

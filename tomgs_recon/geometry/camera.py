@@ -26,21 +26,34 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class PinholeCamera:
-    """Undistorted pinhole intrinsics at a given resolution (OpenCV pixel-centre convention)."""
+class Intrinsics:
+    """Focal lengths and principal point (px, OpenCV pixel centres) at an image size: the part a
+    :class:`PinholeCamera` and a lens calibration with distortion (``tomgs_formats.calibration``)
+    share."""
 
     fx: float
+    """focal length along x (px)"""
     fy: float
+    """focal length along y (px)"""
     cx: float
+    """principal point x (px, OpenCV pixel centres)"""
     cy: float
+    """principal point y (px)"""
     width: int
+    """image width (px)"""
     height: int
-
-    PIXEL_CONVENTION = "opencv: pixel (u,v) centre at (u,v); COLMAP files add 0.5 to cx,cy"
+    """image height (px)"""
 
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class PinholeCamera(Intrinsics):
+    """Undistorted pinhole intrinsics at a given resolution (OpenCV pixel-centre convention)."""
+
+    PIXEL_CONVENTION = "opencv: pixel (u,v) centre at (u,v); COLMAP files add 0.5 to cx,cy"
 
     @property
     def size(self) -> tuple[int, int]:

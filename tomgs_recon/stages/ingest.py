@@ -312,7 +312,7 @@ def run(ws: Workspace, cfg: IngestConfig, force: bool = False) -> StageResult:
     calib_path, cal = resolve_calibration(cfg)
     gt_path = resolve_groundtruth(cfg)
     if isinstance(seq, ImageFolderSequence):
-        inputs = [seq.folder] + ([Path(seq.time_source)] if Path(seq.time_source).is_file() else [])
+        inputs = [seq.path] + ([Path(seq.time_source)] if Path(seq.time_source).is_file() else [])
     else:
         inputs = [find_bag(inp) or inp]
     inputs += ([calib_path] if calib_path else []) + ([Path(cfg.mask)] if cfg.mask else []) + ([gt_path] if gt_path else [])
