@@ -22,12 +22,11 @@ import time
 import numpy as np
 import torch
 
-from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
+from benchlib import markdown_table, tracker_input
 from tomgs_recon.evaluation.ate import ate
 from tomgs_recon.simulate import SimConfig, simulate_sequence
 from tomgs_recon.tracking.flow_operator import FlowOperator
 from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
-from tomgs_recon.tracking.tracking_image import tracking_images
 
 
 def biased_step(bias: float):
@@ -56,10 +55,7 @@ def main(argv=None) -> int:
     for scene, seed in ((sc, sd) for sc in args.scenes for sd in args.seeds):
         seq = simulate_sequence(SimConfig(frames=args.frames, width=W, height=H, seed=seed, scene=scene,
                                           motion="revisit"))
-        raw = list(seq.raw)
-        pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
-        local = tracking_images([apply_fixed_pattern(r, pattern) for r in raw])
-        full = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
+        local, full = tracker_input(seq)
         for bias in biases:
             FlowOperator.step = biased_step(bias) if bias else original
             for loops in (True, False):
@@ -77,17 +73,16 @@ def main(argv=None) -> int:
                 print(f"{scene:8s} seed {seed} bias {bias:.2f} loops {'on ' if loops else 'off'} ATE {pct:.2f} % of "
                       f"{full:.2f} m, end-point drift {end:.2f} %, {n} loops, {cpu:.3f} CPU s/frame", flush=True)
         FlowOperator.step = original
-    lines = [f"### Loop closure on revisits ({W}x{H}, {args.frames} frames, scenes {' '.join(args.scenes)}, "
-             f"seeds {' '.join(map(str, args.seeds))})", "",
-             "| flow bias (grid px) | loop closure | runs | ATE % of path: mean | worst | end-point drift: mean "
-             "| worst | loops (mean) | CPU s/frame (mean) |", "|---|---|---|---|---|---|---|---|---|"]
-    for bias in biases:
-        for loops in (True, False):
-            r = np.array([x[2:] for x in rows if x[0] == bias and x[1] == loops])
-            lines.append(f"| {bias:.2f} | {'on' if loops else 'off'} | {len(r)} | {r[:, 0].mean():.2f} % | "
-                         f"{r[:, 0].max():.2f} % | {r[:, 1].mean():.2f} % | {r[:, 1].max():.2f} % | "
-                         f"{r[:, 2].mean():.1f} | {r[:, 3].mean():.3f} |")
-    print("\n".join(lines))
+    table = []
+    for bias, loops in ((b, lp) for b in biases for lp in (True, False)):
+        r = np.array([x[2:] for x in rows if x[0] == bias and x[1] == loops])
+        table.append([f"{bias:.2f}", "on" if loops else "off", str(len(r)), f"{r[:, 0].mean():.2f} %",
+                      f"{r[:, 0].max():.2f} %", f"{r[:, 1].mean():.2f} %", f"{r[:, 1].max():.2f} %",
+                      f"{r[:, 2].mean():.1f}", f"{r[:, 3].mean():.3f}"])
+    print(markdown_table(f"Loop closure on revisits ({W}x{H}, {args.frames} frames, scenes {' '.join(args.scenes)}, "
+                         f"seeds {' '.join(map(str, args.seeds))})",
+                         ["flow bias (grid px)", "loop closure", "runs", "ATE % of path: mean", "worst",
+                          "end-point drift: mean", "worst", "loops (mean)", "CPU s/frame (mean)"], table))
     return 0
 
 

@@ -30,12 +30,11 @@ import time
 
 import numpy as np
 
-from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
+from benchlib import markdown_table, tracker_input
 from tomgs_recon.errors import TrackingFailure
 from tomgs_recon.evaluation.ate import ate
 from tomgs_recon.simulate import SimConfig, simulate_sequence
 from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
-from tomgs_recon.tracking.tracking_image import tracking_images
 
 HARD_CASES = {   # name: SimConfig overrides (blank given for 120 frames, scaled to --frames)
     "pan": dict(scene="room", motion="pan"),
@@ -102,10 +101,7 @@ def main(argv=None) -> int:
             if "blank" in over:
                 kw["blank"] = tuple(int(v * args.frames / 120) for v in over["blank"])
             seq = simulate_sequence(SimConfig(**kw))
-            raw = list(seq.raw)
-            pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
-            local = tracking_images([apply_fixed_pattern(r, pattern) for r in raw])
-            full = float(np.linalg.norm(np.diff(seq.T_wc[:, :3, 3], axis=0), axis=1).sum())
+            local, full = tracker_input(seq)
             for variant in args.variants:
                 cfg = VARIANTS[variant]()
                 t, c = time.perf_counter(), time.process_time()
@@ -128,20 +124,18 @@ def main(argv=None) -> int:
                       f"{len(res.figures['loops'])}, {dt:.3f} s/frame ({cpu:.3f} CPU)",
                       flush=True)
     where = f", scenes {' '.join(args.scenes)}" if args.scenes else ""
-    lines = [f"### Hard cases ({W}x{H}, {args.frames} frames, seeds {' '.join(map(str, args.seeds))}{where})", "",
-             "| case | tracker | runs | ATE % of path: mean | worst | main component: mean | worst | components (max) "
-             "| s/frame (max) | CPU s/frame (mean) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for name in args.cases:
-        for variant in args.variants:
-            r = [x for x in rows if x[0] == name and x[1] == variant]
-            pct = np.array([x[3] for x in r])
-            worst = "failed" if np.isnan(pct).any() else f"{pct.max():.2f} %"
-            mean = f"{np.nanmean(pct):.2f} %" if np.isfinite(pct).any() else "-"
-            lines.append(f"| {name} | {variant} | {len(r)} | {mean} | {worst} | {100 * np.mean([x[4] for x in r]):.0f} % | "
-                         f"{100 * min(x[4] for x in r):.0f} % | {max(x[5] for x in r)} | {max(x[6] for x in r):.3f} | "
-                         f"{np.mean([x[7] for x in r]):.3f} |")
-    print("\n".join(lines))
+    table = []
+    for name, variant in ((n, v) for n in args.cases for v in args.variants):
+        r = [x for x in rows if x[0] == name and x[1] == variant]
+        pct = np.array([x[3] for x in r])
+        worst = "failed" if np.isnan(pct).any() else f"{pct.max():.2f} %"
+        mean = f"{np.nanmean(pct):.2f} %" if np.isfinite(pct).any() else "-"
+        table.append([name, variant, str(len(r)), mean, worst, f"{100 * np.mean([x[4] for x in r]):.0f} %",
+                      f"{100 * min(x[4] for x in r):.0f} %", str(max(x[5] for x in r)),
+                      f"{max(x[6] for x in r):.3f}", f"{np.mean([x[7] for x in r]):.3f}"])
+    print(markdown_table(f"Hard cases ({W}x{H}, {args.frames} frames, seeds {' '.join(map(str, args.seeds))}{where})",
+                         ["case", "tracker", "runs", "ATE % of path: mean", "worst", "main component: mean", "worst",
+                          "components (max)", "s/frame (max)", "CPU s/frame (mean)"], table))
     return 0
 
 

@@ -6,6 +6,7 @@ from typing import Optional
 
 import typer
 
+from tomgs_cli import options
 from tomgs_cli.common import cli_errors, print_result
 from tomgs_recon.stages.ingest import IngestConfig as _D
 
@@ -16,21 +17,17 @@ def command(
                                            "(ROS1 .bag, ROS2 folder, .db3, .mcap), video file (.avi, .mp4, "
                                            ".mkv, ...) or multi-page TIFF"),
     ws: Path = typer.Argument(..., help="workspace folder to create"),
-    calib: Optional[Path] = typer.Option(None, "--calib", help="calibration YAML (plain, Kalibr camchain, "
-                                                              "ROS camera_info); default: one found in INPUT"),
-    topic: Optional[str] = typer.Option(None, "--topic", help="bag image topic"),
-    resize: str = typer.Option(_D.resize, "--resize", help="working resolution WxH, or 'native'"),
+    calib: Optional[Path] = options.CALIB,
+    topic: Optional[str] = options.TOPIC,
+    resize: str = options.RESIZE,
     mask: Optional[Path] = typer.Option(None, "--mask", help="static mask of the input size (0 = ignore)"),
-    fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input carries no timestamps "
-                                                           "(default: a nominal 30 Hz, with a warning)"),
-    frames: Optional[str] = typer.Option(None, "--frames", help="A:B: only input frames A (inclusive) to B "
-                                                               "(exclusive); either side may be left out"),
-    stride: int = typer.Option(_D.stride, "--stride", help="keep every N-th input frame"),
+    fps: Optional[float] = options.FPS,
+    frames: Optional[str] = options.FRAMES,
+    stride: int = options.STRIDE,
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth (TUM, KITTI, EuRoC CSV); "
                                                          "default: INPUT/groundtruth.txt"),
     gt_format: str = typer.Option(_D.gt_format, "--gt-format", help="auto | tum | kitti | euroc"),
-    fov_deg: float = typer.Option(_D.fov_deg, "--fov-deg", help="no calibration file: horizontal field-of-view "
-                                  "guess, the self-calibration's start and its fallback"),
+    fov_deg: float = options.FOV_DEG,
     no_self_calib: bool = typer.Option(False, "--no-self-calib", help="no calibration file: use the "
                                        "--fov-deg guess as it is (no self-calibration)"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),

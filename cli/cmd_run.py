@@ -6,10 +6,10 @@ from typing import Optional
 
 import typer
 
+from tomgs_cli import options
 from tomgs_cli.cmd_map import _two_point
 from tomgs_cli.common import cli_errors, console
 from tomgs_recon.stages.enhance import EnhanceConfig
-from tomgs_recon.stages.ingest import IngestConfig
 from tomgs_recon.stages.map import MapStageConfig
 from tomgs_recon.stages.pipeline import PipelineConfig
 from tomgs_recon.stages.render import RenderConfig
@@ -21,15 +21,13 @@ def command(
     input: Path = typer.Argument(..., help="raw input: image/sequence folder, bag, video file or multi-page "
                                            "TIFF (as for `tomgs ingest`)"),
     ws: Path = typer.Argument(..., help="workspace folder"),
-    calib: Optional[Path] = typer.Option(None, "--calib", help="calibration file (default: found in INPUT)"),
-    topic: Optional[str] = typer.Option(None, "--topic", help="bag image topic"),
-    resize: str = typer.Option(IngestConfig.resize, "--resize", help="working resolution WxH"),
-    fps: Optional[float] = typer.Option(None, "--fps", help="frame rate when the input has no timestamps "
-                                                           "(default: a nominal 30 Hz, with a warning)"),
-    frames: Optional[str] = typer.Option(None, "--frames", help="A:B: only input frames A to B (exclusive)"),
-    stride: int = typer.Option(IngestConfig.stride, "--stride", help="keep every N-th input frame"),
-    fov_deg: float = typer.Option(IngestConfig.fov_deg, "--fov-deg", help="no calibration file: horizontal field-of-view "
-                                  "guess, the self-calibration's start and its fallback"),
+    calib: Optional[Path] = options.CALIB,
+    topic: Optional[str] = options.TOPIC,
+    resize: str = options.RESIZE,
+    fps: Optional[float] = options.FPS,
+    frames: Optional[str] = options.FRAMES,
+    stride: int = options.STRIDE,
+    fov_deg: float = options.FOV_DEG,
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth trajectory for ATE"),
     enhance_method: str = typer.Option(EnhanceConfig.method, "--enhance", help="16->8 bit method"),
     depth_model: str = typer.Option(PipelineConfig.depth_model, "--depth", help="auto | none | external | depth-anything-v2 | zoedepth | metric3d"),

@@ -131,6 +131,17 @@ def _from_colmap_params(model: str, params) -> np.ndarray:
     return p
 
 
+def _start(images, cfg: SfmConfig, who: str, what: str):
+    """``(pycolmap, start time, feature images, database names)`` for at least 2 ``images``."""
+    n = len(images)
+    if n < 2:
+        raise InputError(f"{who}: need at least 2 {what}, got {n}")
+    pycolmap = _pycolmap()
+    t0 = time.perf_counter()
+    feats = [feature_image(im, cfg.clahe_clip, cfg.clahe_tiles) for im in images]
+    return pycolmap, t0, feats, [f"{i:06d}.png" for i in range(n)]
+
+
 def run_sfm(images, camera_model: str, params, refine: bool, cfg: SfmConfig | None = None,
             mask: np.ndarray | None = None) -> SfmResult:
     """Incremental SfM of ``images`` (N 2-D uint8/uint16 frames of one size).
@@ -144,13 +155,8 @@ def run_sfm(images, camera_model: str, params, refine: bool, cfg: SfmConfig | No
     cfg = cfg or SfmConfig()
     if camera_model not in CAMERA_MODELS:
         raise InputError(f"sfm: camera model {camera_model!r} not in {CAMERA_MODELS}")
-    n = len(images)
-    if n < 2:
-        raise InputError(f"sfm: need at least 2 frames, got {n}")
-    pycolmap = _pycolmap()
-    t0 = time.perf_counter()
-    feats = [feature_image(im, cfg.clahe_clip, cfg.clahe_tiles) for im in images]
-    names = [f"{i:06d}.png" for i in range(n)]
+    pycolmap, t0, feats, names = _start(images, cfg, "sfm", "frames")
+    n = len(names)
     with tempfile.TemporaryDirectory(prefix="tomgs-sfm-") as tmp:
         root = Path(tmp)
         db, img_dir, figures = _features_and_matches(root, feats, names, camera_model, params, cfg, mask)
@@ -264,13 +270,7 @@ def triangulate(images, pinhole, T_cw: np.ndarray, cfg: SfmConfig | None = None,
     fixed PINHOLE camera ``pinhole`` (fx, fy, cx, cy; OpenCV convention): COLMAP's point triangulator
     (poses and intrinsics are not changed)."""
     cfg = cfg or SfmConfig()
-    n = len(images)
-    if n < 2:
-        raise InputError(f"triangulate: need at least 2 posed frames, got {n}")
-    pycolmap = _pycolmap()
-    t0 = time.perf_counter()
-    feats = [feature_image(im, cfg.clahe_clip, cfg.clahe_tiles) for im in images]
-    names = [f"{i:06d}.png" for i in range(n)]
+    pycolmap, t0, feats, names = _start(images, cfg, "triangulate", "posed frames")
     h, w = feats[0].shape
     with tempfile.TemporaryDirectory(prefix="tomgs-tri-") as tmp:
         root = Path(tmp)
@@ -293,7 +293,7 @@ def triangulate(images, pinhole, T_cw: np.ndarray, cfg: SfmConfig | None = None,
         out = root / "sparse"
         out.mkdir()
         rec = pycolmap.triangulate_points(rec, db, img_dir, out, options=opts, refine_intrinsics=False)
-    figures = {**figures, "frames": n, "total_s": round(time.perf_counter() - t0, 1)}
+    figures = {**figures, "frames": len(names), "total_s": round(time.perf_counter() - t0, 1)}
     return _result(rec, names, feats, "PINHOLE", figures)
 
 
