@@ -1,6 +1,8 @@
 """gsplat's own strategies behind the mapper: the params/optimizers/info layout the adapter hands a
 gsplat ``Strategy`` (checked without gsplat, with a strategy that edits rows the way gsplat's ops
 do), and, where gsplat imports, its ``DefaultStrategy`` driving a few CPU mapping iterations."""
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -157,10 +159,14 @@ def test_adapter_drives_a_gsplat_style_strategy_on_the_mappers_adam():
     assert int(gone.sum()) == 4 and len(m) == n - 1 and state["grad2d"].shape == (n - 1,)
 
 
-def test_strategy_choice_errors_name_the_option():
+def test_strategy_choice_errors_name_the_option(monkeypatch):
     with pytest.raises(InputError, match="--strategy bogus"):
         make_strategy("bogus", StrategyConfig(), 10, 0)
     assert isinstance(make_strategy("tomgs", StrategyConfig(), 10, 0), AbsGSStrategy)
+    monkeypatch.setitem(sys.modules, "gsplat", None)          # gsplat not installed
+    monkeypatch.delitem(sys.modules, "gsplat.strategy", raising=False)
+    with pytest.raises(InputError, match="--strategy gsplat-default: needs the gsplat package"):
+        make_strategy("gsplat-default", StrategyConfig(), 10, 0)
 
     class MCMCStrategy(_RowDropper):
         pass

@@ -118,11 +118,11 @@ def gsplat_info(info: dict) -> dict:
             "height": int(info["height"]), "n_cameras": c, "gaussian_ids": None}
 
 
-def _import_strategies():
+def _import_strategies(kind: str):
     try:
         import gsplat.strategy as strategies
     except ImportError as exc:
-        raise InputError(f"--strategy gsplat-*: needs the gsplat package (pip install -e '.[gpu]'): {exc}") from exc
+        raise InputError(f"--strategy {kind}: needs the gsplat package (pip install -e '.[gpu]'): {exc}") from exc
     return strategies
 
 
@@ -132,7 +132,7 @@ def gsplat_strategy(kind: str, cfg: StrategyConfig, refine_every: int, refine_st
     gsplat's defaults."""
     if kind not in KINDS:
         raise InputError(f"--strategy {kind}: choose tomgs, {', '.join(KINDS)}")
-    cls = getattr(_import_strategies(), KINDS[kind])
+    cls = getattr(_import_strategies(kind), KINDS[kind])
     every = max(int(refine_every), 1)
     if kind == "gsplat-mcmc":
         return cls(cap_max=cfg.max_gaussians, refine_every=every, refine_start_iter=int(refine_start),
