@@ -109,7 +109,7 @@ def gsplat_info(info: dict) -> dict:
     radii = _views(info["radii"])
     c = len(means2d)
     grads = [m.grad if m.grad is not None else torch.zeros_like(m) for m in means2d]
-    absgrads = _views(info["absgrad"]) if "absgrad" in info else [g.abs() for g in grads]
+    absgrads = _views(info["absgrad"])
     m2 = torch.stack([m.detach() for m in means2d]).requires_grad_(True)
     m2.grad = torch.stack([g.detach() for g in grads]).to(m2.dtype) / c
     m2.absgrad = torch.stack([a.detach().to(m2.device, m2.dtype) for a in absgrads]) / c
