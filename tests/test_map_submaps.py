@@ -287,3 +287,97 @@ def test_submaps_map_as_parallel_ray_tasks_and_a_rerun_reuses_them(tmp_path, ray
     again = stage.run(ws, _cfg("2"))
     assert again.figures["submaps_reused"] == 2
     assert again.figures["gaussians"] == res.figures["gaussians"]
+
+
+# --- tone: submaps brought into one tone before the merge ----------------------------------------
+def _wall(tone_gain=1.0, tone_offset=0.0):
+    """PLY arrays of a textured wall at z = 3 (x in [-3, 3]), its gray through an affine tone."""
+    x, y = np.meshgrid(np.linspace(-3, 3, 90), np.linspace(-1.2, 1.2, 36))
+    n = x.size
+    # distinct depths: the blending order is the same whichever submap a Gaussian comes from
+    z = 3.0 + 0.05 * np.random.default_rng(1).permutation(n) / n
+    means = np.stack([x.ravel(), y.ravel(), z], 1).astype(np.float32)
+    gray = 0.5 + 0.3 * np.sin(2.0 * x.ravel()) * np.cos(1.5 * y.ravel())
+    return {"means": means, "quats_wxyz": np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+            "log_scales": np.full((n, 3), np.log(0.06), np.float32),
+            "opacity_logits": np.full(n, 4.0, np.float32),
+            "gray": (tone_gain * gray + tone_offset).astype(np.float32)}
+
+
+TONE_CAM = PinholeCamera(fx=40.0, fy=40.0, cx=23.5, cy=15.5, width=48, height=32)
+
+
+def _tone_results(gain_b=0.8, offset_b=0.2):
+    """Two submaps of the same wall: A in the frames' tone (identity terms), B in a tone ``gain_b``
+    x gray + ``offset_b`` with per-frame terms that undo it, so each fits the frames on its own."""
+    T = _look_z(np.stack([np.linspace(-1.5, 1.5, 4), np.zeros(4), np.zeros(4)], 1))
+    kfs = [1, 2, 3, 4]
+    inv = np.zeros((2, 1, 1), np.float32)
+    inv[0], inv[1] = 1.0 / gain_b - 1.0, -offset_b / gain_b
+    a = {"index": 0, "ply": _wall(), "frames_used": [1, 2, 3], "frames_dropped": [], "support_used": [],
+         "appearance": np.zeros((3, 2, 1, 1), np.float32), "cell_px": 0, "sensor_field": None, "drift": None,
+         "log": {"backend": "cpu"}}
+    b = dict(a, index=1, ply=_wall(gain_b, offset_b), frames_used=[2, 3, 4],
+             appearance=np.stack([inv] * 3))
+    return [a, b], kfs, T
+
+
+def _render_with(ply, T, grid):
+    import torch
+    from tomgs_recon.mapping.appearance import apply_appearance
+    from tomgs_recon.mapping.submap_tone import render_gray
+    g, al = render_gray(ply, T[None], TONE_CAM, "cpu")
+    return apply_appearance(torch.as_tensor(g[0]), torch.as_tensor(grid)).numpy(), al[0]
+
+
+def test_tone_fit_recovers_a_deliberate_tone_difference_and_the_fold_is_exact():
+    from tomgs_recon.mapping.submap_tone import ToneConfig, align_submaps, render_gray
+
+    (a, b), kfs, T = _tone_results()
+    parts = [{"ply": r["ply"], "frames": r["frames_used"], "appearance": r["appearance"], "sensor_field": None}
+             for r in (a, b)]
+    poses = dict(zip(kfs, T))
+    shared = T[1:3]                                          # frames 2 and 3: mapped by both
+    before = [render_gray(p["ply"], shared, TONE_CAM, "cpu")[0].mean() for p in parts]
+    assert abs(before[1] - before[0]) > 0.02                 # the same wall, another tone
+    out, fit = align_submaps(parts, poses, TONE_CAM, ToneConfig(scale=1.0), backend="cpu")
+    assert fit.gain[0] == 1.0 and fit.offset[0] == 0.0      # the first submap is the reference
+    assert fit.gain[1] == pytest.approx(1 / 0.8, rel=0.01) and fit.offset[1] == pytest.approx(-0.2 / 0.8, abs=0.01)
+    after = [render_gray(p["ply"], shared, TONE_CAM, "cpu")[0] for p in out]
+    assert abs(after[1].mean() - after[0].mean()) < 2e-3
+    assert np.abs(after[1] - after[0]).max() < 0.02         # the same tone pixel by pixel
+    pair = fit.pairs[0]
+    assert pair["rms_gap_after"] < 0.1 * pair["rms_gap_before"]
+    # B's own frames through its folded terms: unchanged where the wall is opaque (the fold is exact
+    # at alpha 1; at alpha 0.99 the black background leaves 1 % of the offset, ~2e-3)
+    for j, f in enumerate(b["frames_used"]):
+        old, al = _render_with(b["ply"], poses[f], b["appearance"][j])
+        new, _ = _render_with(out[1]["ply"], poses[f], out[1]["appearance"][j])
+        opaque = al > 0.99
+        assert opaque.mean() > 0.9 and np.abs(new - old)[opaque].max() < 2.5e-3
+
+
+def test_merged_submaps_have_no_tone_seam_after_the_alignment_and_had_one_before():
+    from tomgs_recon.mapping.submap_tone import ToneConfig
+    from tomgs_recon.stages.map_submaps import merge_results
+
+    results, kfs, T = _tone_results()
+    med = np.full(4, 3.0)
+    kf_owner = np.array([0, 0, 1, 1])
+    truth, _ = _render_with(_wall(), T[1], np.zeros((2, 1, 1), np.float32))   # the frames' own tone
+    left = np.zeros(truth.shape, bool)
+    left[:, : truth.shape[1] // 2] = True                  # frame 2 sees A's half on the left, B's on the right
+    gaps = {}
+    for on in (False, True):
+        m = merge_results(results, kfs, T, med, TONE_CAM, kf_owner, SubmapConfig(), ToneConfig(enabled=on))
+        assert 0 < m["kept"][0] < len(m["ply"]["means"])    # both halves in the merged map
+        row = m["appearance"][m["used"].index(2)]
+        view, al = _render_with(m["ply"], T[1], row)
+        ok = al > 0.99
+        err = view - truth
+        gaps[on] = abs(err[ok & left].mean() - err[ok & ~left].mean())
+        if on:   # one tone: the merged terms centred again, the view as the frames see it
+            assert np.abs(m["appearance"][:, :, 0, 0].mean(axis=0)).max() < 1e-5
+            assert np.abs(err[ok]).max() < 0.02
+            assert m["tone"]["pairs"][0]["rms_gap_after"] < 0.1 * m["tone"]["pairs"][0]["rms_gap_before"]
+    assert gaps[False] > 0.05 and gaps[True] < 5e-3

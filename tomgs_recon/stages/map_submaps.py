@@ -15,10 +15,15 @@ What the merge keeps consistent with a single map:
 * **Mapping views** (``map/frames.json``): the union of every submap's used views; held-out frames
   are never a mapping view of any submap (the stage drops them before the split), so render/eval
   pick the same held-out views as for a single map.
+* **Tone** (:func:`align_tones`): each submap centres its own per-frame terms, so each carries the
+  mean tone of the frames it mapped. Before the merge every submap's Gaussians get one gain and
+  offset fitted on the keyframes submaps share (each rendered alone there), and the inverse is
+  folded into that submap's terms (``tomgs_recon.mapping.submap_tone``); the merged terms are
+  centred again. So every frame's terms see the one tone of all the merged Gaussians, and a
+  held-out view that shows several submaps' Gaussians shows them in one tone.
 * **Appearance** (``map/appearance.npz``): one row per used frame, taken from the submap that owns
   the frame (a keyframe's owner; a support view goes with the keyframe nearest in time), or else
-  the first submap that used it. Each submap centres its own terms, so each frame's row matches
-  the Gaussians of the region it owns. A radiometric map's camera-fixed sensor field is the mean
+  the first submap that used it. A radiometric map's camera-fixed sensor field is the mean
   of the submaps' fields weighted by the keyframes they own, each frame's drift amplitude from its
   row's submap.
 * **Proxy depth, radiometric normalisation, fixed pattern**: computed once for the whole sequence
@@ -43,6 +48,8 @@ from tomgs_recon.geometry.camera import PinholeCamera
 from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.mapper import train_map
 from tomgs_recon.mapping.radiometry import Radiometry
+from tomgs_recon.mapping.submap_tone import (ToneConfig, ToneFit, align_submaps, apply_tone, fold_terms,
+                                             recentre)
 from tomgs_recon.mapping.submaps import (SubmapConfig, keyframe_owner, merge_arrays, point_owner,
                                          sample_points, split_keyframes)
 from tomgs_recon.stages.progress import progress_bar, warn
@@ -205,10 +212,42 @@ def submap_key(stage_key: str, index: int, views: list[int]) -> str:
     return hashlib.sha1(f"{stage_key}|{index}|{views}".encode()).hexdigest()
 
 
+def align_tones(results: list[dict], kfs: list[int], T_kf: np.ndarray, cam: PinholeCamera,
+                tone: ToneConfig | None = None) -> tuple[list[dict], ToneFit]:
+    """The finished submaps brought into one tone (``tomgs_recon.mapping.submap_tone``), fitted on
+    the keyframes they share (their poses are the ones the stage has here): copies of the results
+    with the Gaussians' gray and the terms that see them transformed."""
+    poses = {int(k): np.asarray(T) for k, T in zip(kfs, T_kf)}
+    parts = [{"ply": r["ply"], "frames": r["frames_used"], "appearance": r["appearance"],
+              "sensor_field": r["sensor_field"]} for r in results]
+    aligned, fit = align_submaps(parts, poses, cam, tone, backend=results[0]["log"].get("backend", "auto"))
+    out = []
+    for r, a in zip(results, aligned):
+        out.append(dict(r, ply=a["ply"], appearance=a["appearance"], sensor_field=a["sensor_field"]))
+    return out, fit
+
+
+def _recentre(merged: dict) -> tuple[float, float]:
+    """Centre the merged map's terms again (the field when there is one, else the per-frame grids),
+    moving the overall tone into the Gaussians as a single map has it; returns the (gain, offset)."""
+    terms = merged["sensor_field"] if merged["sensor_field"] is not None else merged["appearance"]
+    if terms is None:
+        return 1.0, 0.0
+    g, o = recentre(terms)
+    if not (np.isfinite(g) and np.isfinite(o) and g > 0):
+        return 1.0, 0.0
+    merged["ply"] = dict(merged["ply"], gray=apply_tone(merged["ply"]["gray"], g, o))
+    key = "sensor_field" if merged["sensor_field"] is not None else "appearance"
+    merged[key] = fold_terms(merged[key], g, o)
+    return g, o
+
+
 def merge_results(results: list[dict], kfs: list[int], T_kf: np.ndarray, med: np.ndarray, cam: PinholeCamera,
-                  kf_owner: np.ndarray, cfg: SubmapConfig) -> dict:
+                  kf_owner: np.ndarray, cfg: SubmapConfig, tone: ToneConfig | None = None) -> dict:
     """One map from finished submaps: ``ply`` arrays, ``used``/``dropped``/``support_used`` frames,
-    ``appearance`` [U,...] (or None), ``cell_px``, ``sensor_field``, ``drift`` [U], per-submap counts."""
+    ``appearance`` [U,...] (or None), ``cell_px``, ``sensor_field``, ``drift`` [U], per-submap counts,
+    ``tone`` (the per-submap gain/offset and the gaps on shared keyframes before and after)."""
+    results, fit = align_tones(results, kfs, T_kf, cam, tone)
     keep, owned_counts = [], []
     for r in results:
         own = point_owner(r["ply"]["means"], T_kf, med, cam.K, (cam.width, cam.height), kf_owner, cfg.depth_ratio)
@@ -231,9 +270,15 @@ def merge_results(results: list[dict], kfs: list[int], T_kf: np.ndarray, med: np
         w = np.asarray(owned_counts, np.float64)
         field = np.tensordot(w / w.sum(), np.stack([r["sensor_field"] for r in results]), axes=1).astype(np.float32)
         drift = np.array([r["drift"][i] for r, i in src], np.float32)
-    return {"ply": ply, "used": used, "dropped": dropped, "support_used": support_used, "appearance": app,
-            "cell_px": results[0]["cell_px"], "sensor_field": field, "drift": drift,
-            "kept": [int(k.sum()) for k in keep], "gaussians": [len(k) for k in keep]}
+    merged = {"ply": ply, "used": used, "dropped": dropped, "support_used": support_used, "appearance": app,
+              "cell_px": results[0]["cell_px"], "sensor_field": field, "drift": drift,
+              "kept": [int(k.sum()) for k in keep], "gaussians": [len(k) for k in keep]}
+    g, o = _recentre(merged)
+    merged["tone"] = {"gain": [round(float(x) * g, 5) for x in fit.gain],
+                      "offset": [round(float(x) * g + o, 5) for x in fit.offset],
+                      "pairs": [{k: (round(v, 5) if isinstance(v, float) else v) for k, v in p.items()}
+                                for p in fit.pairs]}
+    return merged
 
 
 def merged_log(results: list[dict], merged: dict) -> dict:
@@ -260,6 +305,6 @@ def merged_log(results: list[dict], merged: dict) -> dict:
     out.update({"seconds": seconds, "renders": renders, "render_seconds": render_s,
                 "render_ms": 1000.0 * render_s / max(renders, 1), "backend": results[0]["log"]["backend"],
                 "resumed": any(s["resumed"] or s["reused"] for s in subs), "gaussians": len(merged["ply"]["means"]),
-                "submaps": subs})
+                "submaps": subs, "submap_tone": merged.get("tone")})
     return out
 
