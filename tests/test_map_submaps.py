@@ -381,3 +381,24 @@ def test_merged_submaps_have_no_tone_seam_after_the_alignment_and_had_one_before
             assert np.abs(err[ok]).max() < 0.02
             assert m["tone"]["pairs"][0]["rms_gap_after"] < 0.1 * m["tone"]["pairs"][0]["rms_gap_before"]
     assert gaps[False] > 0.05 and gaps[True] < 5e-3
+
+
+def test_refit_recovers_a_frames_grid_terms_exactly():
+    import torch
+    from tomgs_recon.mapping.appearance import apply_appearance
+    from tomgs_recon.mapping.submap_tone import fit_terms
+
+    rng = np.random.default_rng(3)
+    gray = rng.uniform(0.1, 0.9, (24, 40)).astype(np.float32)
+    true = (rng.normal(0, 0.1, (2, 3, 5))).astype(np.float32)
+    target = apply_appearance(torch.as_tensor(gray), torch.as_tensor(true)).numpy()
+    got = fit_terms(gray, target, np.zeros((2, 3, 5)), prior=1e-6)
+    assert np.abs(got - true).max() < 1e-3                  # the same bilinear fields as the renderer's
+    # a cell with no usable pixel keeps the terms it had
+    mask = np.ones(gray.shape, bool)
+    mask[:, :12] = False                                    # every pixel the first cell column weighs
+    start = np.full((2, 3, 5), 0.05)
+    part = fit_terms(gray, target, start, prior=0.01, mask=mask)
+    assert np.abs(part[:, :, 0] - 0.05).max() < 1e-6
+    fitted = apply_appearance(torch.as_tensor(gray), torch.as_tensor(part.astype(np.float32))).numpy()
+    assert np.sqrt(((fitted - target)[mask] ** 2).mean()) < 5e-3   # the frame where it has pixels

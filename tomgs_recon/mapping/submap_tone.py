@@ -24,6 +24,15 @@ all frames' gain and offset is exactly a change of the map's gray):
   unchanged (up to the [0, 1] clip of the gray), and every submap's terms now map the one common
   tone to its frames. With a camera-fixed sensor field (radiometric maps, applied before the
   per-frame terms) the fold goes into the field, which has the same form.
+* **Refit** (:func:`fit_terms`): a global affine leaves what the per-frame *grids* absorbed. An
+  8-bit frame's local tone mapping is split between the grids and the map differently in each
+  submap (``mapping/appearance.py``: the grids make the map tone-neutral), so the same surface
+  still differs locally between submaps, and a frame's terms, fitted to its owner's Gaussians,
+  suit the merged Gaussians only where its owner's are the ones in view. So with the merged map
+  fixed, each mapping frame's terms are fitted again to that frame's image: the map is linear in
+  the grid values (bilinear weights), so this is one small linear least-squares problem per frame
+  (an L2 fit, as PSNR scores), with a weak pull towards the frame's merged terms so that cells
+  without data keep them. A held-out view then interpolates terms that all see the merged map.
 * **Re-centre** (:func:`recentre`): the merged terms are centred again (mean gain and offset the
   identity, as the mapper leaves a single map), by the same fold applied to the whole merged map.
 """
@@ -33,6 +42,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import scipy.sparse as sp
 import torch
 
 from tomgs_recon.geometry.camera import PinholeCamera
@@ -55,6 +65,11 @@ class ToneConfig:
     """Huber threshold in robust standard deviations (1.4826 MAD) of the residuals"""
     iterations: int = 4
     """IRLS rounds of the joint least squares"""
+    refit: bool = True
+    """fit every mapping frame's terms again to the merged map (the Refit step)"""
+    refit_prior: float = 0.01
+    """Refit: pull towards the frame's merged terms, as a fraction of one cell's pixel count (cells the
+    frame covers are set by their pixels, cells it does not keep their terms)"""
 
 
 @dataclass
@@ -252,3 +267,44 @@ def align_submaps(parts: list[dict], poses: dict[int, np.ndarray], cam: PinholeC
             q["appearance"] = fold_terms(p.get("appearance"), g, o)
         out.append(q)
     return out, fit
+
+
+def bilinear_weights(n_out: int, n_in: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(i0, i1, w1) [n_out]: output sample ``y`` of a bilinear resize from ``n_in`` cells is
+    ``(1 - w1) v[i0] + w1 v[i1]`` (half-pixel centres, edge clamped: torch's ``align_corners=False``,
+    as :func:`~tomgs_recon.mapping.appearance.appearance_fields`)."""
+    src = np.maximum((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5, 0.0)
+    i0 = np.minimum(np.floor(src).astype(int), n_in - 1)
+    i1 = np.minimum(i0 + 1, n_in - 1)
+    return i0, i1, src - i0
+
+
+def fit_terms(gray: np.ndarray, target: np.ndarray, init: np.ndarray, prior: float = 0.01,
+              mask: np.ndarray | None = None) -> np.ndarray:
+    """Grid [2, gh, gw] (gain-1, offset) minimising ``sum ((1 + a) gray + b - target)^2`` over the
+    pixels (``mask`` True, all by default) plus ``prior`` x (pixels per cell) x the squared distance to
+    ``init`` [2, gh, gw] (module docstring, Refit). ``gray``, ``target`` [H, W]."""
+    h, w = gray.shape
+    init = np.asarray(init, np.float64)
+    gh, gw = init.shape[1:]
+    y0, y1, wy = bilinear_weights(h, gh)
+    x0, x1, wx = bilinear_weights(w, gw)
+    keep = np.ones((h, w), bool) if mask is None else np.asarray(mask, bool)
+    yy, xx = np.nonzero(keep)
+    g = gray[yy, xx].astype(np.float64)
+    n_cells = gh * gw
+    rows, cols, vals = [], [], []
+    for ci, cw in ((y0[yy], 1 - wy[yy]), (y1[yy], wy[yy])):
+        for cj, ww in ((x0[xx], 1 - wx[xx]), (x1[xx], wx[xx])):
+            cell = ci * gw + cj
+            rows += [np.arange(len(yy))] * 2
+            cols += [cell, n_cells + cell]
+            vals += [cw * ww * g, cw * ww]
+    J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(len(yy), 2 * n_cells))
+    theta0 = init.reshape(-1)
+    r0 = g + J @ theta0 - target[yy, xx].astype(np.float64)
+    lam = prior * len(yy) / n_cells
+    A = (J.T @ J).toarray() + lam * np.eye(2 * n_cells)
+    delta = np.linalg.solve(A, -(J.T @ r0))
+    return (theta0 + delta).reshape(2, gh, gw)

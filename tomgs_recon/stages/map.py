@@ -331,7 +331,8 @@ def _map_submaps(ws: Workspace, cfg: MapStageConfig, n_sub: int, kfs, support, T
                                     force, cfg.progress)
              for s, v, f in zip(subs, views, flags)]
     results = _run_submap_tasks(tasks, cfg)
-    merged = map_submaps.merge_results(results, kfs, T_all[kfs], med, cam, kf_owner, cfg.submaps)
+    merged = map_submaps.merge_results(results, kfs, T_all[kfs], med, cam, kf_owner, cfg.submaps,
+                                       tasks=tasks)
     log = map_submaps.merged_log(results, merged)
     return _Outcome(merged["ply"], len(merged["ply"]["means"]), merged["used"], merged["dropped"],
                     merged["support_used"], log, merged["appearance"], merged["cell_px"],

@@ -18,9 +18,11 @@ What the merge keeps consistent with a single map:
 * **Tone** (:func:`align_tones`): each submap centres its own per-frame terms, so each carries the
   mean tone of the frames it mapped. Before the merge every submap's Gaussians get one gain and
   offset fitted on the keyframes submaps share (each rendered alone there), and the inverse is
-  folded into that submap's terms (``tomgs_recon.mapping.submap_tone``); the merged terms are
-  centred again. So every frame's terms see the one tone of all the merged Gaussians, and a
-  held-out view that shows several submaps' Gaussians shows them in one tone.
+  folded into that submap's terms (``tomgs_recon.mapping.submap_tone``); then every mapping
+  frame's terms are fitted again to the merged map (:func:`refit_terms`: what the per-frame grids
+  absorbed differs locally between submaps), and the merged terms are centred again. So every
+  frame's terms see the merged Gaussians, and a held-out view that shows several submaps'
+  Gaussians gets terms made for them.
 * **Appearance** (``map/appearance.npz``): one row per used frame, taken from the submap that owns
   the frame (a keyframe's owner; a support view goes with the keyframe nearest in time), or else
   the first submap that used it. A radiometric map's camera-fixed sensor field is the mean
@@ -48,8 +50,8 @@ from tomgs_recon.geometry.camera import PinholeCamera
 from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.mapper import train_map
 from tomgs_recon.mapping.radiometry import Radiometry
-from tomgs_recon.mapping.submap_tone import (ToneConfig, ToneFit, align_submaps, apply_tone, fold_terms,
-                                             recentre)
+from tomgs_recon.mapping.submap_tone import (ToneConfig, ToneFit, align_submaps, apply_tone, fit_terms,
+                                             fold_terms, recentre, render_gray)
 from tomgs_recon.mapping.submaps import (SubmapConfig, keyframe_owner, merge_arrays, point_owner,
                                          sample_points, split_keyframes)
 from tomgs_recon.stages.progress import progress_bar, warn
@@ -242,11 +244,49 @@ def _recentre(merged: dict) -> tuple[float, float]:
     return g, o
 
 
+def refit_terms(merged: dict, tasks: list[SubmapTask], cam: PinholeCamera, tone: ToneConfig,
+                backend: str = "auto") -> dict:
+    """Every mapping frame's per-frame terms fitted again to the merged map (Refit in
+    ``tomgs_recon.mapping.submap_tone``): the frame's image (read as its submap read it) against the
+    merged Gaussians rendered alone at its pose, one frame at a time. Returns figures (frames, the
+    mean squared error of the frames before -> after)."""
+    if merged["appearance"] is None or not tasks:
+        return {}
+    import torch
+
+    from tomgs_recon.mapping.appearance import apply_appearance, apply_sensor_field
+
+    ws = Workspace(tasks[0].ws_root)
+    frames = read_frames(ws) if tasks[0].radiometry is not None else None
+    poses = {int(v): T for t in tasks for v, T in zip(t.views, np.asarray(t.T_cw))}
+    app = np.array(merged["appearance"])
+    err0 = err1 = 0.0
+    for i, f in enumerate(merged["used"]):
+        gray, _ = render_gray(merged["ply"], poses[int(f)][None], cam, backend)
+        g = torch.as_tensor(gray[0])
+        if merged["sensor_field"] is not None:
+            g = apply_sensor_field(g, torch.as_tensor(merged["sensor_field"]), float(merged["drift"][i]))
+        target = _view_image(ws, frames, tasks[0], int(f))
+        before = apply_appearance(g, torch.as_tensor(app[i])).numpy()
+        new = fit_terms(g.numpy(), target, app[i], tone.refit_prior, tasks[0].pixel_mask).astype(app.dtype)
+        after = apply_appearance(g, torch.as_tensor(new)).numpy()
+        m = np.ones(target.shape, bool) if tasks[0].pixel_mask is None else tasks[0].pixel_mask
+        err0 += float(((before - target)[m] ** 2).mean())
+        err1 += float(((after - target)[m] ** 2).mean())
+        app[i] = new
+    merged["appearance"] = app
+    n = max(len(merged["used"]), 1)
+    return {"frames": len(merged["used"]), "mse_before": round(err0 / n, 6), "mse_after": round(err1 / n, 6)}
+
+
 def merge_results(results: list[dict], kfs: list[int], T_kf: np.ndarray, med: np.ndarray, cam: PinholeCamera,
-                  kf_owner: np.ndarray, cfg: SubmapConfig, tone: ToneConfig | None = None) -> dict:
+                  kf_owner: np.ndarray, cfg: SubmapConfig, tone: ToneConfig | None = None,
+                  tasks: list[SubmapTask] | None = None) -> dict:
     """One map from finished submaps: ``ply`` arrays, ``used``/``dropped``/``support_used`` frames,
     ``appearance`` [U,...] (or None), ``cell_px``, ``sensor_field``, ``drift`` [U], per-submap counts,
-    ``tone`` (the per-submap gain/offset and the gaps on shared keyframes before and after)."""
+    ``tone`` (the per-submap gain/offset and the gaps on shared keyframes before and after; with the
+    submaps' ``tasks``, which say where each frame's image and pose are, also the Refit's figures)."""
+    tone = tone or ToneConfig()
     results, fit = align_tones(results, kfs, T_kf, cam, tone)
     keep, owned_counts = [], []
     for r in results:
@@ -273,8 +313,10 @@ def merge_results(results: list[dict], kfs: list[int], T_kf: np.ndarray, med: np
     merged = {"ply": ply, "used": used, "dropped": dropped, "support_used": support_used, "appearance": app,
               "cell_px": results[0]["cell_px"], "sensor_field": field, "drift": drift,
               "kept": [int(k.sum()) for k in keep], "gaussians": [len(k) for k in keep]}
+    refit = refit_terms(merged, tasks, cam, tone, results[0]["log"].get("backend", "auto")) \
+        if tone.enabled and tone.refit and tasks else {}
     g, o = _recentre(merged)
-    merged["tone"] = {"gain": [round(float(x) * g, 5) for x in fit.gain],
+    merged["tone"] = {"refit": refit,"gain": [round(float(x) * g, 5) for x in fit.gain],
                       "offset": [round(float(x) * g + o, 5) for x in fit.offset],
                       "pairs": [{k: (round(v, 5) if isinstance(v, float) else v) for k, v in p.items()}
                                 for p in fit.pairs]}
