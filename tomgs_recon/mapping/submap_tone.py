@@ -54,7 +54,9 @@ class ToneConfig:
     """How the submaps' tones are aligned before the merge (module docstring)."""
 
     enabled: bool = True
-    """fit and apply one gain/offset per submap (off: each submap keeps its own tone)"""
+    """bring the submaps into one tone at all (off: each submap keeps its own tone and terms)"""
+    align: bool = True
+    """fit and apply one gain/offset per submap (the Fit and Apply steps)"""
     max_views: int = 8
     """shared frames rendered per pair of submaps, evenly spaced in time (more add time, little else)"""
     scale: float = 0.5
@@ -67,7 +69,7 @@ class ToneConfig:
     """IRLS rounds of the joint least squares"""
     refit: bool = True
     """fit every mapping frame's terms again to the merged map (the Refit step)"""
-    refit_prior: float = 0.01
+    refit_prior: float = 0.001
     """Refit: pull towards the frame's merged terms, as a fraction of one cell's pixel count (cells the
     frame covers are set by their pixels, cells it does not keep their terms)"""
 
@@ -89,7 +91,7 @@ def render_gray(arrays: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: str
                 ) -> tuple[np.ndarray, np.ndarray]:
     """(gray [V,H,W], alpha [V,H,W]) float32 of PLY arrays (``GaussianModel.to_ply_arrays`` names)
     rendered alone, without appearance terms, at the poses ``T_cw`` [V,4,4]."""
-    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+    t = lambda a: torch.from_numpy(np.array(a, np.float32))  # noqa: E731  (a copy: Ray's arrays are read-only)
     q = t(arrays["quats_wxyz"])
     means, quats = t(arrays["means"]), q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     scales, opac = torch.exp(t(arrays["log_scales"])), torch.sigmoid(t(arrays["opacity_logits"]).reshape(-1))
@@ -247,7 +249,7 @@ def align_submaps(parts: list[dict], poses: dict[int, np.ndarray], cam: PinholeC
     when there is one, else the per-frame grids), and the fit."""
     cfg = cfg or ToneConfig()
     n = len(parts)
-    if not cfg.enabled or n < 2:
+    if not cfg.enabled or not cfg.align or n < 2:
         return [dict(p) for p in parts], ToneFit(np.ones(n), np.zeros(n))
     small = cam.scaled(cfg.scale) if cfg.scale != 1.0 else cam
     m = scaled_mask(mask, small)
