@@ -178,6 +178,8 @@ def test_map_submaps_cli_writes_one_ply_that_render_takes(tmp_path):
     assert n == fig["gaussians"] == sum(s["gaussians_kept"] for s in subs)
     assert n < sum(s["gaussians"] for s in subs)                   # the overlap is not doubled
     assert all(0 < s["gaussians_kept"] < s["gaussians"] for s in subs)
+    refit = log["submap_tone"]["refit"]                            # every mapping view's terms refitted
+    assert refit["frames"] == len(read_map_frames(ws).frames) and refit["mse_after"] <= refit["mse_before"]
     assert all(ws.submap_result(i).exists() and not ws.submap_checkpoint(i).exists() for i in (0, 1))
     frames = read_map_frames(ws).frames
     assert not any(f % 5 == 0 for f in frames)                     # held-out frames never trained on
