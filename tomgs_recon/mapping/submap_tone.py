@@ -293,6 +293,8 @@ def fit_terms(gray: np.ndarray, target: np.ndarray, init: np.ndarray, prior: flo
     x0, x1, wx = bilinear_weights(w, gw)
     keep = np.ones((h, w), bool) if mask is None else np.asarray(mask, bool)
     yy, xx = np.nonzero(keep)
+    if len(yy) == 0:
+        return init.copy()
     g = gray[yy, xx].astype(np.float64)
     n_cells = gh * gw
     rows, cols, vals = [], [], []
