@@ -42,9 +42,10 @@ STAGES = ("ingest", "enhance", "depth", "track", "map")
 _MAIN = "import sys; from tomgs_cli.app import main; sys.argv[0] = 'tomgs'; sys.exit(main())"
 
 
-def tomgs(args: list[str], log: Path) -> tuple[float, float]:
-    """Run ``tomgs ARGS`` as a subprocess: (wall seconds, peak resident memory in MB). Its output
-    goes to ``log``; a failure stops the benchmark with the log's tail."""
+def tomgs(args: list[str], log: Path) -> tuple[float, float, float]:
+    """Run ``tomgs ARGS`` as a subprocess: (wall seconds, peak resident memory in MB, CPU seconds:
+    user + system of the process and its children, what a loaded machine does not inflate). Its
+    output goes to ``log``; a failure stops the benchmark with the log's tail."""
     t0 = time.perf_counter()
     with open(log, "ab") as out:
         out.write(("$ tomgs " + " ".join(args) + "\n").encode())
@@ -56,7 +57,7 @@ def tomgs(args: list[str], log: Path) -> tuple[float, float]:
     if proc.returncode != 0:
         tail = log.read_text(errors="replace").splitlines()[-15:]
         sys.exit(f"tomgs {' '.join(args)} failed (exit {proc.returncode}):\n" + "\n".join(tail))
-    return wall, usage.ru_maxrss / 1024.0   # Linux: kilobytes
+    return wall, usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime   # ru_maxrss: kilobytes
 
 
 def run_one(n: int, args, root: Path) -> dict:
@@ -65,9 +66,9 @@ def run_one(n: int, args, root: Path) -> dict:
     log = root / f"log_{n}.txt"
     size = args.input_size or args.size
     rows: dict[str, dict] = {}
-    wall, rss = tomgs(["simulate", str(seq), "--scene", args.scene, "--motion", "loop", "--frames", str(n),
+    wall, rss, cpu = tomgs(["simulate", str(seq), "--scene", args.scene, "--motion", "loop", "--frames", str(n),
                        "--size", size, "--seed", str(args.seed), "--depth-every", str(10 ** 9)], log)
-    rows["simulate"] = {"s": wall, "rss_mb": rss}
+    rows["simulate"] = {"s": wall, "rss_mb": rss, "cpu_s": cpu}
     cmds = {
         "ingest": ["ingest", str(seq), str(ws), "--resize", args.size],
         "enhance": ["enhance", str(ws)],
@@ -78,9 +79,9 @@ def run_one(n: int, args, root: Path) -> dict:
     for stage in STAGES:
         if stage == "map" and args.skip_map:
             continue
-        wall, rss = tomgs(cmds[stage], log)
-        rows[stage] = {"s": wall, "rss_mb": rss}
-        print(f"  {n} frames {stage}: {wall:.1f} s, {rss:.0f} MB", flush=True)
+        wall, rss, cpu = tomgs(cmds[stage], log)
+        rows[stage] = {"s": wall, "rss_mb": rss, "cpu_s": cpu}
+        print(f"  {n} frames {stage}: {wall:.1f} s wall, {cpu:.1f} s CPU, {rss:.0f} MB", flush=True)
     w = Workspace(ws)
     rows["track"]["keyframes"] = len(read_keyframes(w).indices)
     print(f"  {n} frames: {rows['track']['keyframes']} keyframes", flush=True)

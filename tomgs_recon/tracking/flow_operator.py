@@ -13,9 +13,20 @@ The full-resolution flow is pooled to the grid by confidence-weighted averaging 
 block; the grid weight is the block's mean confidence in [0, 1] (the same range as DROID's
 sigmoid confidences, so DROID's 0.001 BA weight scale applies unchanged). Flows are cached per
 edge and re-estimated only when the reprojection moved by more than ``refine_thresh`` grid pixels.
+
+Memory grows with the keyframes, not with the edges' full-resolution flows: per edge the cache
+keeps what the update consumes (its reprojection start, grid target and weight); the dense flow
+itself is needed again only as the reverse edge's forward-backward term, so at most
+``flow_cache_mb`` of them stay (least recently used out) and an evicted one is recomputed from its
+stored start, bit for bit the same (DIS is deterministic for given frames and start). Edges are
+estimated and measured in batches of ``batch_edges`` (an edge with its reverse), so the global BA
+over all keyframes never holds every edge's flow at once. Per frame the 8-bit image and DIS input
+stay; the float32 blur and gradient of the confidence are rebuilt from the image when not among
+the ``frame_cache`` most recently used (the same values).
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -77,6 +88,15 @@ class FlowOperatorConfig:
     threads: int = 2
     """edges estimated concurrently (Python threads, one DIS instance each; OpenCV releases the GIL).
     Results do not depend on it: every edge's flow is computed on its own"""
+    flow_cache_mb: float = 256.0
+    """MB of full-resolution edge flows kept between updates (the reverse edges' forward-backward term);
+    an evicted flow is recomputed from its stored start when needed again (same values, more DIS calls)"""
+    batch_edges: int = 64
+    """edges estimated and then measured together within one update (an edge with its reverse): bounds
+    the full-resolution flows alive at once. Results do not depend on it"""
+    frame_cache: int = 64
+    """frames whose float32 blur and gradient (the confidence inputs) are kept; others are rebuilt from the
+    8-bit image when needed (same values). The frontend window needs ~25"""
 
 
 def _pool(x: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -348,13 +368,17 @@ class FlowOperator(UpdateOperator):
     def __init__(self, cfg: FlowOperatorConfig | None = None):
         self.cfg = cfg or FlowOperatorConfig()
         self.engine = DenseFlow(self.cfg)
-        self.images: dict[int, np.ndarray] = {}
-        self.inputs: dict[int, np.ndarray] = {}
-        self.grads: dict[int, np.ndarray] = {}
-        self.blurs: dict[int, np.ndarray] = {}
+        self.images: dict[int, np.ndarray] = {}     # frame id -> 8-bit image
+        self.inputs: dict[int, np.ndarray] = {}     # frame id -> DIS input (8-bit)
         self.mask: np.ndarray | None = None
+        # edge -> {"init": reprojection start (h, w, 2), "target", "weight"}: what the update reads
         self.cache: dict[tuple[int, int], dict] = {}
+        # edge -> full-resolution flow (H, W, 2), least recently used first, up to flow_cache_mb
+        self.flows: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        # frame id -> (blur, gradient magnitude), least recently used first, up to frame_cache
+        self._conf_in: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.flow_calls = 0
+        self.flow_recomputed = 0
         self._pool: ThreadPoolExecutor | None = None
         self._engines = [self.engine]
 
@@ -390,42 +414,92 @@ class FlowOperator(UpdateOperator):
             img = np.ascontiguousarray(img, dtype=np.uint8)
             self.images[int(k)] = img
             self.inputs[int(k)] = self.engine.prepare(img)
-            self.blurs[int(k)] = DenseFlow.blurred(img, self.cfg.blur_sigma)
-            self.grads[int(k)] = DenseFlow.gradient_magnitude(img, self.cfg.blur_sigma, self.blurs[int(k)])
+            self._conf_in.pop(int(k), None)
 
     def remove_frames(self, ids) -> None:
         ids = {int(k) for k in ids}
         for k in ids:
             self.images.pop(k, None)
             self.inputs.pop(k, None)
-            self.grads.pop(k, None)
-            self.blurs.pop(k, None)
+            self._conf_in.pop(k, None)
         for key in [e for e in self.cache if e[0] in ids or e[1] in ids]:
             del self.cache[key]
+        for key in [e for e in self.flows if e[0] in ids or e[1] in ids]:
+            del self.flows[key]
 
     def reset_edges(self, ii, jj) -> None:
         for i, j in zip(ii.tolist(), jj.tolist()):
             self.cache.pop((int(i), int(j)), None)
+            self.flows.pop((int(i), int(j)), None)
 
-    def _estimate(self, i: int, j: int, c1: np.ndarray, engine: DenseFlow | None = None) -> dict:
+    def memory(self) -> dict[str, int]:
+        """Bytes of array data the operator holds: per frame (``frames``: images and DIS inputs;
+        ``frame_cache``: the cached blurs and gradients) and per edge (``edges``: the cache's
+        starts, targets and weights; ``flows``: the full-resolution flows kept)."""
+        return {"frames": sum(a.nbytes for d in (self.images, self.inputs) for a in d.values()),
+                "frame_cache": sum(b.nbytes + g.nbytes for b, g in self._conf_in.values()),
+                "edges": sum(a.nbytes for c in self.cache.values() for a in c.values()),
+                "flows": sum(f.nbytes for f in self.flows.values())}
+
+    # --- per-frame confidence inputs ---------------------------------------------------------
+    def _blur_grad(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``k``'s float32 blur and gradient magnitude (the confidence inputs)."""
+        b = DenseFlow.blurred(self.images[k], self.cfg.blur_sigma)
+        return b, DenseFlow.gradient_magnitude(self.images[k], self.cfg.blur_sigma, b)
+
+    def _conf_inputs(self, ids) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """(blur, gradient) of frames ``ids`` from the frame cache, the missing ones rebuilt (in
+        parallel); the cache then keeps the ``frame_cache`` most recently used."""
+        ids = list(dict.fromkeys(int(k) for k in ids))
+        miss = [k for k in ids if k not in self._conf_in]
+        for k, bg in zip(miss, self._map(lambda eng, k: self._blur_grad(k), miss)):
+            self._conf_in[k] = bg
+        out = {}
+        for k in ids:
+            self._conf_in.move_to_end(k)
+            out[k] = self._conf_in[k]
+        while len(self._conf_in) > max(1, int(self.cfg.frame_cache)):
+            self._conf_in.popitem(last=False)
+        return out
+
+    # --- edges -------------------------------------------------------------------------------
+    def _flow(self, i: int, j: int, c1: np.ndarray, engine: DenseFlow | None = None) -> np.ndarray:
+        """Full-resolution flow of edge (i, j) from the reprojection ``c1`` (h, w, 2): a pure
+        function of the two frames and ``c1``, so a recomputation gives the same array."""
         engine = engine or self.engine
         a, b = self.inputs[i], self.inputs[j]
         H, W = a.shape
         init = grid_flow_to_full(c1, H, W)
         if self.cfg.warp_init:
-            f = engine.residual_flow(a, b, init)
-        else:
-            f = engine.robust_flow(a, b, init)
-        return {"init": c1.copy(), "flow": f, "fresh": True}
+            return engine.residual_flow(a, b, init)
+        return engine.robust_flow(a, b, init)
 
-    def _measure(self, engine: DenseFlow, i: int, j: int, c: dict, h: int, w: int) -> None:
-        """Confidence and grid pooling of edge (i, j)'s cached flow ``c`` (in place)."""
-        rev = self.cache.get((j, i))
-        back = rev["flow"] if rev is not None else None
-        conf = engine.confidence(self.images[i], self.images[j], c["flow"], self.grads[i],
-                                 self.mask, self.mask, back, (self.blurs[i], self.blurs[j]))
-        c["target"], c["weight"] = pool_to_grid(c["flow"], conf, h, w)
-        c["fresh"] = False
+    def _measure(self, engine: DenseFlow, i: int, j: int, flow: np.ndarray, back: np.ndarray | None,
+                 conf_in: dict, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+        """Grid target and weight of edge (i, j)'s ``flow`` (``back``: the reverse edge's flow)."""
+        (blur_i, grad_i), (blur_j, _) = conf_in[i], conf_in[j]
+        conf = engine.confidence(self.images[i], self.images[j], flow, grad_i, self.mask, self.mask,
+                                 back, (blur_i, blur_j))
+        return pool_to_grid(flow, conf, h, w)
+
+    def _batches(self, keys: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
+        """``keys`` ordered by frame pair and cut into batches of about ``batch_edges``, an edge
+        and its reverse always in the same batch."""
+        keys = sorted(keys, key=lambda k: (min(k), max(k), k))
+        size = max(1, int(self.cfg.batch_edges))
+        out: list[list[tuple[int, int]]] = []
+        for k in keys:
+            if out and (len(out[-1]) < size or {k[0], k[1]} == set(out[-1][-1])):
+                out[-1].append(k)
+            else:
+                out.append([k])
+        return out
+
+    def _trim_flows(self) -> None:
+        budget = float(self.cfg.flow_cache_mb) * 2 ** 20
+        held = sum(f.nbytes for f in self.flows.values())
+        while self.flows and held > budget:
+            held -= self.flows.popitem(last=False)[1].nbytes
 
     def step(self, ii, jj, coords1) -> UpdateOut:
         E = ii.numel()
@@ -435,16 +509,33 @@ class FlowOperator(UpdateOperator):
         todo: dict[tuple[int, int], int] = {}        # edge -> row of its reprojection
         for e, (i, j) in enumerate(pairs):
             c = self.cache.get((i, j))
-            move = np.inf if c is None else float(np.abs(c["init"] - c1_all[e]).mean())
+            move = np.inf if c is None or "target" not in c else float(np.abs(c["init"] - c1_all[e]).mean())
             if move > self.cfg.refine_thresh and (i, j) not in todo:
                 todo[(i, j)] = e
-        keys = list(todo)
-        done = self._map(lambda eng, k: self._estimate(k[0], k[1], c1_all[todo[k]], eng), keys)
-        self.cache.update(zip(keys, done))
-        self.flow_calls += len(keys)
-        # confidences once every flow of this step is in (they read the reverse edge's flow)
-        stale = sorted({p for p in pairs if self.cache[p]["fresh"] or "target" not in self.cache[p]})
-        self._map(lambda eng, k: self._measure(eng, k[0], k[1], self.cache[k], h, w), stale)
+        for batch in self._batches(list(todo)):
+            flows = self._map(lambda eng, k: self._flow(k[0], k[1], c1_all[todo[k]], eng), batch)
+            self.flow_calls += len(batch)
+            for k, f in zip(batch, flows):
+                self.cache[k] = {"init": c1_all[todo[k]].copy()}
+                self.flows[k] = f
+                self.flows.move_to_end(k)
+            # the confidences read the reverse edge's flow: this update's when it was re-estimated
+            # (same batch), else its cached one, recomputed from its start when evicted
+            rev = [(j, i) for i, j in batch if (j, i) in self.cache and (j, i) not in self.flows]
+            rev = list(dict.fromkeys(rev))
+            redo = self._map(lambda eng, k: self._flow(k[0], k[1], self.cache[k]["init"], eng), rev)
+            self.flow_recomputed += len(rev)
+            for k, f in zip(rev, redo):
+                self.flows[k] = f
+            for i, j in batch:
+                if (j, i) in self.flows:
+                    self.flows.move_to_end((j, i))
+            conf_in = self._conf_inputs([f for k in batch for f in k])
+            out = self._map(lambda eng, k: self._measure(eng, k[0], k[1], self.flows[k],
+                                                         self.flows.get((k[1], k[0])), conf_in, h, w), batch)
+            for k, (tgt, wgt) in zip(batch, out):
+                self.cache[k]["target"], self.cache[k]["weight"] = tgt, wgt
+            self._trim_flows()
         tgt = np.zeros((E, h, w, 2), np.float32)
         wgt = np.zeros((E, h, w), np.float32)
         for e, (i, j) in enumerate(pairs):
@@ -476,7 +567,7 @@ class FlowOperator(UpdateOperator):
         self._motion_calls = n
         self._motion_img = np.ascontiguousarray(img_b, dtype=np.uint8)
         self.flow_calls += 1
-        g = self.grads[a_id]
+        g = self._conf_inputs([a_id])[a_id][1]
         wt = (g * g) / (g * g + self.cfg.grad_ref ** 2)
         if self.mask is not None:
             wt = wt * (self.mask > 0)
@@ -493,7 +584,8 @@ class FlowOperator(UpdateOperator):
             return None
         a_id, f = ref
         eng = self.engine
-        conf = eng.confidence(self.images[a_id], img_b, f, self.grads[a_id], self.mask, self.mask,
-                              None, (self.blurs[a_id], DenseFlow.blurred(img_b, self.cfg.blur_sigma)))
+        blur_a, grad_a = self._conf_inputs([a_id])[a_id]
+        conf = eng.confidence(self.images[a_id], img_b, f, grad_a, self.mask, self.mask,
+                              None, (blur_a, DenseFlow.blurred(img_b, self.cfg.blur_sigma)))
         target, weight = pool_to_grid(f, conf, h, w)
         return torch.from_numpy(target), torch.from_numpy(weight)

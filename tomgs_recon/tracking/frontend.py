@@ -353,6 +353,12 @@ class Frontend:
 
     # --- sparse features: pose seeds and relocalisation ------------------------------------
     def _register(self, slot: int, image: np.ndarray) -> None:
+        # slots are never reused: the image and features of a keyframe the graph removed again
+        # (redundant, a rolled-back try or restart anchor) are never read again
+        live = set(self.g.slots)
+        for d in (self.images, self._feats):
+            for s in [s for s in d if s not in live]:
+                del d[s]
         self.images[slot] = image
         self.segment_of[slot] = self.segment_id
         if self._cand_feats is not None and self._cand_feats[1] is not None and slot not in self._feats \

@@ -196,7 +196,10 @@ class FactorGraph:
         for e in self.edges:
             if e[0] in old_slots or e[1] in old_slots:
                 if e in self.last_meas:
-                    self.inactive[e] = self.last_meas[e]
+                    # copies: the measurement is a view of its update's (E, h, w, 2) batch, which
+                    # it would otherwise keep alive for as long as the edge stays inactive
+                    t, w = self.last_meas.pop(e)
+                    self.inactive[e] = (t.clone(), w.clone())
                 self.op.reset_edges(torch.tensor([e[0]]), torch.tensor([e[1]]))
             else:
                 keep.append(e)
