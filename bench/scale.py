@@ -42,7 +42,7 @@ STAGES = ("ingest", "enhance", "depth", "track", "map")
 _MAIN = "import sys; from tomgs_cli.app import main; sys.argv[0] = 'tomgs'; sys.exit(main())"
 
 
-def tomgs(args: list[str], log: Path) -> tuple[float, float, float]:
+def tomgs(args: list[str], log: Path, probe: bool = False) -> tuple[float, float, float]:
     """Run ``tomgs ARGS`` as a subprocess: (wall seconds, peak resident memory in MB, CPU seconds:
     user + system of the process and its children, what a loaded machine does not inflate). Its
     output goes to ``log``; a failure stops the benchmark with the log's tail."""
@@ -50,7 +50,8 @@ def tomgs(args: list[str], log: Path) -> tuple[float, float, float]:
     with open(log, "ab") as out:
         out.write(("$ tomgs " + " ".join(args) + "\n").encode())
         out.flush()
-        proc = subprocess.Popen([sys.executable, "-c", _MAIN, *args], stdout=out, stderr=subprocess.STDOUT)
+        cmd = [sys.executable, __file__, *args] if probe else [sys.executable, "-c", _MAIN, *args]
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
         _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - t0
@@ -66,9 +67,12 @@ def run_one(n: int, args, root: Path) -> dict:
     log = root / f"log_{n}.txt"
     size = args.input_size or args.size
     rows: dict[str, dict] = {}
-    wall, rss, cpu = tomgs(["simulate", str(seq), "--scene", args.scene, "--motion", "loop", "--frames", str(n),
-                       "--size", size, "--seed", str(args.seed), "--depth-every", str(10 ** 9)], log)
-    rows["simulate"] = {"s": wall, "rss_mb": rss, "cpu_s": cpu}
+    reuse = args.reuse and ws.is_dir() and Manifest(Workspace(ws)).stage("depth") is not None
+    if not reuse:
+        wall, rss, cpu = tomgs(["simulate", str(seq), "--scene", args.scene, "--motion", "loop", "--frames",
+                                str(n), "--size", size, "--seed", str(args.seed), "--depth-every", str(10 ** 9)],
+                               log)
+        rows["simulate"] = {"s": wall, "rss_mb": rss, "cpu_s": cpu}
     cmds = {
         "ingest": ["ingest", str(seq), str(ws), "--resize", args.size],
         "enhance": ["enhance", str(ws)],
@@ -76,11 +80,15 @@ def run_one(n: int, args, root: Path) -> dict:
         "track": ["track", str(ws)],
         "map": ["map", str(ws)] + (["--iterations", str(args.map_budget)] if args.map_budget else []),
     }
+    if args.retained:
+        cmds["track"] = ["--retained-probe", str(ws), str(root / f"retained_{n}.json")]
     for stage in STAGES:
-        if stage == "map" and args.skip_map:
+        if (stage == "map" and args.skip_map) or (reuse and stage in ("ingest", "enhance", "depth")):
             continue
-        wall, rss, cpu = tomgs(cmds[stage], log)
+        wall, rss, cpu = tomgs(cmds[stage], log, probe=stage == "track" and args.retained)
         rows[stage] = {"s": wall, "rss_mb": rss, "cpu_s": cpu}
+        if stage == "track" and args.retained:
+            rows[stage]["retained"] = json.loads((root / f"retained_{n}.json").read_text())
         print(f"  {n} frames {stage}: {wall:.1f} s wall, {cpu:.1f} s CPU, {rss:.0f} MB", flush=True)
     w = Workspace(ws)
     rows["track"]["keyframes"] = len(read_keyframes(w).indices)
@@ -96,6 +104,84 @@ def run_one(n: int, args, root: Path) -> dict:
             "stages": rows}
 
 
+def _held(objs, seen: dict) -> int:
+    """Bytes of the arrays (numpy base buffers, torch storages) reachable through dicts, lists
+    and tuples from ``objs``, each buffer counted once across calls sharing ``seen``."""
+    total, todo = 0, [objs]
+    while todo:
+        o = todo.pop()
+        if isinstance(o, np.ndarray):
+            while isinstance(o.base, np.ndarray):
+                o = o.base
+            if id(o) not in seen:
+                seen[id(o)] = o
+                total += o.nbytes
+        elif isinstance(o, dict):
+            todo.extend(o.values())
+        elif isinstance(o, (list, tuple)):
+            todo.extend(o)
+        elif type(o).__name__ == "Tensor":
+            st = o.untyped_storage()
+            if (st.data_ptr(), st.nbytes()) not in seen:
+                seen[(st.data_ptr(), st.nbytes())] = o
+                total += st.nbytes()
+        elif type(o).__name__ == "Features":
+            todo.append(vars(o))
+    return total
+
+
+def retained(graph, fe) -> dict:
+    """MB of array data the tracker holds, by owner: the operator's per-frame and per-edge state,
+    the graph's measurements and keyframe state, the frontend's keyframe images and features."""
+    seen: dict = {}
+    op = graph.op
+    groups = {
+        "operator frames": [getattr(op, a) for a in ("images", "inputs", "grads", "blurs", "_conf_in")
+                            if hasattr(op, a)],
+        "operator edges": [getattr(op, a) for a in ("cache", "flows") if hasattr(op, a)],
+        "graph measurements": [graph.last_meas, graph.inactive],
+        "graph state": [graph.poses, graph.disps, graph.prior],
+        "frontend": [fe.images, fe._feats] if fe is not None else [],
+    }
+    out = {k: round(_held(v, seen) / 2 ** 20, 2) for k, v in groups.items()}
+    out["total"] = round(sum(out.values()), 2)
+    out.update(keyframes=graph.K, active_edges=len(graph.edges), inactive_edges=len(graph.inactive),
+               operator_edges=len(op.cache), frontend_images=len(fe.images) if fe is not None else None)
+    return out
+
+
+def retained_probe(ws: str, out: str) -> None:
+    """``tomgs track WS`` in this process, recording :func:`retained` after the frontend and after
+    the global BA (the tracker's largest state: every backend edge measured) into ``out``."""
+    import resource
+
+    import tomgs_recon.tracking.tio as tio
+    from tomgs_recon.stages import track as track_stage
+
+    report: dict = {}
+    fe_of: dict = {}
+    run_frontend, global_ba = tio._run_frontend, tio.global_ba
+
+    def frontend(graph, *a, **k):
+        fe_of["fe"] = run_frontend(graph, *a, **k)
+        report["after_frontend_mb"] = retained(graph, fe_of["fe"])
+        return fe_of["fe"]
+
+    def backend(graph, *a, **k):
+        figs = global_ba(graph, *a, **k)
+        report["after_backend_mb"] = retained(graph, fe_of.get("fe"))
+        return figs
+
+    tio._run_frontend, tio.global_ba = frontend, backend
+    res = track_stage.run(ws, track_stage.TrackConfig(), force=True)
+    report["figures"] = {k: res.figures.get(k) for k in ("keyframes", "edges", "flow_calls", "frontend_s", "loop_s",
+                                                         "backend_s", "filler_s")}
+    report["ru_maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    report["cpu_s"] = round(time.process_time(), 1)
+    Path(out).write_text(json.dumps(report, indent=1))
+    print(json.dumps(report, indent=1))
+
+
 def slope(x, y) -> float:
     """Least-squares slope of log(y) against log(x) (the growth exponent)."""
     lx, ly = np.log(np.asarray(x, float)), np.log(np.maximum(np.asarray(y, float), 1e-9))
@@ -106,7 +192,7 @@ def table(runs: list[dict]) -> str:
     runs = sorted(runs, key=lambda r: r["frames"])
     ns = [r["frames"] for r in runs]
     budget = {r["map_budget"] for r in runs if "map" in r["stages"]}
-    lines = ["| stage | " + " | ".join(f"{n} frames: s (ms/frame), peak MB" for n in ns) +
+    lines = ["| stage | " + " | ".join(f"{n} frames: s wall / CPU (wall ms/frame), peak MB" for n in ns) +
              " | time exponent | memory exponent | MB per 1000 frames | peak MB at 10^4 frames (extrapolated) |",
              "|---|" + "---|" * (len(ns) + 4)]
     for stage in ("simulate",) + STAGES:
@@ -121,7 +207,8 @@ def table(runs: list[dict]) -> str:
                 continue
             kf = f", {st['keyframes']} kf" if st.get("keyframes") is not None else ""
             vw = f" / {st['views']} views" if st.get("views") else ""
-            cells.append(f"{st['s']:.1f} ({1000 * st['s'] / r['frames']:.1f}), {st['rss_mb']:.0f}{kf}{vw}")
+            cpu = f" / {st['cpu_s']:.1f} CPU" if st.get("cpu_s") is not None else ""
+            cells.append(f"{st['s']:.1f}{cpu} ({1000 * st['s'] / r['frames']:.1f}), {st['rss_mb']:.0f}{kf}{vw}")
         x = [r["frames"] for r in have]
         t = [r["stages"][stage]["s"] for r in have]
         m = [r["stages"][stage]["rss_mb"] for r in have]
@@ -133,6 +220,24 @@ def table(runs: list[dict]) -> str:
             name = "(simulate, not a stage)"
         lines.append(f"| {name} | " + " | ".join(cells) +
                      f" | {slope(x, t):.2f} | {slope(x, m):.2f} | {per_k:.1f} | {at_1e4:.0f} |")
+    kf = [(r["frames"], r["stages"]["track"]) for r in runs if "keyframes" in r["stages"].get("track", {})]
+    if len(kf) >= 2:
+        (n0, a), (n1, b) = kf[-2], kf[-1]
+        per_kf = (b["rss_mb"] - a["rss_mb"]) / max(1, b["keyframes"] - a["keyframes"])
+        kf_1e4 = b["keyframes"] * 1e4 / n1
+        lines.append(f"\ntrack: {per_kf:.2f} MB per keyframe between {n0} and {n1} frames; at {n1 / b['keyframes']:.1f} "
+                     f"frames per keyframe, 10^4 frames are ~{kf_1e4:.0f} keyframes: "
+                     f"~{b['rss_mb'] + per_kf * (kf_1e4 - b['keyframes']):.0f} MB")
+    for r in runs:
+        ret = r["stages"].get("track", {}).get("retained")
+        if ret:
+            for when in ("after_frontend_mb", "after_backend_mb"):
+                m = ret.get(when)
+                if m:
+                    parts = ", ".join(f"{k} {v}" for k, v in m.items() if isinstance(v, float))
+                    lines.append(f"{r['frames']} frames, retained {when[:-3].replace('_', ' ')} ({m['keyframes']} kf, "
+                                 f"{m['operator_edges']} operator edges): {parts} MB "
+                                 f"({m['total'] / max(1, m['keyframes']):.3f} MB per keyframe)")
     return "\n".join(lines)
 
 
@@ -147,6 +252,8 @@ def merge(path: Path, runs: list[dict]) -> list[dict]:
 
 
 def main() -> None:
+    if len(sys.argv) == 4 and sys.argv[1] == "--retained-probe":
+        return retained_probe(sys.argv[2], sys.argv[3])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", default="250,1000,4000", help="comma-separated frame counts")
     ap.add_argument("--size", default="160x128", help="working size WxH (tomgs ingest --resize)")
@@ -159,6 +266,11 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="work folder (default: a temporary one, removed)")
     ap.add_argument("--json", default=None, help="merge the rows into this JSON file and tabulate all of them")
     ap.add_argument("--keep", action="store_true", help="keep the sequences and workspaces")
+    ap.add_argument("--reuse", action="store_true",
+                    help="with --out: a workspace already through depth there is tracked (and mapped) again")
+    ap.add_argument("--retained", action="store_true",
+                    help="track in-process and record the array bytes the tracker holds after its frontend and "
+                         "after the global BA (retained_N.json in the work folder; the row's 'retained')")
     args = ap.parse_args()
     frames = [int(x) for x in args.frames.split(",") if x.strip()]
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="tomgs-scale-"))
