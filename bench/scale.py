@@ -2,13 +2,14 @@
 
     python bench/scale.py [--frames 250,1000,4000] [--size 160x128] [--input-size WxH]
                           [--skip-map] [--map-budget N] [--scene office] [--seed 0]
-                          [--out DIR] [--json FILE] [--keep]
+                          [--out DIR] [--json FILE] [--keep] [--reuse] [--retained]
 
 For each frame count: ``tomgs simulate`` renders a ``loop`` walk (a closed lap of the office
 repeated every 24 s, so long sequences revisit their views) at ``--input-size`` (default: the
 working size), then ingest -> enhance -> depth (the simulator's prior, ``--model external``) ->
 track -> map run one after the other, each as its own ``tomgs <stage>`` subprocess. Per stage it
-prints the wall time, the time per frame, the peak resident memory of that subprocess
+prints the wall time, the CPU time (user + system: what a shared machine's load does not
+inflate), the time per frame, the peak resident memory of that subprocess
 (``os.wait4``'s ``ru_maxrss``: the process and everything it waited for) and, for track and map,
 the keyframes; then, per stage, the growth exponents: the log-log slopes of time and of peak
 memory against frames (1 = linear, 0 = constant), the memory slope in MB per 1000 frames and
@@ -18,7 +19,15 @@ the peak memory extrapolated linearly from the two longest runs to 10^4 frames.
 finish on 2 shared cores. ``--map-budget N`` passes ``--iterations N`` (optimisation iterations
 per new keyframe, ``MapConfig.iters_per_keyframe``) to ``tomgs map`` and the table says so.
 ``--json`` merges the rows into a file (by frame count and sizes), so runs of different lengths
-can be made one at a time and tabulated together.
+can be made one at a time and tabulated together. For track it also prints the memory slope per
+keyframe and the peak extrapolated to the keyframes of 10^4 frames.
+
+``--reuse`` (with ``--out``) tracks (and maps) again a workspace kept there that is through depth,
+e.g. to compare two versions of the tracker on the same frames. ``--retained`` runs track
+in-process (same work as ``tomgs track``) and records the array bytes the tracker holds after its
+frontend and after the global BA, by owner (operator per-frame / per-edge state, graph
+measurements, frontend images): what grows per keyframe, separate from the interpreter's and the
+libraries' fixed memory.
 """
 from __future__ import annotations
 
@@ -146,7 +155,14 @@ def retained(graph, fe) -> dict:
     out = {k: round(_held(v, seen) / 2 ** 20, 2) for k, v in groups.items()}
     out["total"] = round(sum(out.values()), 2)
     out.update(keyframes=graph.K, active_edges=len(graph.edges), inactive_edges=len(graph.inactive),
-               operator_edges=len(op.cache), frontend_images=len(fe.images) if fe is not None else None)
+               operator_edges=len(op.cache), frontend_images=len(fe.images) if fe is not None else None,
+               flow_calls=getattr(op, "flow_calls", None), flows_recomputed=getattr(op, "flow_recomputed", None))
+    try:     # the process's resident memory now and its peak so far (Linux)
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                out[line[:5].lower() + "_mb"] = round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:
+        pass
     return out
 
 

@@ -88,13 +88,13 @@ class FlowOperatorConfig:
     threads: int = 2
     """edges estimated concurrently (Python threads, one DIS instance each; OpenCV releases the GIL).
     Results do not depend on it: every edge's flow is computed on its own"""
-    flow_cache_mb: float = 256.0
+    flow_cache_mb: float = 64.0
     """MB of full-resolution edge flows kept between updates (the reverse edges' forward-backward term);
     an evicted flow is recomputed from its stored start when needed again (same values, more DIS calls)"""
     batch_edges: int = 64
     """edges estimated and then measured together within one update (an edge with its reverse): bounds
     the full-resolution flows alive at once. Results do not depend on it"""
-    frame_cache: int = 64
+    frame_cache: int = 32
     """frames whose float32 blur and gradient (the confidence inputs) are kept; others are rebuilt from the
     8-bit image when needed (same values). The frontend window needs ~25"""
 
