@@ -20,7 +20,9 @@ frames in the main component (mean and worst), the most components, the slowest 
 frame and the mean process CPU time per frame (all threads; less sensitive to other jobs on a shared
 machine than the wall time). ``--scenes`` replaces each case's scene (a case that needs its own
 scene, the corridor drive, keeps it); ``--variants`` picks the trackers (``huber only``: without
-the Student-t rigidity weights of the graph updates, ``ba.student_t_weights``).
+the Student-t rigidity weights of the graph updates, ``ba.student_t_weights``; ``count verify``:
+keyframe candidates verified by their descriptor-match count alone, without the dense-flow
+agreement of ``features.count_along_flow``).
 """
 from __future__ import annotations
 
@@ -76,8 +78,16 @@ def no_loop_closure() -> TrackerConfig:
     return cfg
 
 
+def count_verify() -> TrackerConfig:
+    """The keyframe verification by match count alone, without the dense-flow agreement that
+    verifies a candidate short of the count (``FrontendConfig.verify_flow_matches``)."""
+    cfg = TrackerConfig()
+    cfg.frontend.verify_flow_matches = 0
+    return cfg
+
+
 VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer, "huber only": huber_only,
-            "no loops": no_loop_closure}
+            "no loops": no_loop_closure, "count verify": count_verify}
 
 
 def main(argv=None) -> int:

@@ -124,6 +124,32 @@ def count_consistent(pa: np.ndarray, pb: np.ndarray, K: np.ndarray, cfg: Feature
     return 0 if E is None or inl is None else int(inl.sum())
 
 
+def count_along_flow(pa: np.ndarray, pb: np.ndarray, target: np.ndarray, weight: np.ndarray,
+                     radius_px: float, min_weight: float = 0.05) -> int:
+    """Number of matches (``pa`` in view a -> ``pb`` in view b, pixels) that a dense flow from a to
+    b confirms: ``pb`` within ``radius_px`` of where the flow takes ``pa``, at a flow cell whose
+    confidence is above ``min_weight``. ``target`` (h, w, 2): 1/8-grid coordinates in b of a's
+    grid cells, ``weight`` (h, w) their confidence (the motion filter's pooled flow).
+
+    Two independent measurements agreeing is the evidence a low match count lacks: descriptor
+    matches found without any motion guess land where the flow says only when both saw the same
+    scene. A chance match falls inside the radius with probability about pi r^2 / image area
+    (~0.1-0.5 % at r = 6 px on 160x128-320x256), so a covered lens's chance matches (1-50 per
+    candidate) give 0-3, while a textured wall a metre away that yields few matches (9-35 by
+    count) still gives 20-50 (bench/RESULTS.md, keyframe verification)."""
+    if len(pa) == 0:
+        return 0
+    tgt = np.asarray(target, np.float64)
+    w = np.asarray(weight, np.float64)
+    w = w[..., 0] if w.ndim == 3 else w
+    a = np.asarray(pa, np.float64)
+    px = (sample_grid(tgt[..., 0], a) + 0.5) * 8.0 - 0.5      # grid coordinate -> pixel (resizing rule)
+    py = (sample_grid(tgt[..., 1], a) + 0.5) * 8.0 - 0.5
+    b = np.asarray(pb, np.float64)
+    near = np.hypot(px - b[:, 0], py - b[:, 1]) < radius_px
+    return int((near & (sample_grid(w, a) > min_weight)).sum())
+
+
 def sample_grid(grid: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Bilinear sample of a 1/8-grid map (h, w) at pixel positions (M, 2) (pixel-centre rule)."""
     h, w = grid.shape

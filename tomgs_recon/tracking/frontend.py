@@ -9,10 +9,12 @@ rule), otherwise ``iters2`` more updates run. Divergence is detected after every
 handled by local re-initialisation: the candidate is retried from the sparse-feature pose
 (:mod:`.features`), from a pose fitted to the motion filter's own flow, then from the previous
 pose. A candidate that shares too few descriptor matches with the newest keyframe is refused
-outright (a covered lens, a frame of noise). After ``restart_after`` consecutive failed
-candidates the map may restart in a new segment (:meth:`Frontend._restart`; see
-:class:`FailureConfig`); the new segment's first keyframes try to relocalise against the earlier
-ones (:meth:`Frontend._link`), and a segment that never links stays a component of its own.
+outright (a covered lens, a frame of noise) unless enough of its matches lie where the motion
+filter's dense flow takes them (a close, weakly textured wall gives few matches, all real).
+After ``restart_after`` consecutive failed candidates the map may restart in a new segment
+(:meth:`Frontend._restart`; see :class:`FailureConfig`); the new segment's first keyframes try
+to relocalise against the earlier ones (:meth:`Frontend._link`), and a segment that never links
+stays a component of its own.
 Every lost range is reported.
 """
 from __future__ import annotations
@@ -93,6 +95,12 @@ class FrontendConfig:
     measurement). 0 = no check"""
     verify_min_matches: int = 10
     """a new keyframe needs at least this many descriptor matches (with verify_ratio)"""
+    verify_flow_matches: int = 10
+    """a candidate short of that count is still verified when this many of its descriptor matches (ratio
+    test features.ratio) lie where the motion filter's dense flow takes them: a textured wall a metre away
+    gives 9-35 matches by count but 20-50 along the flow, a covered lens 0-3 (project measurement). 0 = off"""
+    verify_flow_px: float = 6.0
+    """pixels at the working size: how close to the dense flow's end point a match must lie"""
 
 
 @dataclass
@@ -388,9 +396,19 @@ class Frontend:
         recent = self.match_counts[-20:]
         floor = self.cfg.verify_min_matches
         need = max(floor, self.cfg.verify_ratio * float(np.median(recent))) if recent else floor
-        if n < need:
+        if n >= need:
+            return n, None
+        # few matches by count: a close, weakly textured view or a covered lens; only real
+        # matches agree with the dense flow measured independently of them (features.count_along_flow)
+        m = g.op.motion_target(g.h, g.w) if self.cfg.verify_flow_matches else None
+        if m is None:
             return n, f"no verified feature matches ({n} < {need:.0f})"
-        return n, None
+        ja, jb = ft.match(fa, fb, fcfg)
+        n_flow = ft.count_along_flow(fa.pts[ja], fb.pts[jb], m[0].numpy(), m[1].numpy(), self.cfg.verify_flow_px)
+        if n_flow >= self.cfg.verify_flow_matches:
+            return n, None
+        return n, (f"no verified feature matches ({n} < {need:.0f}; {n_flow} along the dense flow "
+                   f"< {self.cfg.verify_flow_matches})")
 
     def root(self, segment: int) -> int:
         """The segment that ``segment`` was (transitively) linked to; itself when unlinked."""
