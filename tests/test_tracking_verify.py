@@ -45,3 +45,29 @@ def test_matches_along_the_flow_are_counted_and_chance_matches_are_not():
     n_half = ft.count_along_flow(pa, real, target, low, 6.0)
     assert int((pa[:, 0] > 8 * (w // 2) + 4).sum()) <= n_half <= int((pa[:, 0] > 8 * (w // 2) - 12).sum())
     assert ft.count_along_flow(pa[:0], real[:0], target, conf, 6.0) == 0
+
+
+
+
+def test_a_close_wall_in_a_fast_pan_is_verified():
+    """Corridor pan (~100 deg/s, 30 frames) turning to face a side wall ~1 m away (texture score
+    0.48 -> 0.28): the close-wall candidates share 7-14 descriptor matches with their keyframe by
+    count, far below the count threshold (36) and as few as a covered lens gets by chance.
+    Verified by count alone, no frame after 17 became a keyframe (the filler extrapolated frames
+    18-29); with the dense-flow agreement the wall frames become keyframes. (Their rotations carry
+    the error of the corridor-view steps before them, 4-6 degrees short per keyframe step, which
+    the verification does not change: bench/RESULTS.md.)"""
+    from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
+    from tomgs_recon.simulate import SimConfig, simulate_sequence
+    from tomgs_recon.tracking.tio import TrackerConfig, track_sequence
+    from tomgs_recon.tracking.tracking_image import tracking_images
+
+    seq = simulate_sequence(SimConfig(frames=30, width=320, height=256, seed=1, scene="corridor", motion="pan"))
+    raw = list(seq.raw)
+    pattern, _ = estimate_fixed_pattern(raw, NUCConfig(), usable=~seq.frozen)
+    local = tracking_images([apply_fixed_pattern(r, pattern) for r in raw])
+    res = track_sequence(local, seq.camera, seq.timestamps, seq.frozen, None, None, TrackerConfig())
+    kf = res.keyframes
+    assert len(kf[(kf >= 18) & (kf <= 25)]) >= 2, kf       # 19 and 23 when written (none by count alone)
+    verified_by_flow = [f for f in res.failures if "along the dense flow" in f[2]]
+    assert len(verified_by_flow) == len(res.failures)      # every refusal also had the flow test
