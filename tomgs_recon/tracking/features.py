@@ -134,9 +134,10 @@ def count_along_flow(pa: np.ndarray, pb: np.ndarray, target: np.ndarray, weight:
     Two independent measurements agreeing is the evidence a low match count lacks: descriptor
     matches found without any motion guess land where the flow says only when both saw the same
     scene. A chance match falls inside the radius with probability about pi r^2 / image area
-    (~0.1-0.5 % at r = 6 px on 160x128-320x256), so a covered lens's chance matches (1-50 per
-    candidate) give 0-3, while a textured wall a metre away that yields few matches (9-35 by
-    count) still gives 20-50 (bench/RESULTS.md, keyframe verification)."""
+    (~0.1-0.5 % at r = 6 px on 160x128-320x256), so a covered lens's chance matches (50-130 per
+    candidate at ratio 0.9) give 0-3, while a textured wall a metre away that yields as few
+    matches by count (7-35) gives 20-50 for a keyframe step of 3-4 degrees (bench/RESULTS.md,
+    "Keyframe verification along the dense flow")."""
     if len(pa) == 0:
         return 0
     tgt = np.asarray(target, np.float64)

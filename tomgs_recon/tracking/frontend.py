@@ -98,7 +98,8 @@ class FrontendConfig:
     verify_flow_matches: int = 10
     """a candidate short of that count is still verified when this many of its descriptor matches (ratio
     test features.ratio) lie where the motion filter's dense flow takes them: a textured wall a metre away
-    gives 9-35 matches by count but 20-50 along the flow, a covered lens 0-3 (project measurement). 0 = off"""
+    gives 7-35 matches by count (a covered lens 1-10) but 20-50 along the flow for a 3-4 degree step (a
+    covered lens 0-3; project measurement, features.count_along_flow). 0 = off"""
     verify_flow_px: float = 6.0
     """pixels at the working size: how close to the dense flow's end point a match must lie"""
 
