@@ -51,7 +51,7 @@ def test_matches_along_the_flow_are_counted_and_chance_matches_are_not():
 
 def test_a_close_wall_in_a_fast_pan_is_verified():
     """Corridor pan (~100 deg/s, 30 frames) turning to face a side wall ~1 m away (texture score
-    0.48 -> 0.28): the close-wall candidates share 7-14 descriptor matches with their keyframe by
+    0.48 -> 0.28): the close-wall candidates share 6-14 descriptor matches with their keyframe by
     count, far below the count threshold (36) and as few as a covered lens gets by chance.
     Verified by count alone, no frame after 17 became a keyframe (the filler extrapolated frames
     18-29); with the dense-flow agreement the wall frames become keyframes. (Their rotations carry
