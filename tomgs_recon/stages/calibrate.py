@@ -2,8 +2,9 @@
 
 Two entry points share :func:`tomgs_recon.tracking.self_calibration.self_calibrate`:
 
-* :func:`self_calibrate_input` -- ``tomgs ingest`` without a calibration file: an evenly strided
-  subset of the input frames at their own size (dead frames left out) gives a radtan calibration
+* :func:`self_calibrate_input` -- ``tomgs ingest`` without a calibration file: a subset of the
+  input frames at their own size (dead frames left out; chosen from evenly strided candidates by
+  :func:`~tomgs_recon.tracking.self_calibration.candidate_frames`) gives a radtan calibration
   (k1, k2, principal point at the centre) that ingest then undistorts with as if it had been read
   from a file; when SfM fails, the ``--fov-deg`` guess is used instead, with a warning.
 * :func:`run` -- an ingested workspace: the subset of ``WS/raw`` (already undistorted with the
@@ -26,7 +27,7 @@ from tomgs_formats.manifest import Manifest, StageResult, run_stage
 from tomgs_formats.workspace import Workspace, atomic_dir, frame_stem
 from tomgs_recon.enhance.dropout import dropout_reason
 from tomgs_recon.errors import InputError, MissingArtifactError
-from tomgs_recon.tracking.self_calibration import (SelfCalibConfig, SelfCalibration, guess, select_frames,
+from tomgs_recon.tracking.self_calibration import (SelfCalibConfig, SelfCalibration, candidate_frames, guess,
                                                    self_calibrate)
 from tomgs_recon.stages import checks
 
@@ -40,7 +41,7 @@ class CalibrateConfig:
     model: str = "RADIAL"
     """RADIAL (f, k1, k2) | SIMPLE_RADIAL (f, k1); principal point fixed"""
     max_frames: int = 40
-    """evenly strided subset of at most this many frames"""
+    """the SfM subset: at most this many frames (chosen as SelfCalibConfig.subset says)"""
     fov_deg: float | None = None
     """start (horizontal field of view); default: the current camera.json focal"""
 
@@ -83,7 +84,7 @@ def self_calibrate_input(seq, fov_deg: float, run_sfm: bool = True, cfg: SelfCal
     """(Calibration, SelfCalibration) for an input without a calibration file (see module docstring)."""
     cfg = cfg or SelfCalibConfig(fov_deg=fov_deg)
     n = len(seq)
-    want = set(select_frames(n, cfg.max_frames))
+    want = set(candidate_frames(n, cfg))
     frames, idx, size = [], [], None
     for i, (_, _, img) in enumerate(seq.iter_frames()):
         size = size or (img.shape[1], img.shape[0])
@@ -100,8 +101,8 @@ def self_calibrate_input(seq, fov_deg: float, run_sfm: bool = True, cfg: SelfCal
     return calibration_of(sc), sc
 
 
-def _subset(ws: Workspace, frames, max_frames: int):
-    pick = [frames[i] for i in select_frames(len(frames), max_frames)]
+def _subset(ws: Workspace, frames, cfg: SelfCalibConfig):
+    pick = [frames[i] for i in candidate_frames(len(frames), cfg)]
     imgs, idx = [], []
     for f in pick:
         p = ws.raw_frame(f.index)
@@ -129,10 +130,10 @@ def run(ws: Workspace, cfg: CalibrateConfig | None = None, force: bool = False) 
             raise MissingArtifactError(f"{ws.frames_json}: missing (run `tomgs ingest` first)")
         frames = read_frames(ws)
         cam = read_camera(ws)
-        imgs, idx = _subset(ws, frames, cfg.max_frames)
-        mask = read_image(ws.mask_png) if ws.mask_png.exists() else None
         scfg = SelfCalibConfig(model=cfg.model, max_frames=cfg.max_frames,
                                fov_deg=cfg.fov_deg or math.degrees(2 * math.atan(0.5 * cam.width / cam.fx)))
+        imgs, idx = _subset(ws, frames, scfg)
+        mask = read_image(ws.mask_png) if ws.mask_png.exists() else None
         sc = self_calibrate(imgs, idx, scfg, mask=mask, focal0=None if cfg.fov_deg else 0.5 * (cam.fx + cam.fy),
                             principal=(cam.cx, cam.cy))
         if not sc.ok:

@@ -49,7 +49,19 @@ class SelfCalibConfig:
     """horizontal field-of-view guess: SfM's start, the fallback if SfM fails (COLMAP's default start, focal
     1.2 x the larger side, is ~45 deg)"""
     max_frames: int = 40
-    """evenly strided subset of at most this many frames"""
+    """the SfM subset: at most this many frames"""
+    subset: str = "even"
+    """even (evenly strided) | rotation (part of the subset at the extremes of the camera's panning, from
+    pool_frames candidates; on six simulated corridor walks not better: bench/RESULTS.md)"""
+    pool_frames: int = 120
+    """rotation: the candidates, an evenly strided pool of at most this many frames"""
+    extreme_share: float = 0.5
+    """rotation: this share of the subset is taken at the two extremes of the pan proxy (half each), the rest
+    evenly strided over the candidates"""
+    extreme_gap: int = 2
+    """rotation: candidates between two frames taken at the extremes, at least (so they are not neighbours)"""
+    proxy_width: int = 160
+    """px: the pan proxy's phase correlation runs on frames shrunk to this width"""
     max_width: int = 1024
     """wider frames are shrunk first (focal scaled back); at 320 px instead of DUNR's native 640 the focal
     came out 4 % high"""
@@ -134,6 +146,65 @@ def select_frames(n: int, max_frames: int) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, n - 1, max_frames)})
 
 
+def candidate_frames(n: int, cfg: SelfCalibConfig) -> list[int]:
+    """Frame indices (of ``n``) that :func:`self_calibrate` should be given: the evenly strided
+    subset itself, or for ``cfg.subset == "rotation"`` the larger pool it chooses from."""
+    return select_frames(n, max(cfg.max_frames, cfg.pool_frames) if cfg.subset == "rotation" else cfg.max_frames)
+
+
+def pan_path(frames, width: int = 160, mask: np.ndarray | None = None, ref_shift_px: float = 2.0) -> np.ndarray:
+    """(N, 2) cumulative global image shift (px at the frames' size) of ``frames`` in order: the
+    phase correlation of each frame's locally normalised image with a reference frame's, chained
+    (the reference moves on once the shift exceeds ``ref_shift_px`` at ``width``).
+    A cheap stand-in for the camera's pan and tilt (a rotation by a shifts the image by about
+    f tan a; translation adds parallax, which forward motion mostly averages out)."""
+    h, w = np.asarray(frames[0]).shape
+    s = min(1.0, width / w)
+    size = (max(16, int(round(w * s))), max(16, int(round(h * s))))
+    k = size[0] / 320.0  # the tracking image's scales are pixels at 320 px wide
+    tcfg = TrackingImageConfig()
+    tcfg = replace(tcfg, mean_sigma=tcfg.mean_sigma * k, contrast_sigma=tcfg.contrast_sigma * k)
+    m = None if mask is None else cv2.resize(np.asarray(mask, np.uint8), size, interpolation=cv2.INTER_NEAREST)
+    imgs = [tracking_image(cv2.resize(np.asarray(f, np.float32), size, interpolation=cv2.INTER_AREA), tcfg, m)
+            .astype(np.float32) for f in frames]
+    win = cv2.createHanningWindow(size, cv2.CV_32F)
+    path = np.zeros((len(imgs), 2))
+    ref = 0
+    for i in range(1, len(imgs)):  # one FFT correlation per frame, not per pixel
+        (dx, dy), _ = cv2.phaseCorrelate(imgs[ref], imgs[i], win)
+        path[i] = path[ref] + (dx, dy)
+        # against a reference frame until the shift grows: summing many sub-pixel steps would sum
+        # their bias towards zero
+        if math.hypot(dx, dy) > ref_shift_px:
+            ref = i
+    return path * (w / size[0])
+
+
+def rotation_subset(path: np.ndarray, max_frames: int, extreme_share: float, gap: int = 2) -> list[int]:
+    """Positions (into ``path``'s frames) of a subset of at most ``max_frames``: ``extreme_share`` of
+    it the frames at the two ends of the pan proxy ``path`` (its projection on its main direction;
+    half from each end), the rest evenly strided, so the subset keeps its overlap from frame to
+    frame and adds the largest rotations between views that focal length is observable from."""
+    n = len(path)
+    if n <= max_frames:
+        return list(range(n))
+    n_ext = int(round(np.clip(extreme_share, 0.0, 1.0) * max_frames))
+    chosen = set(select_frames(n, max_frames - n_ext)) if max_frames - n_ext > 0 else set()
+    p = np.asarray(path, np.float64) - np.mean(path, axis=0)
+    axis = np.linalg.svd(p, full_matrices=False)[2][0]
+    order = [int(i) for i in np.argsort(p @ axis, kind="stable")]
+    taken = np.zeros(n, bool)
+    taken[list(chosen)] = True
+    for k in range(n_ext):
+        ends = order if k % 2 == 0 else order[::-1]
+        free = [i for i in ends if not taken[max(0, i - gap + 1):i + gap].any()] if gap > 1 else []
+        i = free[0] if free else next((i for i in ends if not taken[i]), None)
+        if i is None:
+            break
+        taken[i] = True
+    return [int(i) for i in np.flatnonzero(taken)]
+
+
 def guess(width: int, height: int, fov_deg: float, reason: str, frames: list[int] | None = None) -> SelfCalibration:
     """The field-of-view guess: centred principal point, no distortion."""
     return SelfCalibration(width, height, fov_focal(width, fov_deg), (width - 1) / 2.0, (height - 1) / 2.0, [],
@@ -142,8 +213,9 @@ def guess(width: int, height: int, fov_deg: float, reason: str, frames: list[int
 
 def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mask: np.ndarray | None = None,
                    focal0: float | None = None, principal: tuple[float, float] | None = None) -> SelfCalibration:
-    """Self-calibrate from ``frames`` (list of 2-D uint8/uint16 arrays of one size, the subset to use,
-    in time order); ``indices`` their frame numbers in the sequence (for the record). ``focal0``
+    """Self-calibrate from ``frames`` (list of 2-D uint8/uint16 arrays of one size, in time order:
+    the subset to use, or more, of which ``cfg.max_frames`` are chosen by ``cfg.subset``; see
+    :func:`candidate_frames`); ``indices`` their frame numbers in the sequence (for the record). ``focal0``
     (px) replaces the field-of-view start; ``principal`` (cx, cy) the image centre."""
     cfg = cfg or SelfCalibConfig()
     if cfg.model not in ("RADIAL", "SIMPLE_RADIAL"):
@@ -154,6 +226,19 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     frames, idx = [frames[k] for k in keep], [idx[k] for k in keep]
     if len(frames) < 5:
         return guess(w, h, cfg.fov_deg, f"only {len(frames)} frames with content", idx)
+    if cfg.subset not in ("rotation", "even"):
+        raise ValueError(f"self-calibration subset must be rotation or even, got {cfg.subset!r}")
+    subset_figs = {"subset": cfg.subset, "candidates": len(frames)}
+    if len(frames) > cfg.max_frames:
+        if cfg.subset == "rotation":
+            t0 = time.perf_counter()
+            path = pan_path(frames, cfg.proxy_width, mask)
+            pick = rotation_subset(path, cfg.max_frames, cfg.extreme_share, cfg.extreme_gap)
+            subset_figs.update({"pan_proxy_span_px": [round(float(v), 1) for v in np.ptp(path, axis=0)],
+                                "subset_s": round(time.perf_counter() - t0, 2)})
+        else:
+            pick = select_frames(len(frames), cfg.max_frames)
+        frames, idx = [frames[k] for k in pick], [idx[k] for k in pick]
     s = min(1.0, cfg.max_width / w)
     if s < 1.0:
         size = (int(round(w * s)), int(round(h * s)))
@@ -184,7 +269,7 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     kind, res, extra = min(good, key=lambda run: run[1].reproj_error) if good else \
         max(runs, key=lambda run: int(run[1].registered.sum()))
     reg = [idx[k] for k in np.flatnonzero(res.registered)]
-    figs = {**res.figures, **extra, "features": kind, "tried": tried, "scale": round(s, 4), "fov_deg": cfg.fov_deg}
+    figs = {**res.figures, **extra, **subset_figs, "features": kind, "tried": tried, "scale": round(s, 4), "fov_deg": cfg.fov_deg}
     if not good:
         counts = ", ".join(f"{v['registered']} ({k} images)" for k, v in tried.items())
         g = guess(w, h, cfg.fov_deg, f"SfM registered {counts} of {len(frames)} frames (need {need})", idx)
