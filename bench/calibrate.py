@@ -55,7 +55,8 @@ def case(scene: str, seed: int, motion: str, size: tuple[int, int], args) -> dic
     return {"scene": scene, "seed": seed, "motion": motion, "size": f"{size[0]}x{size[1]}", "method": sc.method,
             "focal": sc.focal, "true": sim.camera.fx, "err_pct": err, "registered": len(sc.registered),
             "used": len(sc.frames_used), "residual": sc.residual_px, "k1": sc.radial[0] if sc.radial else 0.0,
-            "seconds": dt, "cpu_s": cpu, "reason": sc.reason, "estimator": f"{sc.method} ({sc.figures.get('features', '-')})",
+            "seconds": dt, "cpu_s": cpu,
+            "reason": sc.reason, "estimator": f"{sc.method} ({sc.figures.get('features', '-')})",
             "rise": sc.figures.get("focal_rise_pct", float("nan")), "weak": sc.weak_focal}
 
 
@@ -88,12 +89,14 @@ def main(argv=None) -> int:
         note = f" ({r['reason']})" if r["reason"] else ""
         print(f"| {scene} | {seed} | {motion} | {r['size']} | {r['estimator']}{note} | {r['focal']:.1f} | "
               f"{r['true']:.1f} | {r['err_pct']:+.2f} % | {r['registered']}/{r['used']} | {r['residual']:.2f} | "
-              f"{r['k1']:+.3f} | {r['rise']:.2f} %{' (weak)' if r['weak'] else ''} | {r['seconds']:.0f} | {r['cpu_s']:.0f} |", flush=True)
+              f"{r['k1']:+.3f} | {r['rise']:.2f} %{' (weak)' if r['weak'] else ''} | {r['seconds']:.0f} | "
+              f"{r['cpu_s']:.0f} |", flush=True)
     ok = [r for r in rows if r["method"] == "sfm"]
     errs = np.array([abs(r["err_pct"]) for r in rows])
     print(f"\n{len(ok)}/{len(rows)} self-calibrated (the rest fell back to the guess); |focal error| over all "
           f"cases: worst {errs.max():.2f} %, mean {errs.mean():.2f} %; within 2 %: {(errs <= 2).sum()}/{len(rows)}; "
-          f"seconds mean {np.mean([r['seconds'] for r in rows]):.0f}, CPU s mean {np.mean([r['cpu_s'] for r in rows]):.0f}")
+          f"seconds mean {np.mean([r['seconds'] for r in rows]):.0f}, "
+          f"CPU s mean {np.mean([r['cpu_s'] for r in rows]):.0f}")
     strong = [r for r in ok if not r["weak"]]
     if strong:
         e = np.array([abs(r["err_pct"]) for r in strong])

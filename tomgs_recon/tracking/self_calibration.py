@@ -1,10 +1,10 @@
 """Self-calibration of a monocular sequence: focal length and radial distortion from the frames.
 
-Incremental SfM (:func:`tomgs_recon.tracking.sfm.run_sfm`) on an evenly strided subset of the
-frames with the intrinsics refined in bundle adjustment: one focal length (square pixels), radial
-terms k1 (``SIMPLE_RADIAL``) or k1, k2 (``RADIAL``, default: thermal lenses often need k2; on the
-45-frame DUNR survey RADIAL gives 766.0 px against the 767.1 px of its Metashape calibration,
-SIMPLE_RADIAL 760.5 px), and the principal point held at the image centre (a single walk-through
+Incremental SfM (:func:`tomgs_recon.tracking.sfm.run_sfm`) on a subset of the frames with the
+intrinsics refined in bundle adjustment: one focal length (square pixels), radial terms k1
+(``SIMPLE_RADIAL``) or k1, k2 (``RADIAL``, default: thermal lenses often need k2; on the 45-frame
+DUNR survey RADIAL gives 766.0 px against the 767.1 px of its Metashape calibration, SIMPLE_RADIAL
+760.5 px), and the principal point held at the image centre (a single walk-through
 rarely constrains it). The start is a field-of-view guess; when SfM registers too few frames, the
 guess itself is returned, marked as such.
 
@@ -19,6 +19,13 @@ points; SfM then fell back to the guess on 4 of 18 walks and missed by up to 5 %
 every frame registered (one walk: +57 % on the normalised images, -0.1 % on CLAHE; another -4.9 %
 on CLAHE, -0.7 % normalised), so by default both run and the estimate with the lower reprojection
 error among those that registered enough frames is kept (the other is recorded).
+
+Subset: evenly strided by default. ``subset="rotation"`` instead takes half of it at the two ends
+of a pan proxy (:func:`pan_path`, the chained phase correlation of the frames' normalised images;
+correlation with the true yaw 0.92-0.997 on six simulated corridor walks) from ``pool_frames``
+evenly strided candidates (:func:`candidate_frames`), since focal length is observable from
+rotation only. It did not help there: neither it nor 80 frames raised the focal profile's rise,
+and the estimates moved as much between subsets as between reruns (bench/RESULTS.md).
 
 Radial terms map to OpenCV ``radtan`` (k1, k2, p1 = p2 = 0): COLMAP's RADIAL model is the same
 polynomial in normalised coordinates.
@@ -269,7 +276,8 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     kind, res, extra = min(good, key=lambda run: run[1].reproj_error) if good else \
         max(runs, key=lambda run: int(run[1].registered.sum()))
     reg = [idx[k] for k in np.flatnonzero(res.registered)]
-    figs = {**res.figures, **extra, **subset_figs, "features": kind, "tried": tried, "scale": round(s, 4), "fov_deg": cfg.fov_deg}
+    figs = {**res.figures, **extra, **subset_figs, "features": kind, "tried": tried, "scale": round(s, 4),
+            "fov_deg": cfg.fov_deg}
     if not good:
         counts = ", ".join(f"{v['registered']} ({k} images)" for k, v in tried.items())
         g = guess(w, h, cfg.fov_deg, f"SfM registered {counts} of {len(frames)} frames (need {need})", idx)
