@@ -59,7 +59,8 @@ class SelfCalibConfig:
     """the SfM subset: at most this many frames"""
     subset: str = "even"
     """even (evenly strided) | rotation (part of the subset at the extremes of the camera's panning, from
-    pool_frames candidates; on six simulated corridor walks not better: bench/RESULTS.md)"""
+    pool_frames candidates; simulated walks: corridor 5 of 12 runs within 2 % either way, room/office 3 of 4
+    against 4 of 4; bench/RESULTS.md)"""
     pool_frames: int = 120
     """rotation: the candidates, an evenly strided pool of at most this many frames"""
     extreme_share: float = 0.5
