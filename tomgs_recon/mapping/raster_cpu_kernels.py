@@ -164,6 +164,14 @@ def _row_range(prm, k, y0, y1):
     return max(y0, int(np.ceil(prm[k, 1] - hy))), min(y1, int(np.floor(prm[k, 1] + hy)))
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _tile_box(t, ntx, tile, width, height):
+    """Pixel box [x0, x1] x [y0, y1] (inclusive) of tile ``t`` in a row-major grid ``ntx`` wide."""
+    x0 = (t % ntx) * tile
+    y0 = (t // ntx) * tile
+    return x0, y0, min(x0 + tile, width) - 1, min(y0 + tile, height) - 1
+
+
 @njit(parallel=True, cache=True, error_model="numpy", fastmath=FAST)
 def forward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max, alpha_min, t_min,
                   out_c, out_d, out_t, out_end):
@@ -177,10 +185,7 @@ def forward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max,
     """
     for i in prange(tile_order.shape[0]):
         t = tile_order[i]
-        x0 = (t % ntx) * tile
-        y0 = (t // ntx) * tile
-        x1 = min(x0 + tile, width) - 1
-        y1 = min(y0 + tile, height) - 1
+        x0, y0, x1, y1 = _tile_box(t, ntx, tile, width, height)
         s = offsets[t]
         e = offsets[t + 1]
         T = np.ones(tile * tile)
@@ -247,10 +252,7 @@ def backward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max
     """
     for i in prange(tile_order.shape[0]):
         t = tile_order[i]
-        x0 = (t % ntx) * tile
-        y0 = (t // ntx) * tile
-        x1 = min(x0 + tile, width) - 1
-        y1 = min(y0 + tile, height) - 1
+        x0, y0, x1, y1 = _tile_box(t, ntx, tile, width, height)
         s = offsets[t]
         e = offsets[t + 1]
         nn = tile * tile
