@@ -1,5 +1,6 @@
 """Projective Jacobians vs finite differences; dense BA (eq. 2) recovers poses and depths of a
 synthetic scene from exact-but-noisy correspondences; motion-only BA recovers a frame pose."""
+import numpy as np
 import torch
 
 from tomgs_recon.geometry.lie import se3_exp
@@ -126,3 +127,28 @@ def test_student_t_weights_reject_cells_that_move_on_their_own():
     err_t, t = run(5.0)
     assert err_t < 0.3 * err_huber, (err_t, err_huber)             # 0.054 vs 0.53 when written
     assert t[:, block].mean() < 0.4 and t[:, ~block].mean() > 0.9, (t[:, block].mean(), t[:, ~block].mean())
+
+
+def test_block_sparse_system_equals_the_dense_one_on_a_band_graph():
+    """Nine keyframes joined to their two neighbours each side: the reduced system has blocks only
+    within four poses of each other, the block-sparse assembly keeps just those and gives the dense
+    solve's poses and disparities."""
+    from tomgs_recon.tracking.ba import block_pattern
+    torch.manual_seed(3)
+    poses, disps, ii, jj = _scene(K=9)
+    target, _ = projective_transform(poses, disps, INTR, ii, jj)
+    target = target + 0.02 * torch.randn_like(target)
+    weight = torch.ones_like(target)
+    p0 = poses.clone()
+    p0[1:] = se3_exp(0.02 * torch.randn(8, 6, dtype=torch.float64)) @ poses[1:]
+    d0 = disps * (1 + 0.1 * torch.randn_like(disps)).clamp(0.7, 1.3)
+    o = dict(ba_iters=6, lm=1e-4, ep=1e-3, robust_delta=None)
+    dense = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=1, t1=9, opts=BAOptions(**o), eta=1e-6)
+    sparse = dense_ba(p0, d0, INTR, target, weight, ii, jj, t0=1, t1=9,
+                      opts=BAOptions(**o, sparse_threshold=0), eta=1e-6)
+    assert dense[2].solved and sparse[2].solved and dense[2].rms_after < dense[2].rms_before
+    assert torch.allclose(dense[0], sparse[0], atol=1e-9) and torch.allclose(dense[1], sparse[1], atol=1e-9)
+    order = torch.argsort(ii, stable=True)
+    slot, blocks = block_pattern(ii[order].numpy(), jj[order].numpy(), 1, 8)
+    assert len(blocks) < 8 * 8 and np.all(np.abs(blocks[:, 0] - blocks[:, 1]) <= 4)
+    assert (slot >= 0).sum() == len(blocks) and slot[0, 7] == -1

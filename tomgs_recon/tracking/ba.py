@@ -4,7 +4,8 @@
 
 solved by damped Gauss-Newton (DROID-SLAM's ``ba`` kernel, docs/odometry.md §2.4): 6x6 pose blocks per
 edge, a diagonal disparity block per pixel, the Schur complement ``S = H - E C^-1 E^T`` solved
-in float64 (dense Cholesky, or scipy's sparse LU for large graphs), pose damping
+in float64 (dense Cholesky; for large graphs assembled from its non-zero 6x6 blocks only, see
+:func:`block_pattern`, and solved by scipy's sparse LU), pose damping
 ``diag += ep + lm * diag``, disparity damping ``C += eta``, left retraction ``G <- exp(dx) G``.
 Only poses with index in ``[t0, t1)`` move; every source frame's disparity is updated.
 The per-pixel work (reprojection, Jacobians, normal-equation terms) and the Schur reduction run in
@@ -40,7 +41,7 @@ class BAOptions:
     robust_delta: float | None = 1.0
     """Huber threshold in grid px on the reprojection residual"""
     sparse_threshold: int = 150
-    """above this many free poses solve the reduced system sparse"""
+    """above this many free poses the reduced system is assembled from its non-zero blocks and solved sparse"""
     outlier_dof: float = 5.0
     """before each graph update, cells are down-weighted by a Student-t weight of their rigid reprojection
     residual with this many degrees of freedom and a per-edge scale (student_t_weights; DVO's 5); 0 = off
@@ -84,20 +85,48 @@ def student_t_weights(r: torch.Tensor, w: torch.Tensor, dof: float, min_scale: f
     return dof / (dof + r2 / s2[:, None, None])
 
 
-def _solve_pose_system(S: torch.Tensor, g: torch.Tensor, sparse_threshold: int) -> torch.Tensor | None:
-    """Solve S dx = g in float64; dense Cholesky or scipy sparse LU; None on failure."""
-    n = S.shape[0]
-    if n // 6 > sparse_threshold:
-        import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
-        A = sp.csc_matrix(S.numpy())
-        try:
-            x = spla.spsolve(A, g.numpy())
-        except Exception:  # pragma: no cover - singular
-            return None
-        if not np.all(np.isfinite(x)):
-            return None
-        return torch.from_numpy(np.asarray(x, dtype=np.float64))
+def block_pattern(ii: np.ndarray, jj: np.ndarray, t0: int, P: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pose blocks of the reduced system that can be non-zero: every ordered pair of free poses
+    (index - t0 in [0, P)) that share a source frame (the source and the targets of its edges, as
+    the Schur complement over the source's disparities couples them all). ``ii`` sorted. Returns
+    ``slot`` (P, P) int64 (block index, -1 where the block is always zero) and ``blocks`` (B, 2)
+    (row pose, column pose) in row-major order."""
+    codes = []
+    bounds = np.flatnonzero(np.r_[True, ii[1:] != ii[:-1], True])
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        m = np.unique(np.r_[ii[a] - t0, jj[a:b] - t0])
+        m = m[(m >= 0) & (m < P)]
+        if m.size:
+            codes.append((m[:, None] * P + m[None, :]).ravel())
+    codes = np.unique(np.concatenate(codes)) if codes else np.zeros(0, np.int64)
+    slot = np.full(P * P, -1, np.int64)
+    slot[codes] = np.arange(codes.size)
+    return slot.reshape(P, P), np.stack([codes // P, codes % P], axis=1)
+
+
+def _solve_block_sparse(Hb: np.ndarray, blocks: np.ndarray, P: int, g: np.ndarray, ep: float,
+                        lm: float) -> torch.Tensor | None:
+    """The damped reduced system from its non-zero 6x6 blocks, symmetrised as the dense path
+    does, solved by scipy's sparse LU; None on failure."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    r6 = np.arange(6)
+    rows = np.broadcast_to(blocks[:, 0, None, None] * 6 + r6[None, :, None], Hb.shape).ravel()
+    cols = np.broadcast_to(blocks[:, 1, None, None] * 6 + r6[None, None, :], Hb.shape).ravel()
+    A = sp.coo_matrix((Hb.ravel(), (rows, cols)), shape=(6 * P, 6 * P)).tocsc()
+    A = 0.5 * (A + A.T)
+    A = (A + sp.diags(ep + lm * A.diagonal())).tocsc()
+    try:
+        x = spla.spsolve(A, g)
+    except Exception:  # pragma: no cover - singular
+        return None
+    if not np.all(np.isfinite(x)):
+        return None
+    return torch.from_numpy(np.asarray(x, dtype=np.float64))
+
+
+def _solve_pose_system(S: torch.Tensor, g: torch.Tensor) -> torch.Tensor | None:
+    """Solve S dx = g in float64 by dense Cholesky; None on failure."""
     L, info = torch.linalg.cholesky_ex(S)
     if int(info) != 0:
         return None
@@ -162,6 +191,15 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
     rms0 = rms1 = float("inf")
     vfrac = 0.0
     solved = True
+    # large graphs keep only the pose blocks that can be non-zero: the dense (6P)^2 system is
+    # ~350 MB per copy at 1100 keyframes, while each pose couples to a few dozen others
+    sparse = P > opts.sparse_threshold
+    if sparse:
+        slot, blocks = block_pattern(ii_np, jj_np, int(t0), P)
+    else:
+        slot, blocks = np.arange(P * P, dtype=np.int64).reshape(P, P), None
+    n_blocks = P * P if blocks is None else len(blocks)
+    slot_t = torch.from_numpy(slot)
     for it in range(iters + 1):
         Tji = relative_poses(poses, ii, jj)
         jac = it < iters
@@ -177,7 +215,8 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
             break
         C = torch.zeros(K, N, dtype=torch.float64).index_add_(0, ii, Cz)
         gz = torch.zeros(K, N, dtype=torch.float64).index_add_(0, ii, gzz)
-        H4 = torch.zeros(P, P, 6, 6, dtype=torch.float64)
+        Hb = torch.zeros(n_blocks, 6, 6, dtype=torch.float64)
+        H4 = None if sparse else Hb.view(P, P, 6, 6)
         g4 = torch.zeros(P, 6, dtype=torch.float64)
         if any_i or any_j:
             # closed form via J_i = -J_j Ad(T_ji): only the 6-wide J_j moments per pixel
@@ -186,10 +225,14 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
             Hij = -torch.bmm(AdT, Hjj)                        # J_i^T W J_j
             Hii = -torch.bmm(Hij, Ad)
             gi = -torch.bmm(AdT, gj[..., None])[..., 0]
-            for p1, p2, m, Hb in ((pi, pi, mi, Hii), (pi, pj, mi & mj, Hij),
+            for p1, p2, m, B in ((pi, pi, mi, Hii), (pi, pj, mi & mj, Hij),
                                   (pj, pi, mj & mi, Hij.transpose(1, 2)), (pj, pj, mj, Hjj)):
-                if bool(m.any()):
-                    H4.index_put_((p1[m], p2[m]), Hb[m], accumulate=True)
+                if not bool(m.any()):
+                    continue
+                if sparse:
+                    Hb.index_add_(0, slot_t[p1[m], p2[m]], B[m])
+                else:
+                    H4.index_put_((p1[m], p2[m]), B[m], accumulate=True)
             if any_i:
                 g4.index_put_((pi[mi],), gi[mi], accumulate=True)
             if any_j:
@@ -203,14 +246,17 @@ def dense_ba(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, targe
         if any_i or any_j:
             schur_reduce(Bj_n, np.ascontiguousarray(Ad.numpy()), ii_np, jj_np, int(t0), P,
                          np.ascontiguousarray(invC.numpy()), np.ascontiguousarray(q.numpy()),
-                         H4.numpy(), g4.numpy(), Bs)
+                         slot, Hb.numpy(), g4.numpy(), Bs)
         dx = torch.zeros(P, 6, dtype=torch.float64)
         if P > 0:
-            S = H4.permute(0, 2, 1, 3).reshape(6 * P, 6 * P)
-            S = 0.5 * (S + S.T)
-            d = torch.diagonal(S)
-            S = S + torch.diag(ep + lm * d)
-            sol = _solve_pose_system(S, g4.reshape(-1), opts.sparse_threshold)
+            if sparse:
+                sol = _solve_block_sparse(Hb.numpy(), blocks, P, g4.reshape(-1).numpy(), ep, lm)
+            else:
+                S = H4.permute(0, 2, 1, 3).reshape(6 * P, 6 * P)
+                S = 0.5 * (S + S.T)
+                d = torch.diagonal(S)
+                S = S + torch.diag(ep + lm * d)
+                sol = _solve_pose_system(S, g4.reshape(-1))
             if sol is None:
                 solved = False
             else:

@@ -127,8 +127,12 @@ def edge_terms(T, disps, ii, order, xn, yn, target, weight, intr, weight_scale, 
 
 
 @njit(cache=True, fastmath={"reassoc", "contract"})
-def schur_reduce(Bj, Ad, ii, jj, t0, P, invC, q, H4, g4, Bs):
-    """Subtract E C^-1 E^T from H4 (P, P, 6, 6) and E C^-1 g_z from g4 (P, 6), in place.
+def schur_reduce(Bj, Ad, ii, jj, t0, P, invC, q, slot, Hb, g4, Bs):
+    """Subtract E C^-1 E^T from the pose blocks Hb and E C^-1 g_z from g4 (P, 6), in place.
+
+    Block (p, q) of the reduced system is ``Hb[slot[p, q]]`` (6, 6): ``slot`` (P, P) is
+    ``arange(P * P)`` for a dense (P * P, 6, 6) array, or the index into a compact list of the
+    blocks that can be non-zero (every pair of free poses sharing a source frame).
 
     Edges are sorted by source ``ii``. Per source frame f the pose terms are the sum over its
     edges of ``B_i = -B_j Ad(T_ji)`` (when f's pose is free; stored in Bs[f] for the back
@@ -191,9 +195,9 @@ def schur_reduce(Bj, Ad, ii, jj, t0, P, invC, q, H4, g4, Bs):
                 for n in range(N):
                     s += Gs[a, n] * G[b, n]
                 tb, rb = b // 6, b % 6
-                H4[pos[ta], pos[tb], ra, rb] -= s
+                Hb[slot[pos[ta], pos[tb]], ra, rb] -= s
                 if b != a:
-                    H4[pos[tb], pos[ta], rb, ra] -= s
+                    Hb[slot[pos[tb], pos[ta]], rb, ra] -= s
         e0 = e1
 
 
