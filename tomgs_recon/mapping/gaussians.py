@@ -197,3 +197,18 @@ def spawn_from_depth(image: np.ndarray, depth: np.ndarray, valid: np.ndarray, T_
     s = np.maximum(s, 0.5 * footprint)
     g = np.asarray(image, np.float64)[vv, uu]
     return GaussianModel.from_points(pw, g, s, opacity=opacity, kf_id=kf_id)
+
+
+def activated_arrays(d: dict, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Render-ready float32 tensors (``means``, unit ``quats``, ``scales``, ``opacities``, ``gray`` in
+    [0, 1]) from PLY-layout arrays (:meth:`GaussianModel.to_ply_arrays` or ``read_splat_ply`` keys).
+    The arrays are copied, so read-only inputs (memory-mapped, shared between processes) are fine."""
+    t = lambda a: torch.from_numpy(np.array(a, np.float32)).to(device)  # noqa: E731
+    q = t(d["quats_wxyz"] if "quats_wxyz" in d else d["quats"])
+    return {
+        "means": t(d["means"]),
+        "quats": q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12),
+        "scales": torch.exp(t(d["log_scales"])),
+        "opacities": torch.sigmoid(t(d["opacity_logits"]).reshape(-1)),
+        "gray": t(d["gray"]).reshape(-1).clamp(0, 1),
+    }

@@ -46,6 +46,7 @@ import scipy.sparse as sp
 import torch
 
 from tomgs_recon.geometry.camera import PinholeCamera
+from tomgs_recon.mapping.gaussians import activated_arrays
 from tomgs_recon.mapping.raster import rasterize
 
 
@@ -91,16 +92,13 @@ def render_gray(arrays: dict, T_cw: np.ndarray, cam: PinholeCamera, backend: str
                 ) -> tuple[np.ndarray, np.ndarray]:
     """(gray [V,H,W], alpha [V,H,W]) float32 of PLY arrays (``GaussianModel.to_ply_arrays`` names)
     rendered alone, without appearance terms, at the poses ``T_cw`` [V,4,4]."""
-    t = lambda a: torch.from_numpy(np.array(a, np.float32))  # noqa: E731  (a copy: Ray's arrays are read-only)
-    q = t(arrays["quats_wxyz"])
-    means, quats = t(arrays["means"]), q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    scales, opac = torch.exp(t(arrays["log_scales"])), torch.sigmoid(t(arrays["opacity_logits"]).reshape(-1))
-    gray = t(arrays["gray"]).reshape(-1).clamp(0, 1)
-    K = t(cam.K)
+    splats = activated_arrays(arrays)
+    K = torch.from_numpy(np.asarray(cam.K, np.float32))
     gs, als = [], []
     with torch.no_grad():
         for T in np.asarray(T_cw):
-            out = rasterize(means, quats, scales, opac, gray, t(T), K, cam.width, cam.height, backend=backend)
+            out = rasterize(splats["means"], splats["quats"], splats["scales"], splats["opacities"], splats["gray"],
+                            torch.from_numpy(np.asarray(T, np.float32)), K, cam.width, cam.height, backend=backend)
             gs.append(out.gray.cpu().numpy())
             als.append(out.alpha.cpu().numpy())
     shape = (0, cam.height, cam.width)

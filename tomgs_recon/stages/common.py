@@ -12,23 +12,14 @@ from tomgs_formats.splat_ply import read_splat_ply
 from tomgs_formats.workspace import Workspace
 from tomgs_recon.errors import MissingArtifactError
 from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mapping.gaussians import activated_arrays
 
 
 def load_splats(ws: Workspace, device: str = "cpu") -> dict[str, torch.Tensor]:
     """Activated Gaussian parameters from ``WS/map/splats.ply`` as float32 tensors."""
     if not ws.splats_ply.exists():
         raise MissingArtifactError(f"{ws.splats_ply}: missing (run `tomgs map` first)")
-    d = read_splat_ply(ws.splats_ply)
-    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)  # noqa: E731
-    q = t(d["quats"])
-    return {
-        "means": t(d["means"]),
-        "quats": q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12),
-        "scales": torch.exp(t(d["log_scales"])),
-        "opacities": torch.sigmoid(t(d["opacity_logits"])),
-        "gray": t(d["gray"]).clamp(0, 1),
-    }
-
+    return activated_arrays(read_splat_ply(ws.splats_ply), device)
 
 HELDOUT_EVERY = 5  # held-out protocol (MonoGS eval): every 5th frame is a test view, never a mapping view
 
