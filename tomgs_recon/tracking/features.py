@@ -38,6 +38,9 @@ class FeatureConfig:
     """orb | sift (OpenCV); orb: ~4 ms per 160x128 frame"""
     n_features: int = 1000
     """ORB/SIFT keypoints per frame"""
+    min_side: int = 128
+    """px: smaller images are upsampled to this shorter side before detection (ORB's 31-px patch and border
+    leave no room in an 80x60 frame); keypoints are mapped back to the working size"""
     ratio: float = 0.9
     """ratio test on the two nearest descriptors (0.8: 20 matches across 0.4 m and 10 degrees at 160x128,
     0.9: 80; RANSAC removes the rest)"""
@@ -86,9 +89,18 @@ def detect(image: np.ndarray, cfg: FeatureConfig, mask: np.ndarray | None = None
         det, norm = cv2.SIFT.create(nfeatures=cfg.n_features), cv2.NORM_L2
     else:
         raise ValueError(f"unknown feature detector {cfg.detector!r} (orb or sift)")
+    img = np.ascontiguousarray(image, np.uint8)
     m = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8) * 255
-    kps, desc = det.detectAndCompute(np.ascontiguousarray(image, np.uint8), m)
+    h, w = img.shape[:2]
+    s = cfg.min_side / min(h, w) if cfg.min_side > 0 else 1.0
+    if s > 1.0:
+        size = (round(w * s), round(h * s))
+        img = cv2.resize(img, size, interpolation=cv2.INTER_LINEAR)
+        m = None if m is None else cv2.resize(m, size, interpolation=cv2.INTER_NEAREST)
+    kps, desc = det.detectAndCompute(img, m)
     pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    if s > 1.0:   # pixel centres at integers on both grids: x = (x_up + 0.5) w / w_up - 0.5
+        pts = (pts + 0.5) * np.array([w / img.shape[1], h / img.shape[0]], np.float32) - 0.5
     return Features(pts, desc, norm)
 
 
