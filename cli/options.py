@@ -9,7 +9,7 @@ from tomgs_recon.stages.ingest import IngestConfig as _I
 CALIB = typer.Option(None, "--calib", help="calibration YAML (plain, Kalibr camchain, ROS camera_info); "
                                            "default: one found in INPUT")
 TOPIC = typer.Option(None, "--topic", help="bag image topic")
-RESIZE = typer.Option(_I.resize, "--resize", help="working resolution WxH, or 'native'")
+RESIZE = typer.Option(_I.resize, "--resize", help="working resolution: auto (320x256, or the largest size within it of the input's aspect ratio) | WxH | native")
 FPS = typer.Option(None, "--fps", help="frame rate when the input carries no timestamps (default: a nominal "
                                        "30 Hz, with a warning)")
 FRAMES = typer.Option(None, "--frames", help="A:B: only input frames A (inclusive) to B (exclusive); either side "

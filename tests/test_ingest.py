@@ -336,3 +336,14 @@ def test_rerun_with_the_input_spelt_relative_or_absolute_is_up_to_date(tmp_path,
     assert res.exit_code == 0 and "skipped" in res.output, res.output
     man = json.loads((tmp_path / "ws" / "manifest.json").read_text())["stages"]["ingest"]
     assert man["params"]["input"] == str((tmp_path / "seq").resolve())
+
+
+@pytest.mark.parametrize("native,expect", [((640, 512), (320, 256)), ((640, 480), (320, 240)),
+                                           ((160, 120), (320, 240)), ((80, 60), (320, 240)),
+                                           ((1920, 1080), (320, 180)), ((382, 288), (320, 241))])
+def test_auto_working_size_keeps_the_aspect_ratio(native, expect):
+    from tomgs_recon.stages.ingest import parse_resize
+    w, h = parse_resize("auto", native)
+    assert (w, h) == expect
+    assert abs(w / h - native[0] / native[1]) < 0.01 * native[0] / native[1]
+    assert parse_resize("native", native) == native and parse_resize("200x100", native) == (200, 100)

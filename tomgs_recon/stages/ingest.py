@@ -52,8 +52,9 @@ class IngestConfig:
     """calibration file; default: one found in INPUT (calib.yaml, ...)"""
     topic: str | None = None
     """bag image topic; default: RRXIO thermal topic or the only image topic"""
-    resize: str = "320x256"
-    """working resolution WxH (the paper's 320x256); 'native' keeps the input size"""
+    resize: str = "auto"
+    """working resolution: auto (the paper's 320x256, or the largest size within it of the input's aspect
+    ratio) | WxH | native"""
     mask: str | None = None
     """static mask image of the input size (0 = ignore)"""
     fps: float | None = None
@@ -81,18 +82,28 @@ class IngestConfig:
         checks.within("fov_deg", self.fov_deg, 1.0, 179.0)
 
 
+AUTO_SIZE = (320, 256)   # the paper's working resolution (TOM-GS, 640x512 inputs halved)
+
+
 def parse_resize(spec: str | None, native: tuple[int, int]) -> tuple[int, int]:
-    """(W, H) from ``"WxH"``; ``native``/``none``/``0`` keep the input size."""
+    """(W, H) from ``"WxH"``; ``native``/``none``/``0`` keep the input size; ``auto`` scales the input to
+    the largest size within :data:`AUTO_SIZE` of its aspect ratio (640x512 -> 320x256, 640x480 and 160x120
+    -> 320x240, 1920x1080 -> 320x180). Smaller sensors are enlarged too: the tracker's 1/8 grid then has
+    enough cells (a 160x120 walk tracked at 320x240 gives about a third of the ATE of 160x120 native;
+    bench/RESULTS.md "Small sensors")."""
     s = (spec or "").strip().lower()
     if s in ("", "native", "none", "0", "orig", "original"):
         return native
+    if s == "auto":
+        f = min(AUTO_SIZE[0] / native[0], AUTO_SIZE[1] / native[1])
+        return max(1, min(AUTO_SIZE[0], round(native[0] * f))), max(1, min(AUTO_SIZE[1], round(native[1] * f)))
     parts = s.replace("*", "x").split("x")
     try:
         w, h = int(parts[0]), int(parts[1])
         if len(parts) != 2 or w <= 0 or h <= 0:
             raise ValueError
     except (ValueError, IndexError):
-        raise InputError(f"--resize: expected WxH such as 320x256, got {spec!r}") from None
+        raise InputError(f"--resize: expected auto, native or WxH such as 320x256, got {spec!r}") from None
     return w, h
 
 
