@@ -340,10 +340,11 @@ def test_rerun_with_the_input_spelt_relative_or_absolute_is_up_to_date(tmp_path,
 
 @pytest.mark.parametrize("native,expect", [((640, 512), (320, 256)), ((640, 480), (320, 240)),
                                            ((160, 120), (320, 240)), ((80, 60), (320, 240)),
-                                           ((1920, 1080), (320, 180)), ((382, 288), (320, 241))])
+                                           ((1920, 1080), (320, 176)), ((382, 288), (320, 240))])
 def test_auto_working_size_keeps_the_aspect_ratio(native, expect):
     from tomgs_recon.stages.ingest import parse_resize
     w, h = parse_resize("auto", native)
     assert (w, h) == expect
-    assert abs(w / h - native[0] / native[1]) < 0.01 * native[0] / native[1]
+    assert w % 8 == 0 and h % 8 == 0
+    assert abs(w / h - native[0] / native[1]) < 0.03 * native[0] / native[1]
     assert parse_resize("native", native) == native and parse_resize("200x100", native) == (200, 100)

@@ -87,16 +87,16 @@ AUTO_SIZE = (320, 256)   # the paper's working resolution (TOM-GS, 640x512 input
 
 def parse_resize(spec: str | None, native: tuple[int, int]) -> tuple[int, int]:
     """(W, H) from ``"WxH"``; ``native``/``none``/``0`` keep the input size; ``auto`` scales the input to
-    the largest size within :data:`AUTO_SIZE` of its aspect ratio (640x512 -> 320x256, 640x480 and 160x120
-    -> 320x240, 1920x1080 -> 320x180). Smaller sensors are enlarged too: the tracker's 1/8 grid then has
-    enough cells (a 160x120 walk tracked at 320x240 gives about a third of the ATE of 160x120 native;
-    bench/RESULTS.md "Small sensors")."""
+    the largest size within :data:`AUTO_SIZE` of its aspect ratio, in multiples of 8 (the tracker's grid
+    cell): 640x512 -> 320x256, 640x480 and 160x120 -> 320x240, 1920x1080 -> 320x176. Smaller sensors are
+    enlarged too: the tracker's 1/8 grid then has enough cells (a 160x120 walk tracked at 320x240 gives
+    about a third of the ATE of 160x120 native; bench/RESULTS.md "Small sensors")."""
     s = (spec or "").strip().lower()
     if s in ("", "native", "none", "0", "orig", "original"):
         return native
     if s == "auto":
         f = min(AUTO_SIZE[0] / native[0], AUTO_SIZE[1] / native[1])
-        return max(1, min(AUTO_SIZE[0], round(native[0] * f))), max(1, min(AUTO_SIZE[1], round(native[1] * f)))
+        return tuple(max(8, min(a, 8 * round(n * f / 8))) for n, a in zip(native, AUTO_SIZE))
     parts = s.replace("*", "x").split("x")
     try:
         w, h = int(parts[0]), int(parts[1])
@@ -239,7 +239,8 @@ def ingest(ws: Workspace, cfg: IngestConfig, seq, calib_path: Path | None, cal: 
               f"frame by the camera's AGC, not raw sensor counts); accepted as is, 14/16-bit raw is better", notes)
     und = build_undistorter(cal)
     work_size = parse_resize(cfg.resize, (cal.width, cal.height))
-    if abs(work_size[0] / work_size[1] - cal.width / cal.height) > 0.01 * cal.width / cal.height:
+    tol = 0.03 if (cfg.resize or "").strip().lower() == "auto" else 0.01   # auto rounds to multiples of 8
+    if abs(work_size[0] / work_size[1] - cal.width / cal.height) > tol * cal.width / cal.height:
         _warn(f"--resize {work_size[0]}x{work_size[1]} changes the aspect ratio of the "
               f"{cal.width}x{cal.height} input (fx and fy scale differently)", notes)
     cam = und.camera.resized(*work_size)
