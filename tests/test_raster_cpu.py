@@ -127,3 +127,67 @@ def test_exp_neg_matches_exp_on_the_compositing_range():
 
     s = np.linspace(0.0, 5.6, 200_001)
     assert np.max(np.abs(ev(s) / np.exp(-s) - 1.0)) < 1e-12
+
+
+def test_stable_depth_order_equals_a_stable_argsort_with_ties():
+    from tomgs_recon.mapping import raster_cpu_kernels as kern
+    rng = np.random.default_rng(0)
+    z = rng.integers(0, 40, 3000).astype(np.float64) * 0.25 + 2.0     # many equal depths
+    vis = np.flatnonzero(rng.random(3000) < 0.8)
+    got = kern.stable_depth_order(vis, z)
+    assert np.array_equal(got, vis[np.argsort(z[vis], kind="stable")])
+    assert not np.array_equal(vis[np.argsort(z[vis])], got)   # the quicksort alone is not stable
+
+
+def _composite_with_extents(scene, w, h, opacity_aware):
+    """Forward + backward kernels on tile lists binned by opacity-aware or radius-box extents."""
+    from tomgs_recon.mapping import raster_cpu_kernels as kern
+    from tomgs_recon.mapping.raster import RasterConfig, tile_grid
+    from tomgs_recon.mapping.raster_cpu_project import project_gaussians_cpu
+    cfg = RasterConfig()
+    p = project_gaussians_cpu(*scene[:3], scene[5], scene[6], w, h, cfg)
+    m2, con, z = (x.detach().double().numpy() for x in (p.means2d, p.conics, p.depths))
+    rxy = p.radius_xy.numpy()
+    P, ext = kern.pack_gaussians(m2, con, scene[3].double().numpy(), scene[4].double().numpy(), z,
+                                 rxy, cfg.alpha_min)
+    if not opacity_aware:
+        ext = np.where(rxy > 0, rxy, -1).astype(np.float64)
+    ntx, nty = tile_grid(w, h, cfg.tile_size)
+    order = kern.stable_depth_order(np.flatnonzero(p.valid.numpy()), z)
+    offsets, entries = kern.bin_gaussians(m2[:, 0], m2[:, 1], ext[:, 0], ext[:, 1], order,
+                                          cfg.tile_size, ntx, nty)
+    prm = kern.gather_entries(entries, P)
+    outs = [np.empty((h, w)) for _ in range(3)] + [np.empty((h, w), np.int64)]
+    tiles = np.arange(ntx * nty, dtype=np.int64)
+    kern.forward_tiles(offsets, prm, w, h, cfg.tile_size, ntx, tiles, cfg.alpha_max, cfg.alpha_min,
+                       cfg.t_min, *outs)
+    rng = np.random.default_rng(1)
+    g = np.empty((entries.shape[0], 10))
+    kern.backward_tiles(offsets, prm, w, h, cfg.tile_size, ntx, tiles, cfg.alpha_max, cfg.alpha_min,
+                        outs[2], outs[3], *(rng.standard_normal((h, w)) for _ in range(3)), g)
+    return outs[:3], kern.reduce_entries(entries, g, P.shape[0]), entries.shape[0]
+
+
+def test_opacity_aware_tiles_give_the_radius_box_image_from_shorter_lists():
+    """Binning by the ellipse alpha >= 1/255 instead of the 3.33-sigma radius only drops entries
+    that composite nowhere: images and per-Gaussian gradients are bit-identical."""
+    scene = random_scene(3000, 96, 80, seed=5, dtype=torch.float64, px_sigma=(0.5, 6.0),
+                         opacity_range=(0.002, 0.99))
+    img_r, grad_r, n_r = _composite_with_extents(scene, 96, 80, opacity_aware=False)
+    img_o, grad_o, n_o = _composite_with_extents(scene, 96, 80, opacity_aware=True)
+    assert n_o < 0.9 * n_r
+    for a, b in zip(img_r, img_o):
+        assert np.array_equal(a, b)
+    assert np.array_equal(grad_r, grad_o) and np.abs(grad_r).max() > 0
+
+
+def test_gaussians_below_alpha_min_get_zero_gradient():
+    """o < 1/255 never composites: its gradients are exactly zero (and finite) in both backends."""
+    scene = list(random_scene(200, 40, 32, seed=6, dtype=torch.float64, px_sigma=(1.0, 3.0)))
+    scene[3] = scene[3].clone()
+    scene[3][::3] = 0.002
+    for backend in ("torch", "cpu"):
+        _, grads, _ = _run(backend, scene, 40, 32, 0.2)
+        for gr in grads:
+            assert torch.isfinite(gr).all()
+            assert torch.all(gr[::3] == 0)

@@ -4,7 +4,8 @@ The EWA projection (means2d, conics, depths) is a numba kernel with a hand-writt
 vector-Jacobian product (:mod:`.raster_cpu_project`, checked against the torch autograd projection
 of the reference backend). The per-pixel compositing -- the hot part -- is
 :class:`CompositeCPU`, a ``torch.autograd.Function`` whose forward bins the visible Gaussians into
-16x16 tiles by a counting sort over their global depth order and composites each tile front to back
+16x16 tiles (opacity-aware footprints, as gsplat: only where alpha can reach 1/255) by a counting
+sort over their global depth order and composites each tile front to back
 (early termination at T <= 1e-4), and whose backward walks every pixel's list back to front,
 reconstructing the transmittance (3DGS), in numba kernels parallel over tiles
 (:mod:`.raster_cpu_kernels`). The AbsGS |per-pixel gradient| sums come out of the same backward.
@@ -37,15 +38,13 @@ class CompositeCPU(torch.autograd.Function):
         n = means2d.shape[0]
         ts = cfg.tile_size
         ntx, nty = tile_grid(width, height, ts)
-        m2 = _np64(means2d)
-        con = _np64(conics)
         z = _np64(depths)
-        vis = np.flatnonzero(valid.cpu().numpy())
-        order = vis[np.argsort(z[vis], kind="stable")].astype(np.int64)
-        r = radius_xy.cpu().numpy().astype(np.float64)
-        offsets, entries = kern.bin_gaussians(m2[:, 0], m2[:, 1], r[:, 0], r[:, 1], order, ts, ntx, nty)
-        prm = kern.gather_entries(entries, m2[:, 0], m2[:, 1], con[:, 0], con[:, 1], con[:, 2],
-                                  _np64(opacities), _np64(colors), z, cfg.alpha_min)
+        m2 = _np64(means2d)
+        P, ext = kern.pack_gaussians(m2, _np64(conics), _np64(opacities), _np64(colors), z,
+                                     radius_xy.cpu().numpy(), cfg.alpha_min)
+        order = kern.stable_depth_order(np.flatnonzero(valid.cpu().numpy()), z)
+        offsets, entries = kern.bin_gaussians(m2[:, 0], m2[:, 1], ext[:, 0], ext[:, 1], order, ts, ntx, nty)
+        prm = kern.gather_entries(entries, P)
         out_c = np.empty((height, width))
         out_d = np.empty((height, width))
         out_t = np.empty((height, width))

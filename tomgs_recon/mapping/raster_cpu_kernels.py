@@ -55,23 +55,62 @@ def _prefer_workqueue() -> None:
 _prefer_workqueue()
 
 
-@njit(cache=True)
-def bin_gaussians(mx, my, rx, ry, order, tile, ntx, nty):
+MARGIN = 1e-6   # px; widens the analytic footprint so the exact per-pixel test decides
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def pack_gaussians(m2, con, op, col, dep, rxy, alpha_min):
+    """Per-Gaussian parameter rows [n, 9] (u, v, conic a, b, c, opacity, colour, depth, L) and
+    footprint half-extents [n, 2] (x, y; -1 = no footprint).
+
+    ``L = ln(o / alpha_min)``: ``alpha >= alpha_min`` requires ``sigma <= L`` (-1 when o < alpha_min:
+    the Gaussian can never contribute). Opacity-aware extents (as gsplat): that ellipse's
+    half-widths are ``sqrt(2 L Sigma_xx)`` and ``sqrt(2 L Sigma_yy)`` (``Sigma`` = inverse conic),
+    widened by MARGIN and capped by the projection radius ``rxy`` (0 = culled).
+    """
+    n = m2.shape[0]
+    out = np.empty((n, 9))
+    ext = np.empty((n, 2))
+    for g in prange(n):
+        a, b, c = con[g, 0], con[g, 1], con[g, 2]
+        L = np.log(op[g] / alpha_min) if op[g] >= alpha_min else -1.0
+        out[g, 0], out[g, 1] = m2[g, 0], m2[g, 1]
+        out[g, 2], out[g, 3], out[g, 4] = a, b, c
+        out[g, 5], out[g, 6], out[g, 7], out[g, 8] = op[g], col[g], dep[g], L
+        if L < 0.0 or rxy[g, 0] <= 0:
+            ext[g, 0] = ext[g, 1] = -1.0
+        else:
+            q = 2.0 * L / (a * c - b * b)
+            ext[g, 0] = min(np.sqrt(q * c) + MARGIN, rxy[g, 0])
+            ext[g, 1] = min(np.sqrt(q * a) + MARGIN, rxy[g, 1])
+    return out, ext
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _tile_span(lo, hi, tile, nt):
+    """Tiles [t0, t1] (clipped to [0, nt-1]) whose pixel centres meet the real interval [lo, hi]."""
+    return max(0, int(np.ceil((lo - (tile - 1)) / tile))), min(nt - 1, int(np.floor(hi / tile)))
+
+
+@njit(cache=True, error_model="numpy")
+def bin_gaussians(mx, my, hx, hy, order, tile, ntx, nty):
     """Counting sort of the depth-ordered Gaussians ``order`` into tiles.
 
-    A Gaussian covers the pixel centres ``[m - r, m + r]``; tile ``t`` holds pixel centres
-    ``[tile*t, tile*t + tile - 1]``. Returns (offsets [ntiles+1], entries [n_isect] Gaussian ids);
-    within each tile the entries keep the depth order of ``order``.
+    A Gaussian covers the pixel centres in ``[m - h, m + h]`` per axis (the half-extents of
+    :func:`pack_gaussians`; none when negative); tile ``t`` holds pixel centres ``[tile*t, tile*t +
+    tile - 1]``. Returns (offsets [ntiles+1], entries [n_isect] Gaussian ids); within each tile the
+    entries keep the depth order of ``order``.
     """
     ntiles = ntx * nty
     counts = np.zeros(ntiles + 1, np.int64)
     bounds = np.empty((order.shape[0], 4), np.int64)
     for k in range(order.shape[0]):
         g = order[k]
-        x0 = max(0, int(np.ceil((mx[g] - rx[g] - (tile - 1)) / tile)))
-        x1 = min(ntx - 1, int(np.floor((mx[g] + rx[g]) / tile)))
-        y0 = max(0, int(np.ceil((my[g] - ry[g] - (tile - 1)) / tile)))
-        y1 = min(nty - 1, int(np.floor((my[g] + ry[g]) / tile)))
+        if hx[g] < 0.0:
+            bounds[k, 0], bounds[k, 1], bounds[k, 2], bounds[k, 3] = 0, -1, 0, -1
+            continue
+        x0, x1 = _tile_span(mx[g] - hx[g], mx[g] + hx[g], tile, ntx)
+        y0, y1 = _tile_span(my[g] - hy[g], my[g] + hy[g], tile, nty)
         bounds[k, 0], bounds[k, 1], bounds[k, 2], bounds[k, 3] = x0, x1, y0, y1
         for ty in range(y0, y1 + 1):
             for tx in range(x0, x1 + 1):
@@ -89,20 +128,40 @@ def bin_gaussians(mx, my, rx, ry, order, tile, ntx, nty):
     return offsets, entries
 
 
-@njit(parallel=True, cache=True, error_model="numpy")
-def gather_entries(entries, mx, my, ca, cb, cc, op, col, dep, alpha_min):
-    """Per-entry copies of the Gaussian parameters (contiguous per tile) -> [n_isect, 9].
-
-    Column 8 is ``L = ln(o / alpha_min)``: ``alpha >= alpha_min`` requires ``sigma <= L``.
-    """
+@njit(parallel=True, cache=True)
+def gather_entries(entries, P):
+    """Per-entry copies of the Gaussian rows ``P`` [n, 9] (contiguous per tile) -> [n_isect, 9]."""
     n = entries.shape[0]
-    out = np.empty((n, 9))
+    out = np.empty((n, P.shape[1]))
     for k in prange(n):
         g = entries[k]
-        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = mx[g], my[g], ca[g], cb[g]
-        out[k, 4], out[k, 5], out[k, 6], out[k, 7] = cc[g], op[g], col[g], dep[g]
-        out[k, 8] = np.log(op[g] / alpha_min) if op[g] >= alpha_min else -1.0
+        for j in range(P.shape[1]):
+            out[k, j] = P[g, j]
     return out
+
+
+@njit(cache=True)
+def _sort_ties_by_index(order, z):
+    n = order.shape[0]
+    i = 0
+    while i < n:
+        j = i + 1
+        zi = z[order[i]]
+        while j < n and z[order[j]] == zi:
+            j += 1
+        if j - i > 1:
+            order[i:j] = np.sort(order[i:j])
+        i = j
+    return order
+
+
+def stable_depth_order(vis, z):
+    """``vis`` (increasing ids) sorted by ``z`` ascending, ties by id: a stable argsort of ``z[vis]``.
+
+    numpy's default (SIMD, unstable) quicksort is about 3x faster than its stable sort at 50k; the
+    rare runs of equal depths are then put in id order.
+    """
+    return _sort_ties_by_index(vis[np.argsort(z[vis])].astype(np.int64), z)
 
 
 # fastmath subset that keeps IEEE comparisons and summation order (no nnan/ninf/reassoc), so the
@@ -137,8 +196,6 @@ def exp_neg(s):
     e = _EXP_C * ((q0 + t4 * q1) + t8 * (q2 + t4 * pcd))
     e2 = e * e
     return e2 * e2
-
-MARGIN = 1e-6   # px; widens the analytic footprint so the exact per-pixel test decides
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -273,7 +330,9 @@ def backward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max
                 VA[j] = v_a[py, px] * t_fin[py, px]
                 EN[j] = ends[py, px]
         for k in range(e - 1, s - 1, -1):
-            if prm[k, 8] < 0.0:
+            if prm[k, 8] < 0.0:                      # o < alpha_min: never composited
+                for c in range(g.shape[1]):
+                    g[k, c] = 0.0
                 continue
             mx, my, ca, cb, cc, op, col, dep = (prm[k, 0], prm[k, 1], prm[k, 2], prm[k, 3], prm[k, 4],
                                                 prm[k, 5], prm[k, 6], prm[k, 7])
