@@ -28,7 +28,7 @@ from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
 from tomgs_recon.tracking import features as ft
 from tomgs_recon.tracking.ba import BAOptions, motion_only_ba
 from tomgs_recon.tracking.graph import FactorGraph, GraphState
-from tomgs_recon.tracking.projective import frame_distance, projective_transform
+from tomgs_recon.tracking.projective import frame_distance, projective_transform, warp_disparity
 from tomgs_recon.tracking.two_view import TwoViewConfig, essential_pose
 
 
@@ -69,6 +69,11 @@ class FrontendConfig:
     """frames: a frame this far after the last keyframe is a keyframe candidate whatever its mean flow (0 =
     DROID: flow decides alone; the redundancy test below may still remove it): forward motion keeps the mean
     flow small near the focus of expansion (bench/RESULTS.md, parameter notes)"""
+    warp_disparity: bool = True
+    """a new keyframe starts from the newest keyframe's disparity carried to its pose guess (projective.
+    warp_disparity), not from that map's median everywhere: in a fast pan the flow barely constrains depth,
+    and from a flat start the BA explains part of the rotation by a sideways translation (corridor pan
+    keyframe steps 14-39 % short; project measurement)"""
     final_keyframe: bool = True
     """the last informative frame becomes a keyframe candidate whatever its motion (project addition):
     frames after the last keyframe otherwise have a keyframe on one side only, and the filler extrapolates
@@ -179,8 +184,14 @@ class Frontend:
         vel = se3_log(P[-1] @ se3_inv(P[-2]))
         return se3_exp(self.cfg.motion_damping * vel) @ P[-1]
 
-    def _init_disp(self) -> torch.Tensor:
+    def _init_disp(self, pose: torch.Tensor | None = None) -> torch.Tensor:
+        """Start disparity of a new keyframe at ``pose``: the newest keyframe's map carried into
+        it (``warp_disparity``) or, without a pose or overlap, that map's median everywhere."""
         d = self.g.disps[-1]
+        if pose is not None and self.cfg.warp_disparity:
+            warped = warp_disparity(self.g.poses[-1], d, pose, self.g.intr)
+            if warped is not None:
+                return warped
         return torch.full_like(d, _median_disp(d))
 
     def _link_new(self) -> None:
@@ -293,7 +304,7 @@ class Frontend:
             if pose is None:
                 continue
             # first try as DROID; later ones are local re-initialisations with more iterations
-            g.add_keyframe(t, image, pose, self._init_disp(), prior)
+            g.add_keyframe(t, image, pose, self._init_disp(pose), prior)
             reason = self._process_new(extra_iters=cfg.init_iters if tries else 0)
             tries += 1
             if reason is None:

@@ -148,3 +148,34 @@ def frame_distance(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor,
         return torch.where(frac < min_valid, torch.full_like(m, 1000.0), m)
 
     return 0.5 * (one(ii, jj) + one(jj, ii))
+
+
+def warp_disparity(pose_i: torch.Tensor, disp_i: torch.Tensor, pose_j: torch.Tensor, intr: torch.Tensor,
+                   min_coverage: float = 0.3) -> torch.Tensor | None:
+    """Keyframe i's disparity map (h, w) carried into a camera at ``pose_j`` (world-to-camera):
+    every cell of i is moved to the cell its point projects to in j, with the point's disparity
+    in j (``d / z_j`` of ``X_j = T_ji X``); where several land in one cell the nearest (largest
+    disparity) wins, cells that none reaches take the value of the nearest reached cell. None
+    when fewer than ``min_coverage`` of j's cells are reached (too little overlap to carry)."""
+    from scipy.ndimage import distance_transform_edt
+
+    h, w = disp_i.shape
+    X = iproj(disp_i.to(torch.float64)[None], intr.to(torch.float64))[0]          # h w 4
+    Tji = (pose_j.to(torch.float64) @ se3_inv(pose_i.to(torch.float64)))
+    X1 = X @ Tji.T
+    z = X1[..., 2]
+    ok = (z > MIN_DEPTH * X[..., 3]) & (X[..., 3] > 0)
+    uv = proj(X1, intr.to(torch.float64))
+    u, v = uv[..., 0].round(), uv[..., 1].round()
+    ok = ok & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    if not bool(ok.any()):
+        return None
+    idx = (v[ok] * w + u[ok]).long()
+    d_j = X[..., 3][ok] / z[ok]
+    out = torch.full((h * w,), -1.0, dtype=torch.float64).scatter_reduce(0, idx, d_j, reduce="amax")
+    out = out.reshape(h, w).numpy()
+    reached = out > 0
+    if reached.mean() < min_coverage:
+        return None
+    _, (iy, ix) = distance_transform_edt(~reached, return_indices=True)
+    return torch.from_numpy(out[iy, ix].copy())
