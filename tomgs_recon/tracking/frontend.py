@@ -2,7 +2,7 @@
 
 For every non-frozen frame: motion filter (mean flow to the last keyframe, grid pixels); a frame
 whose motion exceeds ``filter_thresh`` becomes a keyframe, initialised by the damped linear motion
-model and the previous keyframe's median disparity, linked both ways to its ``radius + 1``
+model and the previous keyframe's disparity carried to that pose (``warp_disparity``), linked both ways to its ``radius + 1``
 previous keyframes. Edges leaving the window go to the inactive store. After ``iters1`` updates the
 redundancy test removes keyframe t1-2 when it is closer than ``keyframe_thresh`` to t1-3 (2021
 rule), otherwise ``iters2`` more updates run. Divergence is detected after every keyframe and
