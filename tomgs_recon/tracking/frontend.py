@@ -74,6 +74,10 @@ class FrontendConfig:
     warp_disparity), not from that map's median everywhere: in a fast pan the flow barely constrains depth,
     and from a flat start the BA explains part of the rotation by a sideways translation (corridor pan
     keyframe steps 14-39 % short; project measurement)"""
+    warp_fill: str = "median"
+    """cells of a new keyframe that the carried map does not reach: 'median' of the reached cells | 'nearest'
+    reached cell (which spread a close wall's disparity over a corridor entering the view: corridor pan seed 0
+    5.94 % against 1.35 %; project measurement)"""
     final_keyframe: bool = True
     """the last informative frame becomes a keyframe candidate whatever its motion (project addition):
     frames after the last keyframe otherwise have a keyframe on one side only, and the filler extrapolates
@@ -189,7 +193,7 @@ class Frontend:
         it (``warp_disparity``) or, without a pose or overlap, that map's median everywhere."""
         d = self.g.disps[-1]
         if pose is not None and self.cfg.warp_disparity:
-            warped = warp_disparity(self.g.poses[-1], d, pose, self.g.intr)
+            warped = warp_disparity(self.g.poses[-1], d, pose, self.g.intr, fill=self.cfg.warp_fill)
             if warped is not None:
                 return warped
         return torch.full_like(d, _median_disp(d))

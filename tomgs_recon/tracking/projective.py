@@ -151,12 +151,14 @@ def frame_distance(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor,
 
 
 def warp_disparity(pose_i: torch.Tensor, disp_i: torch.Tensor, pose_j: torch.Tensor, intr: torch.Tensor,
-                   min_coverage: float = 0.3) -> torch.Tensor | None:
+                   min_coverage: float = 0.3, fill: str = "nearest") -> torch.Tensor | None:
     """Keyframe i's disparity map (h, w) carried into a camera at ``pose_j`` (world-to-camera):
     every cell of i is moved to the cell its point projects to in j, with the point's disparity
     in j (``d / z_j`` of ``X_j = T_ji X``); where several land in one cell the nearest (largest
-    disparity) wins, cells that none reaches take the value of the nearest reached cell. None
+    disparity) wins, cells that none reaches take the value of the nearest reached cell
+    (``fill="nearest"``) or the median of the reached ones (``fill="median"``). None
     when fewer than ``min_coverage`` of j's cells are reached (too little overlap to carry)."""
+    import numpy as np
     from scipy.ndimage import distance_transform_edt
 
     h, w = disp_i.shape
@@ -177,5 +179,8 @@ def warp_disparity(pose_i: torch.Tensor, disp_i: torch.Tensor, pose_j: torch.Ten
     reached = out > 0
     if reached.mean() < min_coverage:
         return None
+    if fill == "median":
+        out[~reached] = np.median(out[reached])
+        return torch.from_numpy(out)
     _, (iy, ix) = distance_transform_edt(~reached, return_indices=True)
     return torch.from_numpy(out[iy, ix].copy())
