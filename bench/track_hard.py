@@ -22,8 +22,8 @@ machine than the wall time). ``--scenes`` replaces each case's scene (a case tha
 scene, the corridor drive, keeps it); ``--variants`` picks the trackers (``huber only``: without
 the Student-t rigidity weights of the graph updates, ``ba.student_t_weights``; ``count verify``:
 keyframe candidates verified by their descriptor-match count alone, without the dense-flow
-agreement of ``features.count_along_flow``; ``flat start``: new keyframes start from a constant
-disparity, not the newest keyframe's map carried to them, ``projective.warp_disparity``).
+agreement of ``features.count_along_flow``; ``warp start``: new keyframes start from the newest
+keyframe's disparity map carried to them, ``projective.warp_disparity``, not a constant).
 """
 from __future__ import annotations
 
@@ -86,16 +86,16 @@ def count_verify() -> TrackerConfig:
     return cfg
 
 
-def flat_start() -> TrackerConfig:
-    """New keyframes start from the newest keyframe's median disparity everywhere instead of its map
-    carried to the pose guess (``FrontendConfig.warp_disparity``)."""
+def warp_start() -> TrackerConfig:
+    """New keyframes start from the newest keyframe's disparity map carried to their pose guess instead
+    of its median everywhere (``FrontendConfig.warp_disparity``)."""
     cfg = TrackerConfig()
-    cfg.frontend.warp_disparity = False
+    cfg.frontend.warp_disparity = True
     return cfg
 
 
 VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer, "huber only": huber_only,
-            "no loops": no_loop_closure, "count verify": count_verify, "flat start": flat_start}
+            "no loops": no_loop_closure, "count verify": count_verify, "warp start": warp_start}
 
 
 def main(argv=None) -> int:

@@ -2,7 +2,8 @@
 
 For every non-frozen frame: motion filter (mean flow to the last keyframe, grid pixels); a frame
 whose motion exceeds ``filter_thresh`` becomes a keyframe, initialised by the damped linear motion
-model and the previous keyframe's disparity carried to that pose (``warp_disparity``), linked both ways to its ``radius + 1``
+model and the previous keyframe's median disparity (or its map carried to that pose,
+``warp_disparity``), linked both ways to its ``radius + 1``
 previous keyframes. Edges leaving the window go to the inactive store. After ``iters1`` updates the
 redundancy test removes keyframe t1-2 when it is closer than ``keyframe_thresh`` to t1-3 (2021
 rule), otherwise ``iters2`` more updates run. Divergence is detected after every keyframe and
@@ -69,11 +70,11 @@ class FrontendConfig:
     """frames: a frame this far after the last keyframe is a keyframe candidate whatever its mean flow (0 =
     DROID: flow decides alone; the redundancy test below may still remove it): forward motion keeps the mean
     flow small near the focus of expansion (bench/RESULTS.md, parameter notes)"""
-    warp_disparity: bool = True
+    warp_disparity: bool = False
     """a new keyframe starts from the newest keyframe's disparity carried to its pose guess (projective.
-    warp_disparity), not from that map's median everywhere: in a fast pan the flow barely constrains depth,
-    and from a flat start the BA explains part of the rotation by a sideways translation (corridor pan
-    keyframe steps 14-39 % short; project measurement)"""
+    warp_disparity) instead of that map's median everywhere. Off: in the corridor pans it removed the
+    rotation shortfall of one turn but the scale drifted in others (bench/track_hard.py --variants "warp start";
+    project measurement, mean over 3 seeds worse)"""
     warp_fill: str = "median"
     """cells of a new keyframe that the carried map does not reach: 'median' of the reached cells | 'nearest'
     reached cell (which spread a close wall's disparity over a corridor entering the view: corridor pan seed 0
