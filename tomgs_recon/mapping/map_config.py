@@ -30,10 +30,20 @@ class MapConfig:
     final_iterations: int = 400
     """cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM 26000)"""
     plateau_window: int = 50
-    """iterations per window of the refinement's convergence test"""
+    """iterations per window of the refinement's convergence test (at least one epoch: one per mapping view)"""
     plateau_tol: float = 0.0
-    """end a refinement part when its map-alone L1 fell by less than this fraction from one window to the
-    next (mapping/schedule.py; 0 = run the whole budget)"""
+    """end a refinement part when its held-in map-alone L1 (each view's latest, averaged over the views) fell
+    by less than this fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)"""
+    final_fit_mix: float = 0.0
+    """refinement views: this fraction of the sampling in proportion to each view's latest map-alone L1, the
+    rest uniform (fitted views get fewer iterations; 0 = uniform)"""
+    kf_plateau_tol: float = 0.0
+    """end a keyframe's iterations early when the newest view's L1 fell by less than this fraction from one
+    window of kf_plateau_window iterations to the next (0 = always iters_per_keyframe)"""
+    kf_plateau_window: int = 5
+    """iterations per window of the per-keyframe test"""
+    kf_min_iterations: int = 10
+    """iterations of a new keyframe before its test may end them"""
     window_size: int = 8
     """MonoGS mono window 8 (Splat-SLAM 10)"""
     views_per_iter: int = 2

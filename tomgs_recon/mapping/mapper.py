@@ -9,23 +9,20 @@ Loop (poses fixed, no pose refinement):
 2. A kept keyframe spawns Gaussians from its proxy depth (random 1/``spawn_downsample`` of its
    pixels, restricted to pixels the map does not already explain) and enters the MonoGS window
    (:func:`update_window`: overlap-coefficient cutoff, then DSO-style distance criterion).
-3. ``iters_per_keyframe`` optimisation iterations; each renders ``views_per_iter`` window keyframes
-   (the newest always) plus ``random_past`` random older keyframes and minimises eq. (11) plus the
-   isotropic regulariser; AbsGS densify/prune every ``densify_every`` iterations (or gsplat's
-   own strategy, ``MapConfig.densification``: :mod:`.strategy_gsplat`). With
-   ``coarse_factor`` f > 1 these iterations render at 1/f resolution against area-averaged images
-   (coarse-to-fine: each costs ~1/3 at f = 2, so twice as many fit the same time).
-4. After the keyframe's iterations: window visibility, MonoGS observation-count prune.
-   Support views (inputs flagged ``support``: frames between sparse tracker keyframes) skip
-   steps 1-4 except the visible set: they are kept without the keyframe test, spawn nothing and
-   only enter the optimisation as random past views and in the refinement.
-5. Refinement over all kept keyframes (one random view each, no isotropic term):
-   ``final_coarse_per_view`` x N iterations at 1/f resolution (N mapping inputs, at most
+3. Up to ``iters_per_keyframe`` iterations (fewer once the new keyframe's own L1 plateaus:
+   :func:`.schedule.keyframe_done`); each renders ``views_per_iter`` window keyframes (the newest
+   always) plus ``random_past`` older ones against eq. (11) plus the isotropic regulariser;
+   AbsGS densify/prune every ``densify_every`` iterations (or gsplat's strategies,
+   :mod:`.strategy_gsplat`). With ``coarse_factor`` f > 1 they render at 1/f resolution.
+4. After the keyframe's iterations: window visibility, MonoGS observation-count prune. Support
+   views (inputs flagged ``support``) are kept without the keyframe test, spawn nothing and enter
+   the optimisation only as random past views and in the refinement.
+5. Refinement, one view per iteration, no isotropic term (MonoGS/Splat-SLAM colour refinement):
+   ``final_coarse_per_view`` x N iterations at 1/f (N mapping inputs, at most
    ``final_coarse_iterations``), then ``final_per_view`` x N at full size (at most
-   ``final_iterations``), so the budget grows with the map up to its caps; each part
-   ends early when its map-alone L1 plateaus (``plateau_window`` / ``plateau_tol``,
-   :mod:`.schedule`); densification only during the first ``final_densify_fraction``,
-   default none), as MonoGS/Splat-SLAM colour refinement.
+   ``final_iterations``); each part ends early once its held-in loss plateaus and views are
+   drawn by how well they fit (:mod:`.schedule`); densification only during the first
+   ``final_densify_fraction`` (default none).
 
 The loop is a resumable state machine: :meth:`Mapper.state_dict` holds everything needed to
 continue bit-for-bit in spirit (model, Adam state, strategy statistics, window, progress, RNG
@@ -49,7 +46,8 @@ from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, up
 from tomgs_recon.mapping.losses import isotropic_loss, map_alone_l1, mapping_loss
 from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.raster import rasterize, resolve
-from tomgs_recon.mapping.schedule import plateaued, refinement_plan
+from tomgs_recon.mapping.schedule import (HeldIn, epoch_window, keyframe_done, plateaued, refinement_plan,
+                                           refinement_view)
 from tomgs_recon.mapping.strategy import (apply_params, make_optimizer, make_strategy, model_optimizers,
                                           model_params, state_for_checkpoint)
 
@@ -99,6 +97,8 @@ class Mapper:
         self.n_coarse_final = n_coarse
         self.n_final = n_coarse + n_full
         self.stopped_early: list[int] = []   # refinement iterations at which a part converged
+        self.held = HeldIn(np.full(n, np.nan))   # the refinement's convergence signal
+        self.last_view_losses: list[tuple[int, float, float]] = []   # (view, l1, l1_map) of the last step
         self.total_planned = cfg.init_iterations + max(n_kf - 1, 0) * cfg.iters_per_keyframe + self.n_final
         self.model = GaussianModel.empty().to(self.device)
         self.opt = make_optimizer(self.model, self._lrs(0))
@@ -250,6 +250,7 @@ class Mapper:
         for key in ("l1", "ssim", "depth_l1", "l1_map"):
             lg.setdefault(key, []).append(float(np.mean([p[key] for p in parts])))
         lg["n_gaussians"].append(len(self.model))
+        self.last_view_losses = [(int(k), float(p["l1"]), float(p["l1_map"])) for k, p in zip(views, parts)]
         # after the optimiser step (gsplat calls it before): refinement edits the stepped tensors;
         # the statistics read means2d.grad, which the step leaves alone
         counts = self._surgery(self.strategy.step_post_backward, it, info)
@@ -288,7 +289,11 @@ class Mapper:
                                  {"params": [self.drift], "lr": self.cfg.appearance.global_lr}])
 
     def _views(self) -> list[int]:
+        """Views of the next iteration: refinement one (:func:`.schedule.refinement_view`), else the
+        newest window keyframe, other window keyframes and ``random_past`` older ones."""
         c = self.cfg
+        if self.phase == "final":
+            return [refinement_view(self.rng, self.kept, self.held.latest[self.kept], c.final_fit_mix)]
         win = self.window
         views = [win[0]]
         rest = win[1:]
@@ -398,10 +403,20 @@ class Mapper:
             kept = self.process_candidate(k)
             iters = c.init_iterations if first else c.iters_per_keyframe
             if kept:
-                for _ in range(iters):
+                newest: list[float] = []   # the new keyframe's own L1, one per iteration
+                for i in range(iters):
+                    self.last_view_losses = []
                     self._step(self._views(), iso=True, densify_ok=True)
                     self.global_iter += 1
                     adv()
+                    if self.last_view_losses:
+                        newest.append(self.last_view_losses[0][1])
+                    if not first and keyframe_done(newest, i + 1, c):
+                        self.log["events"].append({"iter": self.global_iter, "keyframe_converged": k,
+                                                   "iterations": i + 1})
+                        for _ in range(iters - i - 1):
+                            adv()
+                        break
                 self.end_of_keyframe()
             else:
                 for _ in range(iters):
@@ -414,11 +429,15 @@ class Mapper:
             if checkpoint_cb:
                 checkpoint_cb(self.state_dict())
         while self.phase == "final" and self.final_iter < self.n_final:
-            view = [int(self.rng.choice(self.kept))]
+            if self.final_iter == self.n_coarse_final:   # full size from here: its own losses
+                self.held.reset()
+            view = self._views()
             dens = self.final_iter < int(self.n_final * c.final_densify_fraction)
+            self.last_view_losses = []
             self._step(view, iso=False, densify_ok=dens)
             self.final_iter += 1
             adv()
+            self.held.record([(k, l1_map) for k, _, l1_map in self.last_view_losses], self.kept)
             self._convergence_test()
             if checkpoint_cb and self.final_iter % max(c.checkpoint_every_iters, 1) == 0:
                 checkpoint_cb(self.state_dict())
@@ -430,17 +449,16 @@ class Mapper:
                 checkpoint_cb(self.state_dict())
 
     def _convergence_test(self) -> None:
-        """End the current part of the refinement (coarse, then full size) once its map-alone L1
-        has plateaued (:func:`.schedule.plateaued`), after at least ``plateau_window`` x 2
-        iterations of that part."""
+        """End the current part of the refinement (coarse, then full size) once its held-in loss
+        (:func:`.schedule.held_in_loss`, recorded once every view has been rendered in this part) has
+        plateaued (:func:`.schedule.plateaued` over windows of :func:`.schedule.epoch_window`)."""
         c = self.cfg
         if c.plateau_tol <= 0 or c.plateau_window <= 0:
             return
         if self.final_iter == self.n_coarse_final:
             return
         coarse = self.final_iter < self.n_coarse_final
-        n_part = self.final_iter - (0 if coarse else self.n_coarse_final)   # iterations of this part
-        if not plateaued(self.log["l1_map"][-n_part:], c.plateau_window, c.plateau_tol):
+        if not plateaued(self.held.series, epoch_window(c, len(self.kept)), c.plateau_tol):
             return
         self.log["events"].append({"iter": self.global_iter + self.final_iter,
                                    "converged": "coarse refinement" if coarse else "refinement"})
@@ -465,6 +483,7 @@ class Mapper:
             "field": self.field.detach().clone(), "drift": self.drift.detach().clone(),
             "opt_field": self.opt_field.state_dict(),
             "n_coarse_final": self.n_coarse_final, "n_final": self.n_final, "stopped_early": list(self.stopped_early),
+            "held_in": self.held.state(),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -481,6 +500,8 @@ class Mapper:
         if "n_final" in d:
             self.n_coarse_final, self.n_final = int(d["n_coarse_final"]), int(d["n_final"])
             self.stopped_early = [int(v) for v in d["stopped_early"]]
+        if "held_in" in d:
+            self.held.load(d["held_in"])
         if "app" in d and d["app"].shape == self.app.shape:
             self.app = d["app"].clone().to(self.device).requires_grad_(True)
             self.opt_app = torch.optim.Adam([self.app], lr=self.cfg.appearance.learning_rate())
