@@ -190,7 +190,7 @@ def main() -> None:
         cfg.final_iterations = a.final_iterations
     for kv in a.set:
         set_field(cfg, kv)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     n_final = sum(refinement_plan(cfg, len(kfs), cfg.coarse_factor > 1))
 
     def _report(st: dict) -> None:   # plain progress lines (rich bars do not show in a log file)
@@ -201,7 +201,7 @@ def main() -> None:
     with profiled() if a.profile else contextlib.nullcontext() as prof:
         model, log = train_map(images[kfs], T_cw[kfs], np.stack(prox), np.stack(val), seq.camera, cfg,
                                progress=False, checkpoint_cb=_report, support=is_sup)
-    t_map = time.perf_counter() - t1
+    t_map, cpu_map = time.perf_counter() - t1, time.process_time() - c1
     if prof is not None:
         prof.print(f"bench/map.py --frames {a.frames} --size {a.size} --scene {a.scene} {' '.join(a.set)}")
 
@@ -296,7 +296,7 @@ def main() -> None:
         "temperature_mae_k_vs_gt": float(np.mean(t_gt)) if t_gt else None,
         "temperature_rmse_k_vs_gt": float(np.mean(t_gt_rmse)) if t_gt else None,
         "radiometry": rad.to_dict() if rad else None, "kelvin_per_count": k_per_count, "kelvin_offset": k_off,
-        "psnr_heldout_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, ps)}, "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map,
+        "psnr_heldout_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, ps)}, "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map, "map_cpu_seconds": cpu_map,
         "sim_enhance_seconds": t_sim, "iterations": len(log["iter"]), "renders": log["renders"],
         "render_ms_mean_training": log["render_ms"], "fwd_bwd_ms_final_map": 1000 * fb,
         "proxy_prior_fit_residual_median": float(np.nanmedian(res)), "proxy_rel_depth_err_median": filled_err,
@@ -322,7 +322,8 @@ def main() -> None:
               f"{results['temperature_mae_k_vs_raw']:.3f} K, vs ground truth {results['temperature_mae_k_vs_gt']:.3f} K "
               f"(RMSE {results['temperature_rmse_k_vs_gt']:.3f} K; linear calibration {k_per_count:.4f} K/count "
               f"+ {k_off:.2f} K fitted on the mapping views)")
-    print(f"  Gaussians {len(model)}; mapping {t_map:.1f} s [target <= 600 s], {len(log['iter'])} iterations, "
+    print(f"  Gaussians {len(model)}; mapping {t_map:.1f} s [target <= 600 s] ({cpu_map:.1f} CPU s, both cores; "
+          f"{t_map / max(len(used) - len(log['support_used']), 1):.2f} s per keyframe), {len(log['iter'])} iterations, "
           f"{log['renders']} renders")
     print(f"  rasterizer: {log['render_ms']:.1f} ms per training render (fwd+bwd share), "
           f"{1000 * fb:.1f} ms fwd+bwd on the final map ({len(model) / fb / 1e6:.2f} M Gaussians/s)")

@@ -45,7 +45,8 @@ def _mapper(**kw):
     img, depth, T_cw, cam, _ = _sequence(n=12, w=48, h=40)
     kf = [1, 3, 6, 8, 11]
     kw.setdefault("final_per_view", 0.0)
-    cfg = MapConfig(backend=_backend(), init_iterations=20, iters_per_keyframe=4, final_iterations=400,
+    kw.setdefault("iters_per_keyframe", 4)
+    cfg = MapConfig(backend=_backend(), init_iterations=20, final_iterations=400,
                     final_coarse_iterations=0, densify_every=0, spawn_downsample_first=4,
                     spawn_downsample=8, appearance=AppearanceConfig(enabled=False), **kw)
     return Mapper(img[kf], T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg)
@@ -68,3 +69,61 @@ def test_refinement_stops_when_the_map_alone_has_converged_and_resumes_with_the_
     r = _mapper(plateau_window=10, plateau_tol=0.5, final_per_view=60)
     r.load_state_dict(done)
     assert r.n_final == m.final_iter and r.phase == "done"
+
+
+def test_held_in_loss_averages_each_views_latest_loss_and_waits_for_every_view():
+    from tomgs_recon.mapping.schedule import HeldIn, held_in_loss
+    assert np.isnan(held_in_loss(np.full(3, np.nan)))
+    assert held_in_loss(np.array([0.1, np.nan, 0.3])) == 0.2
+    h = HeldIn(np.full(4, np.nan))
+    kept = [0, 2, 3]                                       # input 1 is not a mapping view
+    h.record([(0, 0.4)], kept)
+    h.record([(2, 0.2)], kept)
+    assert h.series == []                                  # view 3 has no loss yet
+    h.record([(3, 0.3)], kept)
+    h.record([(0, 0.1)], kept)                             # only the latest loss of a view counts
+    assert np.allclose(h.series, [0.3, 0.2])
+    r = HeldIn(np.full(4, np.nan))
+    r.load(h.state())
+    assert r.series == h.series and np.allclose(r.latest[kept], [0.1, 0.2, 0.3])
+    h.reset()
+    assert h.series == [] and np.isnan(h.latest).all()
+
+
+def test_fit_weights_give_fitted_views_fewer_iterations():
+    from tomgs_recon.mapping.schedule import fit_weights, refinement_view
+    w = fit_weights(np.array([0.1, 0.1, 0.2]), 1.0)
+    assert np.allclose(w, [0.25, 0.25, 0.5])
+    w = fit_weights(np.array([0.1, 0.1, 0.2]), 0.5)
+    assert np.allclose(w, 0.5 / 3 + 0.5 * np.array([0.25, 0.25, 0.5]))
+    assert np.allclose(fit_weights(np.array([0.1, 0.3]), 0.0), [0.5, 0.5])
+    assert np.allclose(fit_weights(np.array([0.1, 0.3, np.nan]), 1.0), np.array([1, 3, 3]) / 7)   # unseen = the worst
+    rng = np.random.default_rng(0)
+    kept = [2, 5, 7]
+    first = {refinement_view(rng, kept, np.array([0.1, np.nan, np.nan]), 0.5) for _ in range(20)}
+    assert first == {5, 7}                                 # views not rendered yet come first
+    picks = [refinement_view(rng, kept, np.array([0.01, 0.01, 0.5]), 1.0) for _ in range(400)]
+    assert picks.count(7) > 300                            # the poorly fitted view gets most iterations
+
+
+def test_keyframe_done_needs_the_minimum_and_a_plateau():
+    from tomgs_recon.mapping.map_config import MapConfig
+    from tomgs_recon.mapping.schedule import keyframe_done
+    cfg = MapConfig(kf_plateau_tol=0.05, kf_plateau_window=5, kf_min_iterations=10)
+    falling = list(0.1 * 0.9 ** np.arange(20))            # -41 % per window of 5
+    assert not keyframe_done(falling, 20, cfg)
+    flat = [0.05] * 12
+    assert not keyframe_done(flat[:8], 8, cfg)             # under the minimum
+    assert keyframe_done(flat, 12, cfg)
+    cfg.kf_plateau_tol = 0.0
+    assert not keyframe_done(flat, 12, cfg)                # test off
+
+
+def test_keyframes_end_early_once_their_loss_plateaus():
+    torch.manual_seed(0)
+    m = _mapper(kf_plateau_tol=0.9, kf_plateau_window=2, kf_min_iterations=4, iters_per_keyframe=30)
+    m.run()
+    ends = [e for e in m.log["events"] if "keyframe_converged" in e]
+    assert ends and all(4 <= e["iterations"] < 30 for e in ends)
+    n_map = sum(p == "map" for p in m.log["phase"])
+    assert n_map == 20 + sum(e["iterations"] for e in ends) + 30 * (len(m.kept) - 1 - len(ends))
