@@ -31,7 +31,7 @@ class MapConfig:
     """cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM 26000)"""
     plateau_window: int = 50
     """iterations per window of the refinement's convergence test (at least one epoch: one per mapping view)"""
-    plateau_tol: float = 0.0
+    plateau_tol: float = 0.01
     """end a refinement part when its held-in map-alone L1 (each view's latest, averaged over the views) fell
     by less than this fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)"""
     final_fit_mix: float = 0.0
@@ -39,7 +39,8 @@ class MapConfig:
     rest uniform (fitted views get fewer iterations; 0 = uniform)"""
     kf_plateau_tol: float = 0.0
     """end a keyframe's iterations early when the newest view's L1 fell by less than this fraction from one
-    window of kf_plateau_window iterations to the next (0 = always iters_per_keyframe)"""
+    window of kf_plateau_window iterations to the next (0 = always iters_per_keyframe; off: densification
+    runs every densify_every iterations, so fewer iterations also densify less)"""
     kf_plateau_window: int = 5
     """iterations per window of the per-keyframe test"""
     kf_min_iterations: int = 10

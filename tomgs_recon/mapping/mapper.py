@@ -402,25 +402,19 @@ class Mapper:
             first = len(self.model) == 0
             kept = self.process_candidate(k)
             iters = c.init_iterations if first else c.iters_per_keyframe
+            n_it, newest = 0, []   # iterations of this keyframe, its own L1 in each
+            while kept and n_it < iters and (first or not keyframe_done(newest, n_it, c)):
+                self.last_view_losses = []
+                self._step(self._views(), iso=True, densify_ok=True)
+                self.global_iter, n_it = self.global_iter + 1, n_it + 1
+                adv()
+                newest += [l1 for _, l1, _ in self.last_view_losses[:1]]
             if kept:
-                newest: list[float] = []   # the new keyframe's own L1, one per iteration
-                for i in range(iters):
-                    self.last_view_losses = []
-                    self._step(self._views(), iso=True, densify_ok=True)
-                    self.global_iter += 1
-                    adv()
-                    if self.last_view_losses:
-                        newest.append(self.last_view_losses[0][1])
-                    if not first and keyframe_done(newest, i + 1, c):
-                        self.log["events"].append({"iter": self.global_iter, "keyframe_converged": k,
-                                                   "iterations": i + 1})
-                        for _ in range(iters - i - 1):
-                            adv()
-                        break
+                if n_it < iters:
+                    self.log["events"].append({"iter": self.global_iter, "keyframe_converged": k, "iterations": n_it})
                 self.end_of_keyframe()
-            else:
-                for _ in range(iters):
-                    adv()
+            for _ in range(iters - n_it):   # progress units of skipped iterations
+                adv()
             self.next_cand += 1
             if checkpoint_cb and (self.next_cand % max(c.checkpoint_every_keyframes, 1) == 0):
                 checkpoint_cb(self.state_dict())
