@@ -34,6 +34,9 @@ class MapConfig:
     plateau_tol: float = 0.01
     """end a refinement part when its held-in map-alone L1 (each view's latest, averaged over the views) fell
     by less than this fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)"""
+    plateau_anneal: bool = False
+    """a refinement part that ends early also shortens the means' learning-rate decay, so it still ends at
+    its final rate"""
     final_fit_mix: float = 0.0
     """refinement views: this fraction of the sampling in proportion to each view's latest map-alone L1, the
     rest uniform (fitted views get fewer iterations; 0 = uniform)"""

@@ -457,11 +457,11 @@ class Mapper:
         self.log["events"].append({"iter": self.global_iter + self.final_iter,
                                    "converged": "coarse refinement" if coarse else "refinement"})
         self.stopped_early.append(self.final_iter)
-        if coarse:
-            self.n_final -= self.n_coarse_final - self.final_iter
-            self.n_coarse_final = self.final_iter
-        else:
-            self.n_final = self.final_iter
+        skipped = (self.n_coarse_final if coarse else self.n_final) - self.final_iter
+        self.n_final -= skipped
+        self.n_coarse_final = self.final_iter if coarse else self.n_coarse_final
+        if self.cfg.plateau_anneal:   # the means' learning-rate decay still ends where the refinement ends
+            self.total_planned -= skipped
 
     # --- checkpointing ------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -492,7 +492,10 @@ class Mapper:
         self.kept, self.dropped, self.window = list(d["kept"]), list(d["dropped"]), list(d["window"])
         self.vis = {int(k): v for k, v in d["vis"].items()}
         if "n_final" in d:
+            planned = self.n_final
             self.n_coarse_final, self.n_final = int(d["n_coarse_final"]), int(d["n_final"])
+            if self.cfg.plateau_anneal:   # the plan of the run that saved it, early stops included
+                self.total_planned -= planned - self.n_final
             self.stopped_early = [int(v) for v in d["stopped_early"]]
         if "held_in" in d:
             self.held.load(d["held_in"])
