@@ -127,3 +127,31 @@ def test_keyframes_end_early_once_their_loss_plateaus():
     assert ends and all(4 <= e["iterations"] < 30 for e in ends)
     n_map = sum(p == "map" for p in m.log["phase"])
     assert n_map == 20 + sum(e["iterations"] for e in ends) + 30 * (len(m.kept) - 1 - len(ends))
+
+
+def test_the_convergence_window_counts_epochs_so_larger_maps_wait_longer():
+    from tomgs_recon.mapping.schedule import epoch_window
+    cfg = MapConfig(plateau_window=50, plateau_epochs=3.0)
+    assert epoch_window(cfg, 9) == 50                      # the floor
+    assert epoch_window(cfg, 28) == 84
+    assert epoch_window(cfg, 60) == 180
+    cfg.plateau_window = 0
+    assert epoch_window(cfg, 60) == 0                      # test off
+
+
+def test_an_early_end_with_plateau_anneal_still_ends_at_the_final_learning_rate():
+    torch.manual_seed(0)
+    m = _mapper(plateau_window=10, plateau_tol=0.5, final_per_view=60, plateau_anneal=True)
+    planned = m.total_planned
+    states = []
+    m.run(checkpoint_cb=states.append)
+    assert m.final_iter < 300 and m.total_planned == planned - (300 - m.final_iter)
+    it = m.global_iter + m.final_iter
+    end = m._lrs(it)["means"]
+    unshortened = m.cfg.lr_means * m.extent * 0.01 ** (it / planned)
+    # the decay is where a full-budget run would end it: as many iterations short of the plan's end
+    assert np.isclose(end, m.cfg.lr_means * m.extent * 0.01 ** (it / m.total_planned)) and end < 0.5 * unshortened
+    assert m.total_planned - it == planned - (m.global_iter + 300)
+    r = _mapper(plateau_window=10, plateau_tol=0.5, final_per_view=60, plateau_anneal=True)
+    r.load_state_dict(states[-1])
+    assert r.total_planned == m.total_planned             # a resumed run keeps the shortened plan

@@ -30,7 +30,9 @@ class MapConfig:
     final_iterations: int = 400
     """cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM 26000)"""
     plateau_window: int = 50
-    """iterations per window of the refinement's convergence test (at least one epoch: one per mapping view)"""
+    """fewest iterations per window of the refinement's convergence test"""
+    plateau_epochs: float = 1.0
+    """... and the window in epochs (one iteration per mapping view; mapping/schedule.epoch_window)"""
     plateau_tol: float = 0.01
     """end a refinement part when its held-in map-alone L1 (each view's latest, averaged over the views) fell
     by less than this fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)"""

@@ -82,10 +82,13 @@ def keyframe_done(values: Sequence[float], n_done: int, cfg) -> bool:
 
 
 def epoch_window(cfg, n_views: int) -> int:
-    """Iterations per window of the refinement's convergence test: at least ``plateau_window``, and at
-    least one epoch (each mapping view once on average), so that the rule reads the same from a
-    9-keyframe sample to a 50-keyframe sequence."""
-    return max(int(cfg.plateau_window), int(n_views)) if cfg.plateau_window > 0 else 0
+    """Iterations per window of the refinement's convergence test: ``plateau_epochs`` epochs (an epoch
+    renders each of the ``n_views`` mapping views once on average), at least ``plateau_window``. One
+    iteration improves mostly the one view it renders, so the held-in loss falls ~1/N as fast per
+    iteration on N views: a window counted in epochs keeps the rule the same from 9 to 50+ keyframes."""
+    if cfg.plateau_window <= 0:
+        return 0
+    return max(int(cfg.plateau_window), int(round(cfg.plateau_epochs * n_views)))
 
 
 def refinement_view(rng: np.random.Generator, kept: Sequence[int], latest: np.ndarray, mix: float) -> int:
