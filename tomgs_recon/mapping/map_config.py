@@ -31,12 +31,12 @@ class MapConfig:
     """cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM 26000)"""
     plateau_window: int = 50
     """fewest iterations per window of the refinement's convergence test"""
-    plateau_epochs: float = 1.0
+    plateau_epochs: float = 3.0
     """... and the window in epochs (one iteration per mapping view; mapping/schedule.epoch_window)"""
     plateau_tol: float = 0.01
     """end a refinement part when its held-in map-alone L1 (each view's latest, averaged over the views) fell
     by less than this fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)"""
-    plateau_anneal: bool = False
+    plateau_anneal: bool = True
     """a refinement part that ends early also shortens the means' learning-rate decay, so it still ends at
     its final rate"""
     final_fit_mix: float = 0.0
