@@ -30,10 +30,26 @@ class MapConfig:
     final_iterations: int = 400
     """cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM 26000)"""
     plateau_window: int = 50
-    """iterations per window of the refinement's convergence test"""
-    plateau_tol: float = 0.0
-    """end a refinement part when its map-alone L1 fell by less than this fraction from one window to the
-    next (mapping/schedule.py; 0 = run the whole budget)"""
+    """fewest iterations per window of the refinement's convergence test"""
+    plateau_epochs: float = 3.0
+    """... and the window in epochs (one iteration per mapping view; mapping/schedule.epoch_window)"""
+    plateau_tol: float = 0.01
+    """end a refinement part when its held-in map-alone L1 (each view's latest, averaged over the views) fell
+    by less than this fraction from one window to the next (mapping/schedule.py; 0 = run the whole budget)"""
+    plateau_anneal: bool = True
+    """a refinement part that ends early also shortens the means' learning-rate decay, so it still ends at
+    its final rate"""
+    final_fit_mix: float = 0.0
+    """refinement views: this fraction of the sampling in proportion to each view's latest map-alone L1, the
+    rest uniform (fitted views get fewer iterations; 0 = uniform)"""
+    kf_plateau_tol: float = 0.0
+    """end a keyframe's iterations early when the newest view's L1 fell by less than this fraction from one
+    window of kf_plateau_window iterations to the next (0 = always iters_per_keyframe; off: densification
+    runs every densify_every iterations, so fewer iterations also densify less)"""
+    kf_plateau_window: int = 5
+    """iterations per window of the per-keyframe test"""
+    kf_min_iterations: int = 10
+    """iterations of a new keyframe before its test may end them"""
     window_size: int = 8
     """MonoGS mono window 8 (Splat-SLAM 10)"""
     views_per_iter: int = 2
