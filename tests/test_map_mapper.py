@@ -88,15 +88,15 @@ def test_coarse_training_data_and_camera():
     from tomgs_recon.mapping.mapper import Mapper
     img, depth, T_cw, cam, _ = _sequence(n=3, w=64, h=48)
     m = Mapper(img, T_cw, depth, np.ones_like(depth, bool), cam, MapConfig(backend=_backend(), coarse_factor=2))
-    co = m._coarse
-    assert co["img"].shape == (3, 24, 32) and co["proxy"].shape == (3, 24, 32)
-    np.testing.assert_allclose(co["img"][1, 3, 5].item(), img[1, 6:8, 10:12].mean(), atol=1e-6)
-    c2 = co["cam"]
+    co = m.views.coarse(1)
+    assert co.img.shape == (24, 32) and co.proxy.shape == (24, 32) and co.valid.shape == (24, 32)
+    np.testing.assert_allclose(co.img[3, 5].item(), img[1, 6:8, 10:12].mean(), atol=1e-6)
+    c2 = m.views.coarse_cam
     X = np.array([0.3, -0.2, 2.0])
     u, v = cam.fx * X[0] / X[2] + cam.cx, cam.fy * X[1] / X[2] + cam.cy
     u2, v2 = c2.fx * X[0] / X[2] + c2.cx, c2.fy * X[1] / X[2] + c2.cy
     np.testing.assert_allclose([u2, v2], [(u + 0.5) / 2 - 0.5, (v + 0.5) / 2 - 0.5], atol=1e-9)
-    assert Mapper(img, T_cw, depth, np.ones_like(depth, bool), cam, MapConfig(coarse_factor=1))._coarse is None
+    assert Mapper(img, T_cw, depth, np.ones_like(depth, bool), cam, MapConfig(coarse_factor=1)).views.coarse_cam is None
 
 
 def test_keyframe_test_and_window_rules():

@@ -192,8 +192,8 @@ def test_heldout_pixels_never_reach_their_render(tmp_path, monkeypatch):
     seen = []
     real = stage.train_map
 
-    def spy(images, *a, **kw):
-        seen.append(np.array(images, copy=True))
+    def spy(images, *a, **kw):   # the stage's view source, read in full here
+        seen.append(np.stack([np.array(images.image(i), copy=True) for i in range(images.n)]))
         return real(images, *a, **kw)
 
     monkeypatch.setattr(stage, "train_map", spy)

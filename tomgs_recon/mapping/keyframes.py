@@ -63,11 +63,17 @@ def update_window(window: list[int], new: int, vis: dict[int, torch.Tensor], cen
 
 def scene_extent(T_cw: np.ndarray, depth: np.ndarray, valid: np.ndarray) -> float:
     """Scene scale for thresholds: max(1.1 × camera-centre radius (graphdeco), median depth)."""
+    d = depth[valid & (depth > 0)]
+    return extent_from_median(T_cw, float(np.median(d)) if d.size else None)
+
+
+def extent_from_median(T_cw: np.ndarray, median_depth: float | None) -> float:
+    """:func:`scene_extent` from the pooled median depth (None: no valid depth), which a caller
+    streaming over its views computes without holding them all."""
     R = T_cw[:, :3, :3]
     c = -np.einsum("kji,kj->ki", R, T_cw[:, :3, 3])
     radius = float(np.linalg.norm(c - c.mean(0), axis=1).max()) * 1.1 if len(c) else 0.0
-    d = depth[valid & (depth > 0)]
-    med = float(np.median(d)) if d.size else 1.0
+    med = 1.0 if median_depth is None else float(median_depth)
     return max(radius, med, 1e-6)
 
 

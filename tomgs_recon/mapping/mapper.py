@@ -37,7 +37,6 @@ import math
 import time
 from dataclasses import asdict
 
-import cv2
 import numpy as np
 import torch
 
@@ -45,13 +44,14 @@ from tomgs_recon.geometry.camera import PinholeCamera
 from tomgs_recon.mapping.appearance import (appearance_grid_shape, appearance_penalty,
                                              apply_appearance, apply_sensor_field, grid_shape)
 from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
-from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, update_window
+from tomgs_recon.mapping.keyframes import extent_from_median, iou, is_new_keyframe, update_window
 from tomgs_recon.mapping.losses import isotropic_loss, map_alone_l1, mapping_loss
 from tomgs_recon.mapping.map_config import MapConfig
 from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.mapping.schedule import plateaued, refinement_plan
 from tomgs_recon.mapping.strategy import (apply_params, make_optimizer, make_strategy, model_optimizers,
                                           model_params, state_for_checkpoint)
+from tomgs_recon.mapping.views import MappingViews, ViewSource
 
 
 # --------------------------------------------------------------------------------------------
@@ -60,26 +60,16 @@ class Mapper:
 
     def __init__(self, images, T_cw, proxy, valid, camera: PinholeCamera, cfg: MapConfig,
                  pixel_mask: np.ndarray | None = None, support: np.ndarray | None = None):
+        """``images`` is a :class:`~.views.ViewSource` (``proxy`` and ``valid`` None) or stacked
+        arrays [K, H, W] with ``proxy`` and ``valid`` (wrapped in one)."""
         self.backend, self.device = resolve(cfg.backend)
-        self.img_np = np.asarray(images, np.float32)
-        self.img = torch.as_tensor(self.img_np).to(self.device)
+        source = images if isinstance(images, ViewSource) else ViewSource.from_arrays(images, proxy, valid)
         self.T_cw = np.asarray(T_cw, np.float64)
-        self.proxy_np = np.asarray(proxy, np.float32)
-        self.valid_np = np.asarray(valid, bool) & (self.proxy_np > 0)
-        # static mask (0 = ignore, e.g. the vehicle's hood): no photometric loss, no spawning there
-        self.pixel_mask = None
-        if pixel_mask is not None:
-            pm = np.asarray(pixel_mask, bool)
-            self.valid_np = self.valid_np & pm[None]
-            self.pixel_mask = torch.as_tensor(pm).to(self.device)
-        self.proxy = torch.as_tensor(self.proxy_np).to(self.device)
         self.cam = camera
         self.K = camera.K
         self.cfg = cfg
-        n, h, w = self.img.shape
-        if (h, w) != (camera.height, camera.width):
-            raise ValueError(f"images are {w}x{h} but the camera is {camera.width}x{camera.height}")
-        if self.T_cw.shape != (n, 4, 4) or self.proxy_np.shape != (n, h, w) or self.valid_np.shape != (n, h, w):
+        n, h, w = source.n, source.height, source.width
+        if self.T_cw.shape != (n, 4, 4):
             raise ValueError("train_map: images, T_cw, proxy_depth and valid must describe the same K keyframes")
         # support views (photometric only: no depth, no spawning, no keyframe test, no iterations
         # of their own; they join the random past views and the refinement)
@@ -87,15 +77,15 @@ class Mapper:
         if self.support.shape != (n,):
             raise ValueError(f"train_map: support must be a bool array of the {n} inputs")
         self.support[0] = False           # the first input starts the map
-        self.valid_np[self.support] = False
+        # static mask (0 = ignore, e.g. the vehicle's hood): no photometric loss, no spawning there
+        self.views = MappingViews(source, self.support, pixel_mask, cfg.coarse_factor, camera, self.device)
+        self.pixel_mask = self.views.pixel_mask
         self.centres = -np.einsum("kji,kj->ki", self.T_cw[:, :3, :3], self.T_cw[:, :3, 3])
         real = ~self.support
-        self.extent = scene_extent(self.T_cw[real], self.proxy_np[real], self.valid_np[real])
-        self.valid = torch.as_tensor(self.valid_np).to(self.device)
-        self.median_depth = np.array([np.median(p[v]) if v.any() else 1.0 for p, v in zip(self.proxy_np, self.valid_np)])
-        self._coarse = self._make_coarse(max(int(cfg.coarse_factor), 1))
+        self.median_depth, pooled = self.views.depth_statistics()
+        self.extent = extent_from_median(self.T_cw[real], pooled)
         n_kf = int(real.sum())
-        n_coarse, n_full = refinement_plan(cfg, n, self._coarse is not None)
+        n_coarse, n_full = refinement_plan(cfg, n, self.views.coarse_cam is not None)
         self.n_coarse_final = n_coarse
         self.n_final = n_coarse + n_full
         self.stopped_early: list[int] = []   # refinement iterations at which a part converged
@@ -129,24 +119,6 @@ class Mapper:
         self.renders = 0
 
     # --- helpers ------------------------------------------------------------------------
-    def _make_coarse(self, f: int) -> dict | None:
-        """Images, proxy depth, valid and mask at 1/f resolution (and their camera), or None."""
-        if f <= 1:
-            return None
-        n, h, w = self.img_np.shape
-        wc, hc = w // f, h // f
-        cam = self.cam.resized(wc, hc)
-        img = np.stack([cv2.resize(im, (wc, hc), interpolation=cv2.INTER_AREA) for im in self.img_np])
-        prox = np.stack([cv2.resize(p, (wc, hc), interpolation=cv2.INTER_NEAREST) for p in self.proxy_np])
-        val = np.stack([cv2.resize(v.astype(np.uint8), (wc, hc), interpolation=cv2.INTER_NEAREST) > 0
-                        for v in self.valid_np]) & (prox > 0)
-        pm = None
-        if self.pixel_mask is not None:
-            pm = torch.as_tensor(cv2.resize(self.pixel_mask.cpu().numpy().astype(np.uint8), (wc, hc),
-                                            interpolation=cv2.INTER_NEAREST) > 0).to(self.device)
-        t = lambda a: torch.as_tensor(a).to(self.device)  # noqa: E731
-        return {"cam": cam, "img": t(img), "proxy": t(prox), "valid": t(val), "mask": pm}
-
     def _lrs(self, it: int) -> dict[str, float]:
         c = self.cfg
         frac = min(it / max(self.total_planned, 1), 1.0)
@@ -197,10 +169,9 @@ class Mapper:
         outs, parts = [], []
         total = 0.0
         coarse_final = self.final_iter < self.n_coarse_final
-        co = self._coarse if self.phase == "map" or (self.phase == "final" and coarse_final) else None
-        cam = co["cam"] if co else self.cam
-        img, prox, val, pm = ((co["img"], co["proxy"], co["valid"], co["mask"]) if co else
-                              (self.img, self.proxy, self.valid, self.pixel_mask))
+        co = self.views.coarse_cam is not None and (self.phase == "map" or (self.phase == "final" and coarse_final))
+        cam = self.views.coarse_cam if co else self.cam
+        view, pm = (self.views.coarse, self.views.coarse_mask) if co else (self.views.full, self.pixel_mask)
         use_app = self.cfg.appearance.enabled
         grids = self.appearance_grids(views) if use_app else None
         fld = self.sensor_field() if self.field.numel() else None
@@ -209,8 +180,9 @@ class Mapper:
             out = self.render(k, cam=cam)
             gray = out.gray if fld is None else apply_sensor_field(out.gray, fld, amp[j])
             gray = apply_appearance(gray, grids[j]) if use_app else gray
-            loss, p = mapping_loss(gray, out.depth, img[k], prox[k], val[k], self.cfg.loss, pixel_mask=pm)
-            p["l1_map"] = map_alone_l1(out.gray, img[k], pm)
+            v = view(k)
+            loss, p = mapping_loss(gray, out.depth, v.img, v.proxy, v.valid, self.cfg.loss, pixel_mask=pm)
+            p["l1_map"] = map_alone_l1(out.gray, v.img, pm)
             total = total + loss
             outs.append(out)
             parts.append(p)
@@ -319,13 +291,13 @@ class Mapper:
             if c.spawn_uncovered_only:
                 a = out.alpha.detach().cpu().numpy()
                 d = out.depth.detach().cpu().numpy()
-                p = self.proxy_np[k]
+                p = self.views.arrays(k)[1]
                 covered = (a > c.spawn_alpha) & (np.abs(d - p) < c.spawn_depth_tol * np.maximum(p, 1e-6))
                 cand_mask = ~covered
         else:
             vis_k = torch.zeros(0, dtype=torch.bool)
         ds = c.spawn_downsample if has_map else c.spawn_downsample_first
-        new = spawn_from_depth(self.img_np[k], self.proxy_np[k], self.valid_np[k], _inv(self.T_cw[k]),
+        new = spawn_from_depth(*self.views.arrays(k), _inv(self.T_cw[k]),
                                self.K, ds, self.rng, kf_id=k, candidate_mask=cand_mask)
         if self.kept and self.cfg.appearance.enabled:
             with torch.no_grad():   # tone mapping changes smoothly: start from the previous keyframe's
@@ -386,7 +358,7 @@ class Mapper:
     def run(self, on_step=None, checkpoint_cb=None) -> None:
         """Run to completion (or on from a loaded state); ``on_step()`` after each progress unit."""
         c = self.cfg
-        n_kf = self.img.shape[0]
+        n_kf = self.views.n
         adv = on_step if on_step is not None else (lambda: None)
         while self.phase == "map" and self.next_cand < n_kf:
             k = self.next_cand
@@ -530,7 +502,9 @@ def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapC
 
     ``images`` [K,H,W] float in [0,1] (enhanced keyframes), ``T_cw`` [K,4,4] world-to-camera,
     ``proxy_depth`` [K,H,W] (eq. 12–13; 0 = invalid), ``valid`` [K,H,W] bool, ``camera`` at the
-    image resolution. ``resume_state`` is a :meth:`Mapper.state_dict` from ``checkpoint_cb``.
+    image resolution. Or ``images`` is a :class:`~tomgs_recon.mapping.views.ViewSource` that reads
+    each view when the mapper needs it (``proxy_depth``, ``valid`` None): the mapper then keeps
+    only its LRU of decoded views, not every view at full size. ``resume_state`` is a :meth:`Mapper.state_dict` from ``checkpoint_cb``.
     ``progress(done, total, info)`` (optional) is called as iterations complete (see
     :mod:`tomgs_recon.stages.progress`). Returns ``(GaussianModel, log)``; ``log`` holds per-iteration losses, events, the kept and
     dropped keyframe indices (into the K inputs), timing and rasterizer throughput, and

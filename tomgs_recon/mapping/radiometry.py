@@ -17,7 +17,7 @@ normalised by the *same* linear map (:class:`Radiometry`), and tone-maps afterwa
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Iterable
+from typing import Sequence
 
 import numpy as np
 
@@ -81,21 +81,28 @@ class Radiometry:
         return asdict(self)
 
 
-def fit_normalisation(frames: Iterable[np.ndarray], mask: np.ndarray | None = None, lo_pct: float = 0.5,
+def fit_normalisation(frames: Sequence[np.ndarray], mask: np.ndarray | None = None, lo_pct: float = 0.5,
                       hi_pct: float = 99.5, margin: float = 0.1, bits: int = 16,
                       max_pixels: int = 2_000_000) -> Radiometry:
-    """The sequence-wide linear map from the counts of ``frames`` (the mapping frames only):
-    [lo_pct, hi_pct] percentiles of their pooled pixels (``mask`` True = usable), widened by
-    ``margin`` of the range on each side. Pixels are subsampled evenly to ``max_pixels``."""
-    pooled = []
-    for f in frames:
-        a = np.asarray(f, np.float64)
-        pooled.append(a[mask] if mask is not None else a.ravel())
-    if not pooled:
+    """The sequence-wide linear map from the counts of ``frames`` (the mapping frames only, one
+    shape; an indexable read one frame at a time): [lo_pct, hi_pct] percentiles of their pooled
+    pixels (``mask`` True = usable), widened by ``margin`` of the range on each side. Pixels are
+    subsampled evenly to ``max_pixels`` (every step-th pixel of the frames end to end)."""
+    n = len(frames)
+    if n == 0:
         raise ValueError("radiometry: no frames to normalise")
+    pooled, offset, step, per = [], 0, 1, None
+    for i in range(n):
+        a = np.asarray(frames[i], np.float64)
+        v = a[mask] if mask is not None else a.ravel()
+        if per is None:
+            per = v.size
+            step = int(np.ceil(per * n / max_pixels)) if per * n > max_pixels else 1
+        elif v.size != per:
+            raise ValueError(f"radiometry: frame {i} has {v.size} usable pixels, the first {per}")
+        pooled.append(v[(-offset) % step::step])
+        offset += v.size
     allv = np.concatenate(pooled)
-    if allv.size > max_pixels:
-        allv = allv[:: int(np.ceil(allv.size / max_pixels))]
     lo, hi = np.percentile(allv, [lo_pct, hi_pct])
     span = max(float(hi - lo), 1.0)
     return Radiometry(float(lo - margin * span), float(hi + margin * span), int(bits))

@@ -37,8 +37,8 @@ class SubmapConfig:
     count: str = "1"
     """1 = one map (no submaps), N submaps, or auto (the rule below)"""
     max_keyframes: int = 60
-    """auto: ceil(mapping keyframes / 60) submaps (each holds its views in memory while it maps; 60
-    keyframes + support views at 320x256 is a few hundred MB)"""
+    """auto: ceil(mapping keyframes / 60) submaps (each a mapping of its own: time and Gaussians per
+    submap stay bounded; its views are read on demand, mapping/views.py)"""
     min_keyframes: int = 2
     """fewest owned keyframes per submap: N is capped at keyframes // 2"""
     overlap: int = 3

@@ -64,7 +64,7 @@ from tomgs_recon.geometry.camera import invert_pose
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
-from tomgs_recon.mapping.submaps import SubmapConfig, submap_count
+from tomgs_recon.mapping.submaps import SubmapConfig, sample_points, submap_count
 from tomgs_recon.enhance.nuc import CorrectedFrames, NUCConfig, estimate_fixed_pattern
 from tomgs_recon.mapping.radiometry import fit_normalisation, two_point_calibration
 from tomgs_recon.mapping.strategy import STRATEGIES
@@ -159,6 +159,19 @@ class _RawFrames:
 
     def __getitem__(self, i: int) -> np.ndarray:
         return read_raw(self.ws, self.frames[i])
+
+
+class _Indexed:
+    """``frames[idx[i]]`` as an indexable, read on access."""
+
+    def __init__(self, frames, idx: list[int]):
+        self.frames, self.idx = frames, idx
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.frames[self.idx[i]]
 
 
 def calibration(cfg: "MapStageConfig") -> tuple[float | None, float]:
@@ -259,9 +272,10 @@ class _Outcome:
     """[len(used)]"""
 
 
-def _map_single(ws: Workspace, cfg: MapStageConfig, kfs, support, T_all, imgs, proxies, valids, cam,
-                mapper_cfg: MapConfig, key: str, load_view, pixel_mask, force: bool) -> _Outcome:
-    """One map over every mapping view, resumable through ``map/checkpoint.npz``."""
+def _map_single(ws: Workspace, cfg: MapStageConfig, kfs, support, T_all, cam, mapper_cfg: MapConfig, key: str,
+                load_view, pixel_mask, force: bool) -> _Outcome:
+    """One map over every mapping view (read when the mapper asks: ``load_view(k)`` for frame k's
+    target, ``WS/proxy_depth/`` for the keyframes), resumable through ``map/checkpoint.npz``."""
     resume = None
     ck = ws.map_checkpoint
     if ck.exists() and not force:
@@ -281,15 +295,13 @@ def _map_single(ws: Workspace, cfg: MapStageConfig, kfs, support, T_all, imgs, p
 
     # mapping views in time order: tracker keyframes + support views (no depth)
     views = sorted(kfs + support)
-    pos = {k: i for i, k in enumerate(kfs)}
-    blank_d, blank_v = np.zeros((cam.height, cam.width), np.float32), np.zeros((cam.height, cam.width), bool)
-    v_img = [imgs[pos[k]] if k in pos else load_view(k) for k in views]
-    v_prox = [proxies[pos[k]] if k in pos else blank_d for k in views]
-    v_val = [valids[pos[k]] if k in pos else blank_v for k in views]
+    is_kf = set(kfs)
+    flags = [k not in is_kf for k in views]
+    source = map_submaps.workspace_views(ws, views, flags, (cam.height, cam.width), load_view)
     with progress_bar("map", cfg.progress) as bar:
-        model, log = train_map(np.stack(v_img), T_all[views], np.stack(v_prox), np.stack(v_val), cam,
-                               mapper_cfg, progress=bar, resume_state=resume, checkpoint_cb=save_ck,
-                               pixel_mask=pixel_mask, support=np.array([k not in pos for k in views]))
+        model, log = train_map(source, T_all[views], None, None, cam, mapper_cfg, progress=bar,
+                               resume_state=resume, checkpoint_cb=save_ck, pixel_mask=pixel_mask,
+                               support=np.array(flags))
     used = [views[i] for i in log["keyframes_used"]]
     app = log.pop("appearance")
     field_grid, drift = log.pop("sensor_field", None), log.pop("sensor_drift", None)
@@ -318,10 +330,10 @@ def _run_submap_tasks(tasks: list, cfg: MapStageConfig) -> list[dict]:
     return [o.value for o in outcomes]
 
 
-def _map_submaps(ws: Workspace, cfg: MapStageConfig, n_sub: int, kfs, support, T_all, proxies, valids, cam,
+def _map_submaps(ws: Workspace, cfg: MapStageConfig, n_sub: int, kfs, support, T_all, med, pts, cam,
                  mapper_cfg: MapConfig, key: str, rad, pattern, pixel_mask, force: bool) -> _Outcome:
     """``n_sub`` overlapping submaps mapped one by one (each resumable), merged by ownership."""
-    subs, views, flags, kf_owner, med = map_submaps.plan_submaps(kfs, support, T_all, proxies, valids, cam,
+    subs, views, flags, kf_owner, med = map_submaps.plan_submaps(kfs, support, T_all, med, pts, cam,
                                                                  n_sub, cfg.submaps)
     if ws.map_checkpoint.exists():   # a single map's state: not this run's
         ws.map_checkpoint.unlink()
@@ -403,38 +415,39 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
                                for i, f in enumerate(frames)])
             corrected, pattern, nuc_figs = radiometric_frames(ws, frames, cfg, usable)
             pm = (read_image(ws.mask_png) > 0) if ws.mask_png.exists() else None
-            rad = fit_normalisation([corrected[k] for k in sorted(kfs + support)],
+            rad = fit_normalisation(_Indexed(corrected, sorted(kfs + support)),
                                     mask=pm if pm is not None and pm.shape == (cam.height, cam.width) else None)
             rad = rad.with_calibration(*calibration(cfg))
             load_view = lambda k: rad.normalise(corrected[k])  # noqa: E731
         else:
             load_view = lambda k: read_enhanced(ws, k, (cam.height, cam.width)) / np.float32(255)  # noqa: E731
-        # --- proxy depth per keyframe (eq. 12-13) -------------------------------------------
+        # --- proxy depth per keyframe (eq. 12-13), written as it is computed: the mapper reads
+        # it back from WS/proxy_depth/ when it needs a view, so no keyframe's depth stays here ---
         n_sub = submap_count(str(cfg.submaps.count), len(kfs), cfg.submaps)
-        imgs, proxies, valids, fits = [], [], [], []
-        for k in kfs:
-            img = load_view(k)
-            dp = ws.tracking_depth(k)
-            if not dp.exists():
-                raise MissingArtifactError(f"{dp}: missing keyframe depth (run `tomgs track` first)")
-            d = read_depth(dp)
-            if d.shape != img.shape:
-                d = cv2.resize(d, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
-            v = _read_valid(ws.tracking_valid(k), d.shape)
-            prior = read_depth(ws.prior_frame(k)) if kind and ws.prior_frame(k).exists() else None
-            r = proxy_depth(d, v, prior, kind or "depth", cfg.proxy)
-            imgs.append(img if n_sub == 1 else None)   # submaps read their own views
-            proxies.append(r.depth); valids.append(r.valid)
-            fin = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731  (JSON has no NaN)
-            fits.append({"index": k, "scale": fin(r.scale), "shift": fin(r.shift), "residual": fin(r.residual),
-                         "fit_pixels": r.fit_pixels, "used_prior": r.used_prior, "unverified": r.unverified,
-                         "valid_fraction": float(r.valid.mean())})
-        _check_proxy_depth(ws, kfs, fits)
+        shape = (cam.height, cam.width)
+        fits, med, pts = [], [], []
         clean_stale_tmp(ws.root)
         with atomic_dir(ws.proxy_depth_dir) as tmp:
-            for k, dmap, vm in zip(kfs, proxies, valids):
-                write_depth(ws.proxy_depth(k, tmp), dmap, preview=True)
-                write_png(ws.proxy_valid(k, tmp), (vm * 255).astype(np.uint8))
+            for k in kfs:
+                dp = ws.tracking_depth(k)
+                if not dp.exists():
+                    raise MissingArtifactError(f"{dp}: missing keyframe depth (run `tomgs track` first)")
+                d = read_depth(dp)
+                if d.shape != shape:
+                    d = cv2.resize(d, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+                v = _read_valid(ws.tracking_valid(k), d.shape)
+                prior = read_depth(ws.prior_frame(k)) if kind and ws.prior_frame(k).exists() else None
+                r = proxy_depth(d, v, prior, kind or "depth", cfg.proxy)
+                write_depth(ws.proxy_depth(k, tmp), r.depth, preview=True)
+                write_png(ws.proxy_valid(k, tmp), (r.valid * 255).astype(np.uint8))
+                if n_sub > 1:   # what the split needs of each keyframe's depth
+                    med.append(map_submaps.median_depth(r.depth, r.valid))
+                    pts.append(sample_points(r.depth, r.valid, T_all[k], cam.K, cfg.submaps.sample_step))
+                fin = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731  (JSON has no NaN)
+                fits.append({"index": k, "scale": fin(r.scale), "shift": fin(r.shift), "residual": fin(r.residual),
+                             "fit_pixels": r.fit_pixels, "used_prior": r.used_prior, "unverified": r.unverified,
+                             "valid_fraction": float(r.valid.mean())})
+            _check_proxy_depth(ws, kfs, fits)   # raising here leaves the previous proxy_depth/ as it was
             write_proxy_depth_meta(tmp / ws.proxy_depth_meta_json.name, kind, fits)
         # --- mapping with resume ------------------------------------------------------------
         ws.map_dir.mkdir(parents=True, exist_ok=True)
@@ -448,11 +461,10 @@ def run(ws: Workspace, cfg: MapStageConfig | None = None, force: bool = False) -
                 raise InputError(f"{ws.mask_png}: {pixel_mask.shape[1]}x{pixel_mask.shape[0]}, "
                                  f"camera is {cam.width}x{cam.height}")
         if n_sub > 1:
-            out = _map_submaps(ws, cfg, n_sub, kfs, support, T_all, proxies, valids, cam, mapper_cfg, key,
+            out = _map_submaps(ws, cfg, n_sub, kfs, support, T_all, med, pts, cam, mapper_cfg, key,
                                rad, pattern, pixel_mask, force)
         else:
-            out = _map_single(ws, cfg, kfs, support, T_all, imgs, proxies, valids, cam, mapper_cfg, key,
-                              load_view, pixel_mask, force)
+            out = _map_single(ws, cfg, kfs, support, T_all, cam, mapper_cfg, key, load_view, pixel_mask, force)
             remove_submaps(ws)
         used, dropped, support_used, log = out.used, out.dropped, out.support_used, out.log
         extra, comments = {}, []

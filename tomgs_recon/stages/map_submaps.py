@@ -53,7 +53,8 @@ from tomgs_recon.mapping.radiometry import Radiometry
 from tomgs_recon.mapping.submap_tone import (ToneConfig, ToneFit, align_submaps, apply_tone, fit_terms,
                                              fold_terms, recentre, render_gray)
 from tomgs_recon.mapping.submaps import (SubmapConfig, keyframe_owner, merge_arrays, point_owner,
-                                         sample_points, split_keyframes)
+                                         split_keyframes)
+from tomgs_recon.mapping.views import ViewSource
 from tomgs_recon.stages.progress import progress_bar, warn
 
 CHECKPOINT_VERSION = 2  # same mapper state layout as the single map's checkpoint
@@ -93,12 +94,23 @@ def _view_image(ws: Workspace, frames, task: SubmapTask, k: int) -> np.ndarray:
     return task.radiometry.normalise(apply_fixed_pattern(read_raw(ws, frames[k]), task.pattern))
 
 
-def _proxy(ws: Workspace, k: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def read_proxy(ws: Workspace, k: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe ``k``'s proxy depth and valid mask as the stage wrote them to ``WS/proxy_depth/``."""
     d = read_depth(ws.proxy_depth(k))
     v = read_image(ws.proxy_valid(k)) > 127
     if d.shape != shape or v.shape != shape:
         raise InputError(f"{ws.proxy_depth(k)}: {d.shape[1]}x{d.shape[0]}, camera is {shape[1]}x{shape[0]}")
     return d, v
+
+
+def workspace_views(ws: Workspace, views: list[int], support: list[bool], shape: tuple[int, int],
+                    image) -> ViewSource:
+    """The mapping views ``views`` (frame indices) read from the workspace when the mapper asks:
+    ``image(k)`` for frame k's target, the proxy depth files for keyframes, none for support views."""
+    blank = (np.zeros(shape, np.float32), np.zeros(shape, bool))
+    views, support = [int(v) for v in views], [bool(s) for s in support]
+    return ViewSource(len(views), shape[0], shape[1], lambda i: image(views[i]),
+                      lambda i: blank if support[i] else read_proxy(ws, views[i], shape))
 
 
 def _finished(ws: Workspace, index: int, key: str) -> dict | None:
@@ -138,22 +150,15 @@ def map_submap(task: SubmapTask) -> dict:
             warn(f"{e}; submap {task.index} starts from the beginning")
     frames = read_frames(ws) if task.radiometry is not None else None
     shape = (task.camera.height, task.camera.width)
-    imgs, prox, vals = [], [], []
-    blank_d, blank_v = np.zeros(shape, np.float32), np.zeros(shape, bool)
-    for k, sup in zip(task.views, task.support):
-        imgs.append(_view_image(ws, frames, task, k))
-        d, v = (blank_d, blank_v) if sup else _proxy(ws, k, shape)
-        prox.append(d)
-        vals.append(v)
+    source = workspace_views(ws, task.views, task.support, shape, lambda k: _view_image(ws, frames, task, k))
 
     def save_ck(st: dict) -> None:
         save_checkpoint(ck, {"version": CHECKPOINT_VERSION, "key": task.key, "mapper": st})
 
     with progress_bar(f"map {task.index + 1}/{task.count}", task.progress) as bar:
-        model, log = train_map(np.stack(imgs), np.asarray(task.T_cw), np.stack(prox), np.stack(vals), task.camera,
+        model, log = train_map(source, np.asarray(task.T_cw), None, None, task.camera,
                                task.mapper, progress=bar, resume_state=resume, checkpoint_cb=save_ck,
                                pixel_mask=task.pixel_mask, support=np.asarray(task.support, bool))
-    del imgs, prox, vals
     views = task.views
     kept = log["keyframes_used"]
     app, field, drift = log.pop("appearance"), log.pop("sensor_field", None), log.pop("sensor_drift", None)
@@ -171,7 +176,8 @@ def map_submap(task: SubmapTask) -> dict:
 
 
 # --- the stage side: split, tasks, merge ---------------------------------------------------------
-def _median_depth(proxy: np.ndarray, valid: np.ndarray) -> float:
+def median_depth(proxy: np.ndarray, valid: np.ndarray) -> float:
+    """A keyframe's median valid proxy depth (1.0 when none): its anchor and ownership range."""
     m = valid & (proxy > 0)
     return float(np.median(proxy[m])) if m.any() else 1.0
 
@@ -192,12 +198,13 @@ def _frame_owner(kfs: list[int], kf_owner: np.ndarray, frame: int) -> int:
     return int(kf_owner[int(np.abs(np.asarray(kfs) - frame).argmin())])
 
 
-def plan_submaps(kfs: list[int], support: list[int], T_all: np.ndarray, proxies: list[np.ndarray],
-                 valids: list[np.ndarray], cam: PinholeCamera, n: int, cfg: SubmapConfig):
+def plan_submaps(kfs: list[int], support: list[int], T_all: np.ndarray, med: np.ndarray,
+                 pts: list[np.ndarray], cam: PinholeCamera, n: int, cfg: SubmapConfig):
     """(submaps over the keyframes, per submap the sorted frame views, per submap the support flags,
-    keyframe owners [K], keyframe median depths [K])."""
-    med = np.array([_median_depth(p, v) for p, v in zip(proxies, valids)])
-    pts = [sample_points(p, v, T_all[k], cam.K, cfg.sample_step) for k, p, v in zip(kfs, proxies, valids)]
+    keyframe owners [K], keyframe median depths [K]) from each keyframe's :func:`median_depth` ``med``
+    [K] and depth samples ``pts`` (:func:`~tomgs_recon.mapping.submaps.sample_points`), which the
+    stage takes while it computes the proxy depths (it holds no keyframe's depth map after)."""
+    med = np.asarray(med, np.float64)
     subs = split_keyframes(T_all[kfs], med, n, cfg.overlap, pts, cam.K, (cam.width, cam.height),
                            cfg.covis_min, cfg.depth_ratio)
     views, flags = [], []
