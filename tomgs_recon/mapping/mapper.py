@@ -341,8 +341,8 @@ class Mapper:
         for kk in self.kept:
             if kk in self.window:
                 self.vis[kk] = self.visibility(kk)
-            elif self.vis[kk].numel() != len(self.model):
-                self.vis[kk] = torch.zeros(len(self.model), dtype=torch.bool)
+            else:   # only window views' sets are read (keyframe test, window update, prune): one
+                self.vis.pop(kk, None)   # mask per Gaussian per past view would grow as views x map
         if len(self.window) >= self.cfg.window_size:
             n_obs = torch.stack([self.vis[kk] for kk in self.window]).sum(0)
             newest = sorted(self.window)[-self.cfg.strategy.newest_keyframes:]
