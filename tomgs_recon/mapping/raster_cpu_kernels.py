@@ -274,6 +274,7 @@ def backward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max
                 EN[j] = ends[py, px]
         for k in range(e - 1, s - 1, -1):
             if prm[k, 8] < 0.0:
+                g[k, :] = 0.0                # g is not zeroed beforehand: every entry writes its row
                 continue
             mx, my, ca, cb, cc, op, col, dep = (prm[k, 0], prm[k, 1], prm[k, 2], prm[k, 3], prm[k, 4],
                                                 prm[k, 5], prm[k, 6], prm[k, 7])
