@@ -107,8 +107,6 @@ class MappingViews:
                     interpolation=cv2.INTER_NEAREST) > 0).to(device)
         self.cache = max(int(source.cache), 1)
         self._lru: OrderedDict[int, dict] = OrderedDict()
-        self.decodes = 0
-        """views read from the source so far (a miss of the LRU)"""
 
     # --- statistics over every view (one streaming pass, two for the pooled median) ---------
     def depth_statistics(self) -> tuple[np.ndarray, float | None]:
@@ -128,8 +126,7 @@ class MappingViews:
                     med[k] = np.median(d)
                 yield d
 
-        pooled = pooled_median(chunks)
-        return med, pooled
+        return med, pooled_median(chunks)
 
     # --- one view -----------------------------------------------------------------------
     def _depth(self, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +155,6 @@ class MappingViews:
             raise ValueError(f"view {k}: image is {img.shape[1]}x{img.shape[0]}, the camera is "
                              f"{self.src.width}x{self.src.height}")
         p, v = self._depth(k)
-        self.decodes += 1
         e = {"np": (img, p, v), "full": None, "coarse": None}
         self._lru[k] = e
         return e
@@ -184,7 +180,3 @@ class MappingViews:
             vc = (cv2.resize(v.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0) & (pc > 0)
             e["coarse"] = View(*(torch.as_tensor(a).to(self.device) for a in (ic, pc, vc)))
         return e["coarse"]
-
-    def decoded(self) -> int:
-        """Views decoded now (in the LRU)."""
-        return len(self._lru)
