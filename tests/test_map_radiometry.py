@@ -150,6 +150,21 @@ def test_global_drift_terms_recover_known_gain_offset():
     assert np.corrcoef(ga, a[used])[0, 1] > 0.95 and np.corrcoef(gb, b[used])[0, 1] > 0.95
 
 
+def test_uncovered_render_pixels_are_filled_from_covered_ones():
+    """A strip the map does not cover (alpha < 0.5) takes the values of the covered pixels beside
+    it instead of compositing towards 0; covered pixels are left unchanged."""
+    from tomgs_recon.mapping.radiometry import fill_uncovered
+
+    v = np.tile(np.linspace(0.4, 0.6, 80, dtype=np.float32), (64, 1))
+    alpha = np.ones_like(v)
+    alpha[:, :3] = np.array([0.1, 0.3, 0.45])   # a border strip past what the mapping views saw
+    rendered = v * alpha                        # composited over a background of 0
+    out = fill_uncovered(rendered, alpha)
+    assert np.array_equal(out[:, 3:], rendered[:, 3:])
+    assert np.abs(out[:, :3] - v[:, :3]).max() < 0.02   # was 0.36 below the surface's value
+    assert np.array_equal(fill_uncovered(rendered, np.ones_like(v)), rendered)
+
+
 # --- the map/render/eval stages on 16-bit raw frames ------------------------------------------
 def _radiometric_workspace(root, n=26):
     """A workspace with 16-bit raw frames, ground-truth poses and tracked depth (keyframes every

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Iterable
 
+import cv2
 import numpy as np
 
 COLORMAPS = ("gray", "inferno", "ironbow", "magma", "plasma", "viridis", "turbo")
@@ -127,6 +128,33 @@ def fit_gain_offset(x: np.ndarray, y: np.ndarray, mask: np.ndarray | None = None
         return 1.0, float(y.mean() - x.mean()) if x.size else 0.0
     g = float(((x - x.mean()) * (y - y.mean())).mean() / x.var())
     return g, float(y.mean() - g * x.mean())
+
+
+def fill_uncovered(value: np.ndarray, alpha: np.ndarray, min_alpha: float = 0.5, sigma_px: float = 3.0) -> np.ndarray:
+    """A rendered radiometric image with the pixels the map does not cover (``alpha`` below
+    ``min_alpha``) replaced by a normalised Gaussian average of the covered pixels around them.
+
+    Why: with a background of 0 such a pixel composites towards value 0 (the coldest count of the
+    normalisation), not towards the surface's radiance. A held-out view that looks slightly past
+    what the mapping views saw (the first frame of a sequence, before the first keyframe) gets a
+    strip of such pixels at the image border, and a tone mapping with local statistics
+    (Fieldscale's patch minima) then darkens the whole patch around them. Covered pixels are
+    returned unchanged; the fill uses the render only. The averaging scale doubles (up to 5 times)
+    until every uncovered pixel has covered neighbours."""
+    v = np.asarray(value, np.float32)
+    ok = np.asarray(alpha) >= min_alpha
+    if ok.all() or not ok.any():
+        return v
+    w = ok.astype(np.float32)
+    s = float(sigma_px)
+    for _ in range(6):
+        num = cv2.GaussianBlur(v * w, (0, 0), s, borderType=cv2.BORDER_REPLICATE)
+        den = cv2.GaussianBlur(w, (0, 0), s, borderType=cv2.BORDER_REPLICATE)
+        if (den[~ok] > 1e-3).all():
+            break
+        s *= 2.0
+    fill = np.where(den > 1e-3, num / np.maximum(den, 1e-6), float(v[ok].mean()))
+    return np.where(ok, v, fill).astype(np.float32)
 
 
 def colormap(values: np.ndarray, name: str = "gray") -> np.ndarray:

@@ -129,6 +129,7 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
     from tomgs_recon.enhance.nuc import CorrectedFrames
     from tomgs_recon.enhance.pipeline import enhance_replaced
     from tomgs_recon.evaluation.plots import false_colour_preview
+    from tomgs_recon.mapping.radiometry import fill_uncovered
     from tomgs_formats.frames import read_raw
 
     dev = splats["means"].device
@@ -143,7 +144,7 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
             out = rasterize(splats["means"], splats["quats"], splats["scales"], splats["opacities"],
                             splats["gray"], torch.as_tensor(T, dtype=torch.float32, device=dev), K,
                             cam.width, cam.height, backend=backend, bg=bg)
-            v = out.gray
+            v = torch.as_tensor(fill_uncovered(out.gray.cpu().numpy(), out.alpha.cpu().numpy()), device=dev)
             if app is not None:
                 v = appearance_at(v, i, app.frames, app.grids, app.field, app.drift)
                 write_png(out_dir.canonical(i), _u8(out.gray))
