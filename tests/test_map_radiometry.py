@@ -150,6 +150,35 @@ def test_global_drift_terms_recover_known_gain_offset():
     assert np.corrcoef(ga, a[used])[0, 1] > 0.95 and np.corrcoef(gb, b[used])[0, 1] > 0.95
 
 
+def test_camera_fixed_drift_shape_is_learned():
+    """Frames = image + c_k * D(u) with a camera-fixed shape D and growing amplitudes c_k: the
+    drift channel leaves its start (amplitude x shape, both zero, has no gradient) and its
+    amplitudes follow c_k."""
+    from tests.test_map_mapper import _backend, _sequence
+    from tomgs_recon.mapping.appearance import AppearanceConfig
+    from tomgs_recon.mapping.mapper import MapConfig, train_map
+
+    torch.manual_seed(0)
+    img, depth, T_cw, cam, _ = _sequence(n=16, w=64, h=48)
+    kf = [i for i in range(len(img)) if i % 5 != 0][::2]
+    shape = np.broadcast_to(np.linspace(-1.0, 1.0, 64, dtype=np.float32), (48, 64))
+    c = np.linspace(-0.08, 0.08, len(kf))
+    drifted = np.stack([img[i] + c[j] * shape for j, i in enumerate(kf)]).astype(np.float32)
+    cfg = MapConfig(backend=_backend(), init_iterations=60, iters_per_keyframe=10, final_iterations=150,
+                    views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
+                    spawn_downsample_first=4, spawn_downsample=8, coarse_factor=1, covis_filter=False,
+                    appearance=AppearanceConfig(model="global", weight=0.01, global_lr=5e-3, lr=5e-3,
+                                                sensor_field_px=16, gain_weight=100.0))
+    _, log = train_map(drifted, T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg, progress=False)
+    used = log["keyframes_used"]
+    field, amp = log["sensor_field"], log["sensor_drift"][used]
+    # the learned shape x amplitude, as the render applies it, against the true drift per frame
+    learned = np.stack([a * field[2] for a in amp])
+    cells = np.stack([c[j] * shape.reshape(3, 16, 4, 16).mean(axis=(1, 3)) for j in used])
+    assert np.abs(amp).max() > 1e-3, amp
+    assert np.corrcoef(learned.ravel(), (cells - cells.mean(0)).ravel())[0, 1] > 0.8
+
+
 def test_uncovered_render_pixels_are_filled_from_covered_ones():
     """A strip the map does not cover (alpha < 0.5) takes the values of the covered pixels beside
     it instead of compositing towards 0; covered pixels are left unchanged."""

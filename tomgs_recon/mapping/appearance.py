@@ -115,6 +115,21 @@ def apply_sensor_field(gray: torch.Tensor, field: torch.Tensor, amplitude) -> to
     return (1.0 + f[0]) * gray + f[1] + amplitude * f[2]
 
 
+def initial_sensor_field(fh: int, fw: int, device=None, scale: float = 1e-3) -> torch.Tensor:
+    """Starting value of the camera-fixed field [3, fh, fw]: zero gain and offset, and a small
+    centred radial shape in the drift channel.
+
+    Why not all zero: the drift enters the render as amplitude x shape, and with both zero neither
+    gets a gradient (a saddle point), so the drift model would never leave it. A shape of
+    ``scale`` (1e-3 of the value range) is far below any drift it is meant to learn."""
+    f = torch.zeros(3, fh, fw, device=device)
+    if fh * fw > 1:
+        v, u = torch.meshgrid(torch.linspace(-1, 1, fh), torch.linspace(-1, 1, fw), indexing="ij")
+        r2 = u ** 2 + v ** 2
+        f[2] = (scale * (r2 - r2.mean()) / r2.std().clamp_min(1e-12)).to(device)
+    return f
+
+
 def appearance_penalty(grids: torch.Tensor, gain_weight: float = 1.0) -> torch.Tensor:
     """Identity prior: mean of the squared grid values (gain-1 weighted by ``gain_weight``, and bias)
     of the given grids [..., 2, gh, gw]."""

@@ -43,7 +43,8 @@ import torch
 
 from tomgs_recon.geometry.camera import PinholeCamera
 from tomgs_recon.mapping.appearance import (appearance_grid_shape, appearance_penalty,
-                                             apply_appearance, apply_sensor_field, grid_shape)
+                                             apply_appearance, apply_sensor_field, grid_shape,
+                                             initial_sensor_field)
 from tomgs_recon.mapping.gaussians import GaussianModel, spawn_from_depth
 from tomgs_recon.mapping.keyframes import iou, is_new_keyframe, scene_extent, update_window
 from tomgs_recon.mapping.losses import isotropic_loss, map_alone_l1, mapping_loss
@@ -107,7 +108,7 @@ class Mapper:
         self.opt_app = torch.optim.Adam([self.app], lr=cfg.appearance.learning_rate())
         # camera-fixed field shared by every frame (gain, offset, drift shape) + per-frame drift amplitude
         fh, fw = grid_shape(h, w, cfg.appearance.sensor_field_px) if cfg.appearance.sensor_field_px > 0 else (0, 0)
-        self.field = torch.zeros(3, fh, fw, device=self.device, requires_grad=True)
+        self.field = initial_sensor_field(fh, fw, self.device).requires_grad_(True)
         self.drift = torch.zeros(n, device=self.device, requires_grad=True)
         self.opt_field = self._field_optimizer()
         self.rng = np.random.default_rng(cfg.seed)
