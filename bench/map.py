@@ -38,7 +38,7 @@ from tomgs_recon.mapping.appearance import appearance_at, interpolate_grids
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.proxy_depth import proxy_depth
-from tomgs_recon.mapping.radiometry import fit_gain_offset, fit_normalisation
+from tomgs_recon.mapping.radiometry import fill_uncovered, fit_gain_offset, fit_normalisation
 from tomgs_recon.enhance.pipeline import enhance_replaced
 from tomgs_recon.stages.map import radiometric_mapper_config
 from tomgs_recon.mapping.raster import rasterize
@@ -119,7 +119,7 @@ def main() -> None:
                     help="override a MapConfig field (e.g. --set spawn_downsample=8, --set loss.lambda_ssim=0.1)")
     ap.add_argument("--profile", action="store_true",
                     help="time each part of the mapping run (bench/map_profile.py) and print the table")
-    ap.add_argument("--out", type=Path, default=None, help="write results.json, train_log.json, splats.ply, appearance.npz, loss_curve.png and heldout_sheet.png here")
+    ap.add_argument("--out", type=Path, default=None, help="write results.json, train_log.json, splats.ply, appearance.npz, loss_curve.png, heldout_sheet.png and (radiometric) heldout_views.npz (held-out renders, raw frames, for analyses without re-mapping) here")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     w, h = (int(v) for v in a.size.lower().split("x"))
@@ -221,7 +221,8 @@ def main() -> None:
                             backend=a.backend)
             canon = out.gray.clamp(0, 1).numpy()
             used_kf = log["keyframes_used"]
-            g = appearance_at(out.gray, i, app_frames, None if app is None else app[used_kf], field,
+            v = torch.as_tensor(fill_uncovered(out.gray.numpy(), out.alpha.numpy())) if radiometric else out.gray
+            g = appearance_at(v, i, app_frames, None if app is None else app[used_kf], field,
                               None if field is None else drift[used_kf])
             return (g.numpy() if radiometric else g.clamp(0, 1).numpy()), canon
 
@@ -296,7 +297,9 @@ def main() -> None:
         "temperature_mae_k_vs_gt": float(np.mean(t_gt)) if t_gt else None,
         "temperature_rmse_k_vs_gt": float(np.mean(t_gt_rmse)) if t_gt else None,
         "radiometry": rad.to_dict() if rad else None, "kelvin_per_count": k_per_count, "kelvin_offset": k_off,
-        "psnr_heldout_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, ps)}, "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map,
+        "psnr_heldout_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, ps)},
+        "psnr_ply_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, p_ply)},
+        "mae_counts_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, mae_c)}, "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map,
         "sim_enhance_seconds": t_sim, "iterations": len(log["iter"]), "renders": log["renders"],
         "render_ms_mean_training": log["render_ms"], "fwd_bwd_ms_final_map": 1000 * fb,
         "proxy_prior_fit_residual_median": float(np.nanmedian(res)), "proxy_rel_depth_err_median": filled_err,
@@ -354,6 +357,13 @@ def main() -> None:
             rows.append([u8(g), u8(enh[i]), u8(4 * np.abs(g - enh[i]))])
         write_png(a.out / "heldout_sheet.png", contact_sheet(rows, ["render", "enhanced", "|error| x4"]))
         print("  heldout_sheet.png rows: " + ", ".join(f"frame {held[j]} {ps[j]:.2f} dB" for j in picked))
+        if radiometric:   # what the held-out views were scored with, for analyses without re-mapping
+            np.savez_compressed(a.out / "heldout_views.npz", held=np.asarray(held), kfs=np.asarray(kfs),
+                                app_frames=np.asarray(app_frames), canonical=np.stack([rendered[i][1] for i in held]),
+                                counts=np.stack([counts[i] for i in held]).astype(np.float32),
+                                eight=np.stack([eight[i] for i in held]).astype(np.float32),
+                                raw=np.stack(raw).astype(np.uint16), frozen=seq.frozen, timestamps=seq.timestamps,
+                                lo_hi=np.array([rad.lo, rad.hi]))
         it = np.asarray(log["iter"])
         write_png(a.out / "loss_curve.png", loss_curve(it, {k: log[k] for k in ("loss", "l1", "depth_l1")},
                                                        "bench/map.py mapping loss"))
