@@ -61,6 +61,7 @@ from tomgs_formats.workspace import Workspace, atomic_dir, clean_stale_tmp
 from tomgs_recon.errors import InputError, MissingArtifactError, TomgsError, TrackingFailure
 from tomgs_recon.evaluation import plots
 from tomgs_recon.geometry.camera import invert_pose
+from tomgs_recon.mapping.appearance import AppearanceConfig
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.proxy_depth import ProxyDepthConfig, proxy_depth
@@ -134,15 +135,21 @@ class MapStageConfig:
             raise InputError(str(e)) from None
 
 
-def radiometric_mapper_config(mc: MapConfig, sensor_field_px: int = 32) -> MapConfig:
+def radiometric_mapper_config(mc: MapConfig, sensor_field_px: int = 32, prior_weight: float = 0.01) -> MapConfig:
     """The mapper configuration for a radiometric target: per-frame global gain/offset (not a spatial
     grid per frame; the gain held near 1 by a 100x identity prior) and, unless one was set, the
-    camera-fixed sensor field."""
+    camera-fixed sensor field. The identity prior's weight drops to ``prior_weight`` when it is at
+    its default: a microbolometer drifts by ~0.1 of the normalised range over a few seconds, and
+    at weight 1 the prior costs as much as the data term, so the offsets stop following the drift
+    and the map absorbs it (240-frame bench: psnr 27.2 -> 29.9 dB, MAE 4.1 -> 2.7 counts with 0.01;
+    bench/RESULTS.md)."""
     import copy
 
     mc = copy.deepcopy(mc)
     mc.appearance.model = "global"
     mc.appearance.gain_weight = max(mc.appearance.gain_weight, 100.0)
+    if mc.appearance.weight == AppearanceConfig().weight:
+        mc.appearance.weight = float(prior_weight)
     if mc.appearance.sensor_field_px == 0:
         mc.appearance.sensor_field_px = int(sensor_field_px)
     return mc
