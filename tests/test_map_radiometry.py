@@ -310,3 +310,17 @@ def test_mesh_of_a_radiometric_map_carries_counts_and_kelvin(tmp_path):
     np.testing.assert_allclose(kelvin, counts / 18.0 + 293.15 - 7000.0 / 18.0, rtol=1e-5)
     rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
     assert (rgb[:, 0] != rgb[:, 2]).any()    # inferno, not gray
+
+
+def test_radiometric_config_weakens_the_default_identity_prior_only():
+    """A radiometric map lets the per-frame terms follow the sensor drift (prior weight 0.01), but
+    a weight the user set is kept."""
+    from tomgs_recon.mapping.mapper import MapConfig
+    from tomgs_recon.stages.map import radiometric_mapper_config
+
+    mc = radiometric_mapper_config(MapConfig())
+    assert mc.appearance.weight == pytest.approx(0.01) and mc.appearance.model == "global"
+    set_by_user = MapConfig()
+    set_by_user.appearance.weight = 0.5
+    assert radiometric_mapper_config(set_by_user).appearance.weight == 0.5
+    assert MapConfig().appearance.weight == 1.0   # the 8-bit default is untouched
