@@ -150,6 +150,50 @@ def test_global_drift_terms_recover_known_gain_offset():
     assert np.corrcoef(ga, a[used])[0, 1] > 0.95 and np.corrcoef(gb, b[used])[0, 1] > 0.95
 
 
+def test_camera_fixed_drift_shape_is_learned():
+    """Frames = image + c_k * D(u) with a camera-fixed shape D and growing amplitudes c_k: the
+    drift channel leaves its start (amplitude x shape, both zero, has no gradient) and its
+    amplitudes follow c_k."""
+    from tests.test_map_mapper import _backend, _sequence
+    from tomgs_recon.mapping.appearance import AppearanceConfig
+    from tomgs_recon.mapping.mapper import MapConfig, train_map
+
+    torch.manual_seed(0)
+    img, depth, T_cw, cam, _ = _sequence(n=16, w=64, h=48)
+    kf = [i for i in range(len(img)) if i % 5 != 0][::2]
+    shape = np.broadcast_to(np.linspace(-1.0, 1.0, 64, dtype=np.float32), (48, 64))
+    c = np.linspace(-0.08, 0.08, len(kf))
+    drifted = np.stack([img[i] + c[j] * shape for j, i in enumerate(kf)]).astype(np.float32)
+    cfg = MapConfig(backend=_backend(), init_iterations=60, iters_per_keyframe=10, final_iterations=150,
+                    views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
+                    spawn_downsample_first=4, spawn_downsample=8, coarse_factor=1, covis_filter=False,
+                    appearance=AppearanceConfig(model="global", weight=0.01, global_lr=5e-3, lr=5e-3,
+                                                sensor_field_px=16, gain_weight=100.0))
+    _, log = train_map(drifted, T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg, progress=False)
+    used = log["keyframes_used"]
+    field, amp = log["sensor_field"], log["sensor_drift"][used]
+    # the learned shape x amplitude, as the render applies it, against the true drift per frame
+    learned = np.stack([a * field[2] for a in amp])
+    cells = np.stack([c[j] * shape.reshape(3, 16, 4, 16).mean(axis=(1, 3)) for j in used])
+    assert np.abs(amp).max() > 1e-3, amp
+    assert np.corrcoef(learned.ravel(), (cells - cells.mean(0)).ravel())[0, 1] > 0.8
+
+
+def test_uncovered_render_pixels_are_filled_from_covered_ones():
+    """A strip the map does not cover (alpha < 0.5) takes the values of the covered pixels beside
+    it instead of compositing towards 0; covered pixels are left unchanged."""
+    from tomgs_recon.mapping.radiometry import fill_uncovered
+
+    v = np.tile(np.linspace(0.4, 0.6, 80, dtype=np.float32), (64, 1))
+    alpha = np.ones_like(v)
+    alpha[:, :3] = np.array([0.1, 0.3, 0.45])   # a border strip past what the mapping views saw
+    rendered = v * alpha                        # composited over a background of 0
+    out = fill_uncovered(rendered, alpha)
+    assert np.array_equal(out[:, 3:], rendered[:, 3:])
+    assert np.abs(out[:, :3] - v[:, :3]).max() < 0.02   # was 0.36 below the surface's value
+    assert np.array_equal(fill_uncovered(rendered, np.ones_like(v)), rendered)
+
+
 # --- the map/render/eval stages on 16-bit raw frames ------------------------------------------
 def _radiometric_workspace(root, n=26):
     """A workspace with 16-bit raw frames, ground-truth poses and tracked depth (keyframes every
@@ -266,3 +310,17 @@ def test_mesh_of_a_radiometric_map_carries_counts_and_kelvin(tmp_path):
     np.testing.assert_allclose(kelvin, counts / 18.0 + 293.15 - 7000.0 / 18.0, rtol=1e-5)
     rgb = np.stack([v["red"], v["green"], v["blue"]], 1)
     assert (rgb[:, 0] != rgb[:, 2]).any()    # inferno, not gray
+
+
+def test_radiometric_config_weakens_the_default_identity_prior_only():
+    """A radiometric map lets the per-frame terms follow the sensor drift (prior weight 0.01), but
+    a weight the user set is kept."""
+    from tomgs_recon.mapping.mapper import MapConfig
+    from tomgs_recon.stages.map import radiometric_mapper_config
+
+    mc = radiometric_mapper_config(MapConfig())
+    assert mc.appearance.weight == pytest.approx(0.01) and mc.appearance.model == "global"
+    set_by_user = MapConfig()
+    set_by_user.appearance.weight = 0.5
+    assert radiometric_mapper_config(set_by_user).appearance.weight == 0.5
+    assert MapConfig().appearance.weight == 1.0   # the 8-bit default is untouched
