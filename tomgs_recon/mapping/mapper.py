@@ -328,12 +328,11 @@ class Mapper:
         return next(k for k in reversed(self.kept) if not self.support[k])
 
     def add_support(self, k: int) -> bool:
-        """Support view ``k``: visible set from the current map, appearance from the previous kept
-        view; kept without the keyframe test, never in the window (True if added)."""
+        """Support view ``k``: appearance from the previous kept view; kept without the keyframe test,
+        never in the window, so no visible set (only window views' sets are read) (True if added)."""
         if not self.kept or len(self.model) == 0:
             self.dropped.append(k)
             return False
-        self.vis[k] = self.visibility(k)
         if self.cfg.appearance.enabled:
             with torch.no_grad():
                 self.app[k] = self.app[self.kept[-1]]
