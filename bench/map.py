@@ -34,7 +34,7 @@ from tomgs_formats.splat_ply import write_splat_ply
 from tomgs_recon.evaluation.image_metrics import psnr, ssim
 from tomgs_recon.evaluation.plots import contact_sheet, loss_curve
 from tomgs_recon.geometry.camera import invert_pose
-from tomgs_recon.mapping.appearance import appearance_at, interpolate_grids
+from tomgs_recon.mapping.appearance import appearance_at, remove_sensor_field, terms_in_time
 from tomgs_recon.mapping.keyframes import support_frames
 from tomgs_recon.mapping.mapper import MapConfig, train_map
 from tomgs_recon.mapping.proxy_depth import proxy_depth
@@ -45,10 +45,17 @@ from tomgs_recon.mapping.raster import rasterize
 from tomgs_recon.mapping.schedule import refinement_plan
 from tomgs_recon.simulate.sensor import SensorConfig
 from tomgs_recon.stages.map import MapStageConfig
+from tomgs_recon.stages.render import RenderConfig
 from tomgs_recon.stages.common import is_heldout
 from tomgs_recon.simulate.sequence import SimConfig, simulate_sequence
 
 from map_profile import profiled, set_field
+
+
+def _psnr_fit(alone: np.ndarray, target: np.ndarray) -> float:
+    """PSNR of the map alone against ``target`` after a per-frame gain/offset fit (as `tomgs eval`)."""
+    gain, off = fit_gain_offset(alone, target)
+    return psnr(np.clip(gain * alone + off, 0, 1), np.clip(target, 0, 1))
 
 
 def heldout_mask(n: int) -> np.ndarray:
@@ -212,6 +219,7 @@ def main() -> None:
     app_frames = [kfs[i] for i in log["keyframes_used"]]
     ps, ss, tr, pq, pc = [], [], [], [], []
     m = model
+    term_fit = RenderConfig().term_fit   # as `tomgs render` (no frozen frames here: one drift segment)
 
     def render_view(i: int) -> tuple[np.ndarray, np.ndarray]:
         """(with the sensor field and the appearance interpolated from the keyframes around frame i,
@@ -223,7 +231,7 @@ def main() -> None:
             used_kf = log["keyframes_used"]
             v = torch.as_tensor(fill_uncovered(out.gray.numpy(), out.alpha.numpy())) if radiometric else out.gray
             g = appearance_at(v, i, app_frames, None if app is None else app[used_kf], field,
-                              None if field is None else drift[used_kf])
+                              None if field is None else drift[used_kf], term_fit if radiometric else 0)
             return (g.numpy() if radiometric else g.clamp(0, 1).numpy()), canon
 
     rendered = {i: render_view(i) for i in held}
@@ -237,7 +245,7 @@ def main() -> None:
         protocol_ceiling = float(np.mean([psnr(quiet_in[i].astype(np.float32) / 255.0, enh[i]) for i in held]))
     else:
         eight = {i: rendered[i][0] for i in held}
-    p_ply, p_flat, mae_c, t_raw, t_gt, t_gt_rmse = [], [], [], [], [], []
+    p_ply, p_noff, p_flat, mae_c, t_raw, t_gt, t_gt_rmse = [], [], [], [], [], [], []
     # linear calibration from reference temperatures in the mapping views only (as a calibration
     # from known surfaces would be): least squares of ground-truth kelvin on NUC-corrected counts
     sub = np.s_[::4, ::4]
@@ -251,15 +259,12 @@ def main() -> None:
         ss.append(ssim(g, enh[i]))
         pc.append(psnr(canon, enh[i]))
         target = rad.normalise(raw[i]) if radiometric else enh[i]
-        gain, off = fit_gain_offset(canon, target)
-        p_ply.append(psnr(np.clip(gain * canon + off, 0, 1), np.clip(target, 0, 1)))
-        if field is not None:   # the frame flat-field corrected by the learned camera-fixed field
-            f = torch.nn.functional.interpolate(torch.as_tensor(field)[None], size=(h, w), mode="bilinear",
-                                                align_corners=False)[0].numpy().astype(np.float64)
-            amp = float(interpolate_grids(drift[log["keyframes_used"]], app_frames, i))
-            flat = (target - f[1] - amp * f[2]) / (1.0 + f[0])
-            gain, off = fit_gain_offset(canon, flat)
-            p_flat.append(psnr(np.clip(gain * canon + off, 0, 1), np.clip(flat, 0, 1)))
+        p_ply.append(_psnr_fit(canon, target))
+        if field is not None:   # as `tomgs eval`: the sequence-wide flat field, then the frame's drift shape too
+            p_noff.append(p_ply[-1])
+            p_ply[-1] = _psnr_fit(canon, remove_sensor_field(target, field))
+            amp = float(terms_in_time(drift[log["keyframes_used"]], app_frames, i, term_fit))
+            p_flat.append(_psnr_fit(canon, remove_sensor_field(target, field, amp)))
         if radiometric:
             c = counts[i]
             mae_c.append(float(np.abs(c - raw[i].astype(np.float64)).mean()))
@@ -289,6 +294,8 @@ def main() -> None:
         "psnr_heldout_vs_noise_free": float(np.mean(pq)), "psnr_heldout_canonical": float(np.mean(pc)),
         "appearance": app is not None, "target": a.target if radiometric else "enhanced",
         "psnr_ply": float(np.mean(p_ply)), "psnr_ply_min": float(np.min(p_ply)),
+        "psnr_ply_no_flat_field": float(np.mean(p_noff)) if p_noff else None,
+        "psnr_ply_no_flat_field_min": float(np.min(p_noff)) if p_noff else None,
         "psnr_protocol_ceiling": protocol_ceiling,
         "psnr_ply_flat_field": float(np.mean(p_flat)) if p_flat else None,
         "psnr_ply_flat_field_min": float(np.min(p_flat)) if p_flat else None,
@@ -299,6 +306,7 @@ def main() -> None:
         "radiometry": rad.to_dict() if rad else None, "kelvin_per_count": k_per_count, "kelvin_offset": k_off,
         "psnr_heldout_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, ps)},
         "psnr_ply_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, p_ply)},
+        "psnr_ply_no_flat_field_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, p_noff)},
         "mae_counts_per_frame": {int(i): round(float(v), 2) for i, v in zip(held, mae_c)}, "noise_only_psnr": noise_psnr, "nuc": not a.no_nuc, "gaussians": len(model), "map_seconds": t_map, "map_cpu_seconds": cpu_map,
         "sim_enhance_seconds": t_sim, "iterations": len(log["iter"]), "renders": log["renders"],
         "render_ms_mean_training": log["render_ms"], "fwd_bwd_ms_final_map": 1000 * fb,
@@ -316,8 +324,10 @@ def main() -> None:
     print(f"  psnr_ply (the map alone vs the held-out frame in the sequence-wide tone map, global gain/offset fit): "
           f"{results['psnr_ply']:.2f} dB (min {results['psnr_ply_min']:.2f})   [target >= 30 dB]")
     if p_flat:
-        print(f"  psnr_ply with the frame flat-field corrected by the map's camera-fixed field (learned without it): "
-              f"{results['psnr_ply_flat_field']:.2f} dB (min {results['psnr_ply_flat_field_min']:.2f})")
+        print(f"  (psnr_ply removes the sequence-wide flat field, the static part of the map's camera-fixed field; "
+              f"without it {results['psnr_ply_no_flat_field']:.2f} dB (min {results['psnr_ply_no_flat_field_min']:.2f}); "
+              f"also removing the frame's drift shape {results['psnr_ply_flat_field']:.2f} dB "
+              f"(min {results['psnr_ply_flat_field_min']:.2f}))")
     if radiometric:
         print(f"  protocol ceiling (the noise-free sensor's frame enhanced in place of each held-out frame): "
               f"{protocol_ceiling:.2f} dB")

@@ -23,6 +23,8 @@ def command(
                                          "(canonical renders go to WS/renders/canonical/)"),
     colormap: str = typer.Option(_D.colormap, "--colormap", help="radiometric previews: gray | inferno | ironbow | "
                                  "magma | plasma | viridis | turbo"),
+    term_fit: int = typer.Option(_D.term_fit, "--term-fit", help="radiometric maps: a held-out frame's gain/offset from "
+                                 "a line in time through this many nearest mapping frames (0: linear between two)"),
     force: bool = typer.Option(False, "--force", help="redo even if up to date"),
     overwrite: bool = typer.Option(False, "--overwrite", help="--out: replace a folder tomgs did not write "
                                    "(a workspace is never replaced)"),
@@ -33,5 +35,5 @@ def command(
 
     cfg = _D(every=every, poses=str(poses) if poses else None, out=str(out) if out else None,
                        video=video, backend=backend, appearance=appearance, overwrite=overwrite,
-                       colormap=colormap)
+                       colormap=colormap, term_fit=term_fit)
     print_result(run(Workspace(ws), cfg, force=force))

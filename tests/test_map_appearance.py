@@ -6,8 +6,9 @@ import torch
 
 from tomgs_formats.appearance import AppearanceGrids, read_appearance, write_appearance
 from tomgs_recon.errors import InputError
-from tomgs_recon.mapping.appearance import (AppearanceConfig, appearance_fields, apply_appearance, grid_shape,
-                                            interpolate_grids)
+from tomgs_recon.mapping.appearance import (AppearanceConfig, appearance_at, appearance_fields, apply_appearance,
+                                            apply_sensor_field, drift_segments, grid_shape, interpolate_grids,
+                                            remove_sensor_field, terms_in_time)
 
 
 def test_grid_shape_and_identity():
@@ -40,6 +41,46 @@ def test_interpolate_grids_linear_in_time_and_clamped():
     assert interpolate_grids(grids, frames, 99)[0, 0, 0] == 3.0
     # keyframes need not be sorted
     assert interpolate_grids(grids[::-1], frames[::-1], 15)[0, 0, 0] == pytest.approx(0.5)
+
+
+def test_terms_in_time_follow_the_drift_line_past_one_outlier_keyframe():
+    """A linear drift of the offsets (the sensor's) with one keyframe 6 counts off: the held-out
+    frames next to it get the line, not the outlier; exact on a line, extrapolated at the ends, and
+    a flat-field segment boundary keeps the other segment's keyframes out."""
+    frames = np.arange(0, 100, 8)
+    off = 0.4 * frames.astype(np.float64)           # counts: 12 counts/s at 30 frames/s
+    noisy = off.copy()
+    noisy[6] += 6.0                                  # keyframe 48 traded its offset with new content
+    terms = np.stack([np.zeros_like(noisy), noisy], 1)[:, :, None, None]     # [K, 2, 1, 1]
+    for t in (46, 50):
+        lin = float(interpolate_grids(terms, frames, t)[1, 0, 0])
+        fit = float(terms_in_time(terms, frames, t, 6)[1, 0, 0])
+        assert abs(fit - 0.4 * t) < 0.5 * abs(lin - 0.4 * t) and abs(lin - 0.4 * t) > 2.5
+    np.testing.assert_allclose(terms_in_time(off, frames, 37.0, 6), 0.4 * 37.0, atol=1e-9)
+    assert terms_in_time(off, frames, 110.0, 6) == pytest.approx(44.0)   # past the last keyframe
+    assert terms_in_time(off, frames, 110.0, 0) == pytest.approx(off[-1])  # 0: as interpolate_grids
+    # an FFC at frame 50 resets the drift: frames after it see only their own segment's line
+    reset = np.where(frames >= 50, 0.4 * (frames - 50), off)
+    assert terms_in_time(reset, frames, 70.0, 6, breaks=[50]) == pytest.approx(8.0)
+    assert list(drift_segments([False, True, True, False, False, True, False])) == [3, 6]
+    g = torch.full((4, 5), 0.5)
+    field = np.zeros((3, 1, 1), np.float32)
+    field[2] = 1.0
+    out = appearance_at(g, 37.0, frames, None, field, off / 100.0, nearest=6)
+    np.testing.assert_allclose(out.numpy(), 0.5 + 0.4 * 37.0 / 100.0, atol=1e-6)
+
+
+def test_removing_the_sensor_field_inverts_it():
+    """The sequence-wide flat field (amplitude 0) and the full field with a frame's drift amplitude
+    are undone exactly by :func:`remove_sensor_field`."""
+    rng = np.random.default_rng(0)
+    field = (0.05 * rng.normal(size=(3, 4, 5))).astype(np.float32)
+    v = torch.as_tensor(rng.uniform(0.2, 0.8, (32, 40)).astype(np.float32))
+    for amp in (0.0, 0.7):
+        seen = apply_sensor_field(v.double(), torch.as_tensor(field), amp).numpy()
+        np.testing.assert_allclose(remove_sensor_field(seen, field, amp), v.numpy(), atol=1e-6)
+    assert np.abs(remove_sensor_field(apply_sensor_field(v.double(), torch.as_tensor(field), 0.7).numpy(), field)
+                  - v.numpy()).max() > 0.01      # the drift shape is not part of the static field
 
 
 def test_appearance_file_roundtrip_and_bad_file(tmp_path):

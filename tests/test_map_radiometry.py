@@ -259,8 +259,8 @@ def test_heldout_pixels_never_reach_their_render(tmp_path, monkeypatch):
     assert all(b[1].dtype == np.uint16 and b[0].dtype == np.uint8 for b in before.values())
     assert all((rdir / "preview" / f"{s}.png").exists() for s in held)
     figs = ev.run(ws, ev.EvalConfig(lpips=False)).figures
-    for key in ("psnr", "psnr_ply", "psnr_ply_flat_field", "radiometric_mae_counts", "temperature_mae_k",
-                "temperature_rmse_k"):
+    for key in ("psnr", "psnr_ply", "psnr_ply_no_flat_field", "psnr_ply_flat_field", "radiometric_mae_counts",
+                "temperature_mae_k", "temperature_rmse_k"):
         assert np.isfinite(figs[key]), key
     assert figs["temperature_mae_k"] == pytest.approx(figs["radiometric_mae_counts"] / 18.0, rel=0.1, abs=0.02)
     assert figs["psnr_ply"] > 15.0

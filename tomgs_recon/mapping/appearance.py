@@ -115,6 +115,17 @@ def apply_sensor_field(gray: torch.Tensor, field: torch.Tensor, amplitude) -> to
     return (1.0 + f[0]) * gray + f[1] + amplitude * f[2]
 
 
+def remove_sensor_field(value: np.ndarray, field: np.ndarray, amplitude: float = 0.0) -> np.ndarray:
+    """The inverse of :func:`apply_sensor_field` on an image in the map's value (float64 [H, W]):
+    ``(value - B - c * D) / (1 + A)``. With ``amplitude`` 0 it removes the sequence-wide part only
+    (gain and offset shading at the sequence's mean drift: the mapper centres the amplitudes), i.e.
+    the low-frequency flat-field correction one stored field gives every frame of the sequence."""
+    v = np.asarray(value, np.float64)
+    f = F.interpolate(torch.as_tensor(np.asarray(field, np.float32))[None], size=v.shape, mode="bilinear",
+                      align_corners=False)[0].numpy().astype(np.float64)
+    return (v - f[1] - float(amplitude) * f[2]) / (1.0 + f[0])
+
+
 def initial_sensor_field(fh: int, fw: int, device=None, scale: float = 1e-3) -> torch.Tensor:
     """Starting value of the camera-fixed field [3, fh, fw]: zero gain and offset, and a small
     centred radial shape in the drift channel.
@@ -157,15 +168,51 @@ def interpolate_grids(grids: np.ndarray, frames: np.ndarray, t: float) -> np.nda
     return (1.0 - w) * g[j - 1] + w * g[j]
 
 
-def appearance_at(gray: torch.Tensor, t: float, frames, grids=None, field=None, drift=None) -> torch.Tensor:
+def drift_segments(frozen) -> np.ndarray:
+    """Frame indices where a new flat-field segment starts: the first frame after each run of
+    frozen frames (a camera's FFC freezes the stream, then its offset drift starts again)."""
+    f = np.asarray(frozen, bool)
+    return np.flatnonzero(f[:-1] & ~f[1:]) + 1 if f.size > 1 else np.zeros(0, np.int64)
+
+
+def terms_in_time(values: np.ndarray, frames, t: float, nearest: int = 6, breaks=()) -> np.ndarray:
+    """Per-frame terms at frame index ``t`` from a least-squares line in time through the
+    ``nearest`` mapping frames (``frames``, with ``values`` [K, ...]) closest to ``t`` in the same
+    flat-field segment (``breaks``: :func:`drift_segments`); it extrapolates before the first and
+    after the last. ``nearest`` < 3, or fewer frames in the segment: :func:`interpolate_grids`.
+
+    Why a line rather than the two keyframes around ``t``: a radiometric frame's gain/offset follow
+    the sensor's drift, smooth within a segment, but one keyframe whose view is mostly new map
+    content can trade its offset with that content (the 240-frame bench: one keyframe 6 counts
+    above its neighbours' line, inherited whole by the held-out views next to it)."""
+    values = np.asarray(values, np.float64)
+    fr = np.asarray(frames, np.float64)
+    seg = np.searchsorted(np.asarray(breaks, np.float64), fr, side="right")
+    own = seg == np.searchsorted(np.asarray(breaks, np.float64), t, side="right")
+    if own.sum() >= 2:
+        values, fr = values[own], fr[own]
+    if nearest < 3 or len(fr) < 3:
+        return interpolate_grids(values, fr, t)
+    sel = np.argsort(np.abs(fr - t), kind="stable")[:nearest]
+    x = fr[sel] - t
+    A = np.stack([np.ones_like(x), x], 1)
+    coef = np.linalg.lstsq(A, values[sel].reshape(len(sel), -1), rcond=None)[0]
+    return coef[0].reshape(values.shape[1:])
+
+
+def appearance_at(gray: torch.Tensor, t: float, frames, grids=None, field=None, drift=None,
+                  nearest: int = 0, breaks=()) -> torch.Tensor:
     """A render of the map at frame index ``t`` seen through the per-frame terms of the mapping
     frames ``frames``: the camera-fixed ``field`` [3, fh, fw] with its drift amplitude
     (``drift`` [K], interpolated to ``t``), then the appearance grid (``grids`` [K, 2, gh, gw],
-    interpolated to ``t``). Either part may be None."""
+    interpolated to ``t``). Either part may be None. ``nearest`` > 0: the terms from
+    :func:`terms_in_time` (radiometric maps) instead of linear between the two keyframes around ``t``."""
+    def at(v):
+        return terms_in_time(v, frames, t, nearest, breaks) if nearest else interpolate_grids(v, frames, t)
+
     out = gray
     if field is not None:
-        out = apply_sensor_field(out, torch.as_tensor(field, device=gray.device),
-                                 float(interpolate_grids(np.asarray(drift), frames, t)))
+        out = apply_sensor_field(out, torch.as_tensor(field, device=gray.device), float(at(np.asarray(drift))))
     if grids is not None:
-        out = apply_appearance(out, torch.as_tensor(interpolate_grids(grids, frames, t), device=gray.device))
+        out = apply_appearance(out, torch.as_tensor(np.asarray(at(grids), np.float32), device=gray.device))
     return out

@@ -10,8 +10,13 @@ Side by side per held-out view: ``psnr`` (the paper's protocol: the 8-bit render
 enhanced frame), ``psnr_ply`` (the map alone, as the PLY holds it, against the held-out frame in
 the same sequence-wide tone map as the map — the radiometric normalisation of its NUC-corrected
 counts, or the enhanced frame for an 8-bit map — after only a global gain/offset least-squares fit
-per frame; ``psnr_ply_flat_field`` also removes the map's camera-fixed sensor field, learned
-without the frame, from the frame first), and for radiometric maps ``radiometric_mae_counts`` (the 16-bit render against the
+per frame). For a radiometric map with a camera-fixed sensor field the normalisation includes the
+sequence-wide flat field: the field's gain and offset shading (one field for the whole sequence,
+learned by the mapper from the mapping frames only, stored in ``WS/map/appearance.npz``) is removed
+from the frame, as a low-frequency NUC would; the frame's own drift shape stays in it.
+``psnr_ply_no_flat_field`` is the same figure without that correction, ``psnr_ply_flat_field``
+also removes the frame's drift shape at its amplitude fitted in time from the mapping frames. For
+radiometric maps ``radiometric_mae_counts`` (the 16-bit render against the
 NUC-corrected raw frame) and, when calibrated, ``temperature_mae_k`` / ``temperature_rmse_k``
 against the raw frame in the same calibration and, with ``gt_temperature`` (a folder of
 per-frame kelvin ``.npy`` files named like the input frames, as ``tomgs simulate --temperature``
@@ -114,6 +119,23 @@ def load_lpips(device: str = "cpu") -> tuple[AlexLPIPS | None, str]:
         return None, f"LPIPS weights unusable ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"
 
 
+def _psnr_fit(alone: np.ndarray, target: np.ndarray) -> float:
+    """PSNR of the map alone against ``target`` after their per-frame 2-parameter gain/offset fit."""
+    from tomgs_recon.mapping.radiometry import fit_gain_offset
+
+    g, o = fit_gain_offset(alone, target)
+    return psnr(np.clip(g * alone + o, 0, 1), np.clip(target, 0, 1))
+
+
+def _render_term_fit(ws: Workspace) -> int:
+    """The ``term_fit`` that `tomgs render` ran with (its default when unrecorded)."""
+    from tomgs_formats.manifest import Manifest
+    from tomgs_recon.stages.render import RenderConfig
+
+    rec = Manifest(ws).stage("render") or {}
+    return int((rec.get("params") or {}).get("term_fit", RenderConfig().term_fit))
+
+
 class _Radiometric:
     """The held-out frames' references of a radiometric map (NUC-corrected counts, kelvin)."""
 
@@ -130,6 +152,11 @@ class _Radiometric:
         self.gt_dir = Path(cfg.gt_temperature) if cfg.gt_temperature else None
         from tomgs_formats.appearance import read_appearance
         self.app = read_appearance(ws.appearance_npz) if self.rad and ws.appearance_npz.exists() else None
+        self.term_fit, self.breaks = _render_term_fit(ws), ()
+        if self.rad:
+            from tomgs_recon.mapping.appearance import drift_segments
+
+            self.breaks = drift_segments([f.frozen for f in self.records.values()])
         if self.gt_dir is not None and not self.gt_dir.is_dir():
             raise InputError(f"{self.gt_dir}: ground-truth temperature folder not found")
 
@@ -143,7 +170,6 @@ class _Radiometric:
         """Per-frame radiometric figures (empty for an 8-bit map)."""
         import cv2
         from tomgs_formats.radiometry import read_float_image
-        from tomgs_recon.mapping.radiometry import fit_gain_offset
 
         if self.rad is None:
             return {}
@@ -154,19 +180,15 @@ class _Radiometric:
         c = read_image(rp).astype(np.float64)
         target = self.rad.normalise(ref)
         alone = canon if canon is not None else self.rad.normalise(c)
-        g, o = fit_gain_offset(alone, target)
-        row = {"psnr_ply": psnr(np.clip(g * alone + o, 0, 1), np.clip(target, 0, 1)),
-               "radiometric_mae_counts": float(np.abs(c - ref).mean())}
+        row = {"psnr_ply": _psnr_fit(alone, target), "radiometric_mae_counts": float(np.abs(c - ref).mean())}
         if self.app is not None and self.app.field is not None:
-            # the frame flat-field corrected by the map's camera-fixed field (learned without it)
-            from tomgs_recon.mapping.appearance import interpolate_grids
+            # the sequence-wide flat field (learned without the frame), then also the frame's drift shape
+            from tomgs_recon.mapping.appearance import remove_sensor_field, terms_in_time
 
-            f = np.stack([cv2.resize(ch, (target.shape[1], target.shape[0]), interpolation=cv2.INTER_LINEAR)
-                          for ch in self.app.field]).astype(np.float64)
-            amp = float(interpolate_grids(self.app.drift, self.app.frames, int(stem)))
-            flat = (target - f[1] - amp * f[2]) / (1.0 + f[0])
-            g, o = fit_gain_offset(alone, flat)
-            row["psnr_ply_flat_field"] = psnr(np.clip(g * alone + o, 0, 1), np.clip(flat, 0, 1))
+            row["psnr_ply_no_flat_field"] = row["psnr_ply"]
+            row["psnr_ply"] = _psnr_fit(alone, remove_sensor_field(target, self.app.field))
+            amp = float(terms_in_time(self.app.drift, self.app.frames, int(stem), self.term_fit, self.breaks))
+            row["psnr_ply_flat_field"] = _psnr_fit(alone, remove_sensor_field(target, self.app.field, amp))
         kp = self.ws.renders.kelvin(stem)
         if self.rad.calibrated and kp.exists():
             k = read_float_image(kp).astype(np.float64)
@@ -211,11 +233,7 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: EvalFolder) -> dict:
         if radio.rad is not None:
             row.update(radio.figures(p.stem, c, a.shape))
         else:   # the map alone against the enhanced frame after a global gain/offset fit
-            from tomgs_recon.mapping.radiometry import fit_gain_offset
-
-            alone = c if c is not None else a
-            g, o = fit_gain_offset(alone, b)
-            row["psnr_ply"] = psnr(np.clip(g * alone + o, 0, 1), b)
+            row["psnr_ply"] = _psnr_fit(c if c is not None else a, b)
         if model is not None:
             row["lpips"] = lpips_distance(model, a, b)
         rows.append(row)
@@ -225,7 +243,7 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: EvalFolder) -> dict:
     keys = ["psnr", "ssim"] + (["lpips"] if model is not None else [])
     if all("psnr_canonical" in r for r in rows):
         keys += ["psnr_canonical", "ssim_canonical"]
-    for k in ("psnr_ply", "psnr_ply_flat_field", "radiometric_mae_counts", "temperature_mae_k", "temperature_rmse_k",
+    for k in ("psnr_ply", "psnr_ply_no_flat_field", "psnr_ply_flat_field", "radiometric_mae_counts", "temperature_mae_k", "temperature_rmse_k",
               "temperature_mae_gt_k", "temperature_rmse_gt_k"):
         if rows and all(k in r for r in rows):
             keys.append(k)
@@ -234,7 +252,7 @@ def evaluate_renders(ws: Workspace, cfg: EvalConfig, out: EvalFolder) -> dict:
     figs = {"n_renders": len(rows)}
     for k in keys:
         figs[k] = float(np.mean([r[k] for r in rows]))
-    for k in ("psnr", "psnr_ply"):   # worst view beside the mean
+    for k in ("psnr", "psnr_ply", "psnr_ply_no_flat_field"):   # worst view beside the mean
         if k in keys:
             figs[f"{k}_min"] = float(np.min([r[k] for r in rows]))
     if radio.rad is not None:

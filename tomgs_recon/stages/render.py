@@ -13,7 +13,8 @@ flythrough along the whole trajectory.
 
 Radiometric maps (``WS/map/radiometry.json`` target ``radiometric``): each held-out render is a
 radiometric image (the map's value through the camera-fixed sensor field and the frame's global
-gain/offset interpolated in time) written as 16-bit counts to ``WS/renders/radiometric/NNNNNN.png``
+gain/offset and drift amplitude from a line in time through the nearest mapping frames,
+``term_fit``) written as 16-bit counts to ``WS/renders/radiometric/NNNNNN.png``
 (+ ``NNNNNN_kelvin.npy`` float32 when calibrated, + a false-colour preview with a legend in
 ``radiometric/preview/``). The 8-bit ``WS/renders/NNNNNN.png`` of the paper's protocol is the
 enhancement (the method and options ``tomgs enhance`` ran with) applied to those counts standing in
@@ -42,7 +43,7 @@ from tomgs_formats.radiometry import read_radiometry
 from tomgs_formats.workspace import RenderFolder, Workspace, atomic_dir, atomic_file, frame_stem
 from tomgs_recon.errors import InputError
 from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
-from tomgs_recon.mapping.appearance import appearance_at, apply_appearance, interpolate_grids
+from tomgs_recon.mapping.appearance import appearance_at, apply_appearance, drift_segments, interpolate_grids
 from tomgs_recon.mapping.raster import rasterize, resolve
 from tomgs_recon.stages.common import heldout_indices, load_splats, load_trajectory
 from tomgs_recon.stages import checks
@@ -74,11 +75,14 @@ class RenderConfig:
     """held-out renders with the keyframe appearance interpolated in time"""
     colormap: str = "inferno"
     """radiometric previews: gray | inferno | ironbow | magma | plasma | viridis | turbo"""
+    term_fit: int = 6
+    """radiometric maps: held-out terms from a line in time through this many nearest mapping frames (0: linear between two)"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""
         from tomgs_recon.mapping.radiometry import COLORMAPS
         checks.at_least("every", self.every, 0)
+        checks.at_least("term_fit", self.term_fit, 0)
         checks.positive("video_fps", self.video_fps)
         checks.one_of("colormap", self.colormap, COLORMAPS)
 
@@ -123,8 +127,10 @@ def _enhance_options(ws: Workspace):
 
 
 def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.ndarray, cam: PinholeCamera,
-                        backend: str, bg: float, app, rad, pattern, colormap: str, tmp: Path) -> None:
-    """Write the radiometric renders of held-out frames ``idx`` and their enhanced 8-bit versions."""
+                        backend: str, bg: float, app, rad, pattern, colormap: str, tmp: Path,
+                        term_fit: int = 0) -> None:
+    """Write the radiometric renders of held-out frames ``idx`` and their enhanced 8-bit versions
+    (per-frame terms: :func:`~tomgs_recon.mapping.appearance.terms_in_time` over ``term_fit`` mapping frames, 0 = linear between two)."""
     from tomgs_formats.radiometry import write_float_image
     from tomgs_recon.enhance.nuc import CorrectedFrames
     from tomgs_recon.enhance.pipeline import enhance_replaced
@@ -139,6 +145,8 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
     if app is not None:
         out_dir.canonical_dir.mkdir(exist_ok=True)
     counts: dict[int, np.ndarray] = {}
+    frames = read_frames(ws)
+    breaks = drift_segments([f.frozen for f in frames])
     with torch.no_grad():
         for i, T in zip(idx, T_cw):
             out = rasterize(splats["means"], splats["quats"], splats["scales"], splats["opacities"],
@@ -146,7 +154,7 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
                             cam.width, cam.height, backend=backend, bg=bg)
             v = torch.as_tensor(fill_uncovered(out.gray.cpu().numpy(), out.alpha.cpu().numpy()), device=dev)
             if app is not None:
-                v = appearance_at(v, i, app.frames, app.grids, app.field, app.drift)
+                v = appearance_at(v, i, app.frames, app.grids, app.field, app.drift, term_fit, breaks)
                 write_png(out_dir.canonical(i), _u8(out.gray))
             c = rad.to_counts(v.cpu().numpy())
             counts[i] = np.clip(np.rint(c), 0, 65535).astype(np.uint16)
@@ -161,7 +169,6 @@ def radiometric_heldout(ws: Workspace, splats: dict, idx: list[int], T_cw: np.nd
                       false_colour_preview(shown, float(lo), float(hi), colormap, lab, f"frame {i}"))
             write_depth(out_dir.depth(i),
                         np.where(out.alpha.cpu().numpy() > 0.5, out.depth.cpu().numpy(), 0.0).astype(np.float32))
-    frames = read_frames(ws)
     raw = CorrectedFrames(_RawSeq(ws, frames, read_raw), pattern)
     method, opts = _enhance_options(ws)
     enh = enhance_replaced(raw, counts, method, opts, skip=[f.dropout for f in frames])
@@ -251,7 +258,7 @@ def run(ws: Workspace, cfg: RenderConfig, force: bool = False) -> StageResult:
             with atomic_dir(out_dir) as tmp:
                 RenderFolder(tmp).depth_dir.mkdir()
                 radiometric_heldout(ws, splats, idx, T_cw, cam, backend, cfg.bg, app if cfg.appearance else None,
-                                    rad, pattern, cfg.colormap, tmp)
+                                    rad, pattern, cfg.colormap, tmp, cfg.term_fit)
                 if cfg.video:
                     _, T_all = load_trajectory(ws)
                     posed = [i for i in range(len(T_all)) if np.isfinite(T_all[i]).all()]
