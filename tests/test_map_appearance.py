@@ -57,6 +57,10 @@ def test_terms_in_time_follow_the_drift_line_past_one_outlier_keyframe():
         fit = float(terms_in_time(terms, frames, t, 6)[1, 0, 0])
         assert abs(fit - 0.4 * t) < 0.5 * abs(lin - 0.4 * t) and abs(lin - 0.4 * t) > 2.5
     np.testing.assert_allclose(terms_in_time(off, frames, 37.0, 6), 0.4 * 37.0, atol=1e-9)
+    last = off.copy()
+    last[-1] += 6.0                                  # the outlier is the last keyframe (one-sided fit)
+    assert terms_in_time(last, frames, 94.0, 6) == pytest.approx(0.4 * 94.0, abs=0.2)
+    assert abs(float(interpolate_grids(last, frames, 94.0)) - 0.4 * 94.0) > 2.0
     assert terms_in_time(off, frames, 110.0, 6) == pytest.approx(44.0)   # past the last keyframe
     assert terms_in_time(off, frames, 110.0, 0) == pytest.approx(off[-1])  # 0: as interpolate_grids
     # an FFC at frame 50 resets the drift: frames after it see only their own segment's line

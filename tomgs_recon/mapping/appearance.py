@@ -176,15 +176,18 @@ def drift_segments(frozen) -> np.ndarray:
 
 
 def terms_in_time(values: np.ndarray, frames, t: float, nearest: int = 6, breaks=()) -> np.ndarray:
-    """Per-frame terms at frame index ``t`` from a least-squares line in time through the
-    ``nearest`` mapping frames (``frames``, with ``values`` [K, ...]) closest to ``t`` in the same
-    flat-field segment (``breaks``: :func:`drift_segments`); it extrapolates before the first and
-    after the last. ``nearest`` < 3, or fewer frames in the segment: :func:`interpolate_grids`.
+    """Per-frame terms at frame index ``t`` from a robust (Theil-Sen: median of the pairwise slopes,
+    median intercept, each value independently) line in time through the ``nearest`` mapping frames
+    (``frames``, with ``values`` [K, ...]) closest to ``t`` in the same flat-field segment
+    (``breaks``: :func:`drift_segments`); it extrapolates before the first and after the last.
+    ``nearest`` < 3, or fewer frames in the segment: :func:`interpolate_grids`.
 
     Why a line rather than the two keyframes around ``t``: a radiometric frame's gain/offset follow
     the sensor's drift, smooth within a segment, but one keyframe whose view is mostly new map
     content can trade its offset with that content (the 240-frame bench: one keyframe 6 counts
-    above its neighbours' line, inherited whole by the held-out views next to it)."""
+    above its neighbours' line, inherited whole by the held-out views next to it). Why robust: such
+    a keyframe is often the last one, where a least-squares line through one-sided neighbours
+    follows it further than the interpolation would."""
     values = np.asarray(values, np.float64)
     fr = np.asarray(frames, np.float64)
     seg = np.searchsorted(np.asarray(breaks, np.float64), fr, side="right")
@@ -194,10 +197,10 @@ def terms_in_time(values: np.ndarray, frames, t: float, nearest: int = 6, breaks
     if nearest < 3 or len(fr) < 3:
         return interpolate_grids(values, fr, t)
     sel = np.argsort(np.abs(fr - t), kind="stable")[:nearest]
-    x = fr[sel] - t
-    A = np.stack([np.ones_like(x), x], 1)
-    coef = np.linalg.lstsq(A, values[sel].reshape(len(sel), -1), rcond=None)[0]
-    return coef[0].reshape(values.shape[1:])
+    x, y = fr[sel] - t, values[sel].reshape(len(sel), -1)
+    i, j = np.triu_indices(len(sel), 1)
+    slope = np.median((y[j] - y[i]) / (x[j] - x[i])[:, None], axis=0)
+    return np.median(y - slope * x[:, None], axis=0).reshape(values.shape[1:])
 
 
 def appearance_at(gray: torch.Tensor, t: float, frames, grids=None, field=None, drift=None,

@@ -76,7 +76,7 @@ class RenderConfig:
     colormap: str = "inferno"
     """radiometric previews: gray | inferno | ironbow | magma | plasma | viridis | turbo"""
     term_fit: int = 6
-    """radiometric maps: held-out terms from a line in time through this many nearest mapping frames (0: linear between two)"""
+    """radiometric maps: held-out terms from a robust line in time through this many nearest mapping frames (0: linear between two)"""
 
     def check(self) -> None:
         """Raise ``InputError`` naming the first option with an invalid value."""
