@@ -155,3 +155,45 @@ def test_an_early_end_with_plateau_anneal_still_ends_at_the_final_learning_rate(
     r = _mapper(plateau_window=10, plateau_tol=0.5, final_per_view=60, plateau_anneal=True)
     r.load_state_dict(states[-1])
     assert r.total_planned == m.total_planned             # a resumed run keeps the shortened plan
+
+
+def _mapper_with_duplicate(**kw):
+    """Six inputs, the fourth a copy of the third (same pose and image): the keyframe test drops it
+    (and, on this short sequence, some others)."""
+    img, depth, T_cw, cam, _ = _sequence(n=12, w=48, h=40)
+    kf = [1, 3, 6, 6, 8, 11]
+    cfg = MapConfig(backend=_backend(), init_iterations=20, iters_per_keyframe=4, final_iterations=400,
+                    final_per_view=10.0, final_coarse_iterations=0, densify_every=0, spawn_downsample_first=4,
+                    spawn_downsample=8, plateau_tol=0.0, appearance=AppearanceConfig(enabled=False), **kw)
+    return Mapper(img[kf], T_cw[kf], depth[kf], np.ones_like(depth[kf], bool), cam, cfg)
+
+
+def test_the_refinement_budget_counts_the_kept_views_not_the_dropped_keyframes():
+    torch.manual_seed(0)
+    every = _mapper_with_duplicate(budget_kept_views=False)
+    every.run()
+    assert 3 in every.dropped and every.final_iter == 60            # 10 x 6 inputs
+    m = _mapper_with_duplicate()
+    planned = m.total_planned
+    assert m.n_final == 60                                           # before any keyframe test
+    states = []
+    m.run(checkpoint_cb=states.append)
+    n_kept = 6 - len(m.dropped)
+    assert 3 in m.dropped and len(m.kept) == n_kept and m.final_iter == 10 * n_kept
+    assert m.total_planned == planned - 10 * len(m.dropped)          # the learning-rate decay ends with it
+    assert np.isclose(m._lrs(m.total_planned)["means"], 0.01 * m.cfg.lr_means * m.extent)
+    r = _mapper_with_duplicate()
+    r.load_state_dict(states[0])                                     # saved while mapping, after the drops
+    assert r.phase == "map" and (r.n_final, r.total_planned) == (m.final_iter, m.total_planned)
+
+
+def test_a_refinement_that_does_not_densify_accumulates_no_statistics():
+    torch.manual_seed(0)
+    counts = {}
+    for frac in (0.0, 0.5):
+        m = _mapper(final_per_view=8.0, plateau_tol=0.0, final_densify_fraction=frac)
+        seen = []
+        m.run(on_step=lambda: seen.append((m.phase, m.strategy_state["count"].sum().item())))
+        counts[frac] = [c for phase, c in seen if phase == "final"]
+    assert len(set(counts[0.0])) == 1                  # no densification follows: the statistics stay as they were
+    assert len(set(counts[0.5])) > 1                   # the densifying part still counts its views

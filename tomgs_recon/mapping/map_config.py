@@ -20,15 +20,18 @@ class MapConfig:
     iters_per_keyframe: int = 30
     """per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2), at 1/coarse_factor resolution"""
     final_coarse_per_view: float = 40.0
-    """refinement iterations at 1/coarse_factor per mapping input (tracker keyframes and support views),
+    """refinement iterations at 1/coarse_factor per mapping view kept (tracker keyframes and support views),
     before the full-size ones: each costs ~0.45 of a full-size one, and the map alone gains about as much
     from it (bench/RESULTS.md, mapping speed)"""
     final_coarse_iterations: int = 1500
     """cap on the coarse refinement (0 = none)"""
     final_per_view: float = 14.0
-    """full-size refinement iterations per mapping input (0 = the cap)"""
+    """full-size refinement iterations per mapping view kept (0 = the cap)"""
     final_iterations: int = 400
     """cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM 26000)"""
+    budget_kept_views: bool = True
+    """the refinement budgets count the mapping views kept, so a redundant keyframe the keyframe test drops
+    buys no refinement iterations (False: every mapping input counts)"""
     plateau_window: int = 50
     """fewest iterations per window of the refinement's convergence test"""
     plateau_epochs: float = 3.0

@@ -18,7 +18,7 @@ Loop (poses fixed, no pose refinement):
    views (inputs flagged ``support``) are kept without the keyframe test, spawn nothing and enter
    the optimisation only as random past views and in the refinement.
 5. Refinement, one view per iteration, no isotropic term (MonoGS/Splat-SLAM colour refinement):
-   ``final_coarse_per_view`` x N iterations at 1/f (N mapping inputs, at most
+   ``final_coarse_per_view`` x N iterations at 1/f (N kept mapping views, at most
    ``final_coarse_iterations``), then ``final_per_view`` x N at full size (at most
    ``final_iterations``); each part ends early once its held-in loss plateaus and views are
    drawn by how well they fit (:mod:`.schedule`); densification only during the first
@@ -37,7 +37,7 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from tomgs_recon.geometry.camera import PinholeCamera
+from tomgs_recon.geometry.camera import PinholeCamera, invert_pose
 from tomgs_recon.mapping.appearance import (appearance_grid_shape, appearance_penalty,
                                              apply_appearance, apply_sensor_field, grid_shape,
                                              initial_sensor_field)
@@ -204,7 +204,10 @@ class Mapper:
         info = {"means2d": [o.means2d for o in outs], "radii": [o.radii for o in outs],
                 "width": cam.width, "height": cam.height, "refine_allowed": densify_ok}
         it = self.global_iter + self.final_iter
-        self._surgery(self.strategy.step_pre_backward, it, info)
+        # a refinement past its densifying part never reads the densification statistics again
+        stats = densify_ok or self.phase == "map" or self.cfg.densification != "tomgs"
+        if stats:
+            self._surgery(self.strategy.step_pre_backward, it, info)
         t0 = time.perf_counter()
         total.backward()
         self.render_seconds += time.perf_counter() - t0
@@ -226,7 +229,7 @@ class Mapper:
         self.last_view_losses = [(int(k), float(p["l1"]), float(p["l1_map"])) for k, p in zip(views, parts)]
         # after the optimiser step (gsplat calls it before): refinement edits the stepped tensors;
         # the statistics read means2d.grad, which the step leaves alone
-        counts = self._surgery(self.strategy.step_post_backward, it, info)
+        counts = self._surgery(self.strategy.step_post_backward, it, info) if stats else None
         if counts is not None:
             lg["events"].append({"iter": it, "densify": counts})
 
@@ -261,6 +264,18 @@ class Mapper:
         return torch.optim.Adam([{"params": [self.field], "lr": self.cfg.appearance.lr},
                                  {"params": [self.drift], "lr": self.cfg.appearance.global_lr}])
 
+    def _plan(self) -> tuple[int, int]:
+        return refinement_plan(self.cfg, self.views.n, self.views.coarse_cam is not None, len(self.dropped))
+
+    def _replan(self) -> None:
+        """After a drop while mapping: the refinement budget loses the dropped view's share, and the
+        means' learning-rate decay with it (it still ends where the refinement ends)."""
+        if self.phase != "map":
+            return
+        n_coarse, n_full = self._plan()
+        self.total_planned -= self.n_final - (n_coarse + n_full)
+        self.n_coarse_final, self.n_final = n_coarse, n_coarse + n_full
+
     def _views(self) -> list[int]:
         """Views of the next iteration: refinement one (:func:`.schedule.refinement_view`), else the
         newest window keyframe, other window keyframes and ``random_past`` older ones."""
@@ -292,6 +307,7 @@ class Mapper:
                 ov = iou(vis_k, self.vis[last])
                 if not is_new_keyframe(dist, float(self.median_depth[last]), ov, c):
                     self.dropped.append(k)
+                    self._replan()
                     self.log["events"].append({"iter": self.global_iter, "dropped_keyframe": k, "iou": ov})
                     return False
             if c.spawn_uncovered_only:
@@ -303,7 +319,7 @@ class Mapper:
         else:
             vis_k = torch.zeros(0, dtype=torch.bool)
         ds = c.spawn_downsample if has_map else c.spawn_downsample_first
-        new = spawn_from_depth(*self.views.arrays(k), _inv(self.T_cw[k]),
+        new = spawn_from_depth(*self.views.arrays(k), invert_pose(self.T_cw[k]),
                                self.K, ds, self.rng, kf_id=k, candidate_mask=cand_mask)
         if self.kept and self.cfg.appearance.enabled:
             with torch.no_grad():   # tone mapping changes smoothly: start from the previous keyframe's
@@ -332,6 +348,7 @@ class Mapper:
         never in the window, so no visible set (only window views' sets are read) (True if added)."""
         if not self.kept or len(self.model) == 0:
             self.dropped.append(k)
+            self._replan()
             return False
         if self.cfg.appearance.enabled:
             with torch.no_grad():
@@ -465,9 +482,11 @@ class Mapper:
         self.vis = {int(k): v for k, v in d["vis"].items()}
         if "n_final" in d:
             planned = self.n_final
+            replanned = sum(self._plan())   # the budget after the saved run's drops
+            self.total_planned -= planned - replanned
             self.n_coarse_final, self.n_final = int(d["n_coarse_final"]), int(d["n_final"])
             if self.cfg.plateau_anneal:   # the plan of the run that saved it, early stops included
-                self.total_planned -= planned - self.n_final
+                self.total_planned -= replanned - self.n_final
             self.stopped_early = [int(v) for v in d["stopped_early"]]
         if "held_in" in d:
             self.held.load(d["held_in"])
@@ -504,13 +523,6 @@ def _all_drift(mapper: Mapper) -> np.ndarray:
         if mapper.kept:
             out[mapper.kept] = mapper.drift_amplitudes().cpu().numpy()
     return out
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    Ti = np.eye(4)
-    Ti[:3, :3] = T[:3, :3].T
-    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return Ti
 
 
 def train_map(images, T_cw, proxy_depth, valid, camera: PinholeCamera, cfg: MapConfig | None = None,

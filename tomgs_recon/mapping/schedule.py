@@ -35,9 +35,13 @@ def plateaued(values: Sequence[float], window: int, rel_tol: float) -> bool:
     return before - last < rel_tol * abs(before)
 
 
-def refinement_plan(cfg, n_inputs: int, coarse: bool) -> tuple[int, int]:
+def refinement_plan(cfg, n_inputs: int, coarse: bool, n_dropped: int = 0) -> tuple[int, int]:
     """(coarse, full-size) refinement iterations of a map of ``n_inputs`` mapping inputs under a
-    :class:`~tomgs_recon.mapping.map_config.MapConfig` (no coarse part when ``coarse`` is False)."""
+    :class:`~tomgs_recon.mapping.map_config.MapConfig` (no coarse part when ``coarse`` is False), less
+    the share of the ``n_dropped`` redundant keyframes with ``cfg.budget_kept_views``: the budget buys
+    iterations per view the refinement trains on."""
+    if cfg.budget_kept_views:
+        n_inputs = max(n_inputs - int(n_dropped), 1)
     n_coarse = scaled_budget(cfg.final_coarse_per_view, n_inputs, cfg.final_coarse_iterations) if coarse else 0
     return n_coarse, scaled_budget(cfg.final_per_view, n_inputs, cfg.final_iterations)
 
