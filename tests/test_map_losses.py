@@ -110,3 +110,26 @@ def test_cpu_blur_matches_convolution_and_its_gradient_is_exact(monkeypatch):
         ssim(t, b).backward()
         grads.append(t.grad)
     assert torch.allclose(grads[0], grads[1], rtol=1e-4, atol=1e-7)
+
+
+def test_cpu_ssim_with_its_written_out_gradient_equals_the_autograd_one():
+    """The CPU SSIM (moments on OpenCV, gradient by hand) gives torch autograd's SSIM and gradient
+    through the same blur, also under a pixel mask, and passes gradcheck in float64."""
+    import tomgs_recon.mapping.losses as L
+
+    g = torch.Generator().manual_seed(5)
+    a = torch.rand(2, 37, 45, generator=g)
+    b = (a + 0.2 * torch.randn(2, 37, 45, generator=g)).clamp(0, 1)
+    w = torch.rand(2, 37, 45, generator=g)             # any incoming gradient, e.g. a mask / n
+    fast = a.clone().requires_grad_(True)
+    ref = a.clone().requires_grad_(True)
+    s_fast = ssim_map(fast, b)
+    s_ref = ssim_map(ref, b.clone().requires_grad_(True))   # a target with grad takes the autograd path
+    assert torch.allclose(s_fast, s_ref.detach(), atol=1e-6)
+    (s_fast * w).sum().backward()
+    (s_ref * w).sum().backward()
+    assert torch.allclose(fast.grad, ref.grad, rtol=1e-4, atol=1e-6)
+    x = torch.rand(1, 9, 12, dtype=torch.float64, generator=g).requires_grad_(True)
+    y = torch.rand(1, 9, 12, dtype=torch.float64, generator=g)
+    k = L._gauss_1d(11, 1.5).numpy().astype(np.float64)
+    assert torch.autograd.gradcheck(lambda t: L._SSIMCPU.apply(t, y, k), (x,), eps=1e-6, atol=1e-7)

@@ -47,12 +47,7 @@ class _SepBlurCPU(torch.autograd.Function):
 
 
 def _sep_filter(x: torch.Tensor, g: np.ndarray) -> torch.Tensor:
-    a = x.detach().numpy().reshape(-1, x.shape[-2], x.shape[-1])
-    out = np.empty_like(a)
-    k = g.astype(a.dtype)
-    for i in range(a.shape[0]):
-        cv2.sepFilter2D(a[i], -1, k, k, dst=out[i], borderType=cv2.BORDER_CONSTANT)
-    return torch.from_numpy(out.reshape(x.shape))
+    return torch.from_numpy(_sep_filter_np(x.detach().numpy(), g))
 
 
 def _blur(x: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
@@ -66,9 +61,56 @@ def _blur(x: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
     return F.conv2d(x, g.view(1, 1, size, 1).expand(c, 1, size, 1), padding=(pad, 0), groups=c)
 
 
+class _SSIMCPU(torch.autograd.Function):
+    """Per-pixel SSIM of CPU images x [B,H,W] (differentiable) and a constant target y, with the
+    gradient written out: the moments' blurs on OpenCV and the few products in numpy, where torch's
+    autograd runs some forty small tensor operations per image (bench/RESULTS.md, mapping speed).
+
+    With A1 = 2 mx my + C1, A2 = 2 sxy + C2, B1 = mx² + my² + C1, B2 = sxx + syy + C2 and
+    S = A1 A2 / (B1 B2), in terms of the blurred moments mx = G*x, mxx = G*x², mxy = G*xy:
+    dS/dmx = S (2 my / A1 - 2 my / A2 - 2 mx / B1 + 2 mx / B2), dS/dmxx = -S / B2,
+    dS/dmxy = 2 S / A2; G is self-adjoint (zero padding, symmetric window), so for an incoming
+    gradient v: dL/dx = G*(v dS/dmx) + 2 x G*(v dS/dmxx) + y G*(v dS/dmxy)."""
+
+    @staticmethod
+    def forward(ctx, x, y, g):
+        xa, ya = x.detach().numpy(), y.detach().numpy()
+        m = _sep_filter_np(np.stack([xa, ya, xa * xa, ya * ya, xa * ya], 1), g)
+        mx, my = m[:, 0], m[:, 1]
+        a1 = 2 * mx * my + SSIM_C1
+        a2 = 2 * (m[:, 4] - mx * my) + SSIM_C2
+        b1 = mx * mx + my * my + SSIM_C1
+        b2 = (m[:, 2] - mx * mx) + (m[:, 3] - my * my) + SSIM_C2
+        out = (a1 * a2) / (b1 * b2)
+        ctx.save = (xa, ya, mx, my, a1, a2, b1, b2, out, g)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, v):
+        xa, ya, mx, my, a1, a2, b1, b2, out, g = ctx.save
+        vs = v.detach().numpy() * out
+        d = np.stack([vs * (2 * my / a1 - 2 * my / a2 - 2 * mx / b1 + 2 * mx / b2), -vs / b2, 2 * vs / a2], 1)
+        d = _sep_filter_np(d, g)
+        return torch.from_numpy(d[:, 0] + 2 * xa * d[:, 1] + ya * d[:, 2]), None, None
+
+
+def _sep_filter_np(a: np.ndarray, g: np.ndarray) -> np.ndarray:
+    flat = np.ascontiguousarray(a).reshape(-1, a.shape[-2], a.shape[-1])
+    out = np.empty_like(flat)
+    k = g.astype(flat.dtype)
+    for i in range(flat.shape[0]):
+        cv2.sepFilter2D(flat[i], -1, k, k, dst=out[i], borderType=cv2.BORDER_CONSTANT)
+    return out.reshape(a.shape)
+
+
 def ssim_map(a: torch.Tensor, b: torch.Tensor, window: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA) -> torch.Tensor:
     """Per-pixel SSIM of two images [H,W] or [B,H,W] (values in [0,1]); same shape as the input."""
     squeeze = a.dim() == 2
+    if a.device.type == "cpu" and b.device.type == "cpu" and not b.requires_grad:
+        x = (a[None] if squeeze else a).float().contiguous()
+        y = (b[None] if squeeze else b).float().contiguous()
+        out = _SSIMCPU.apply(x, y, _gauss_1d(window, sigma).numpy())
+        return out[0] if squeeze else out
     x = (a[None] if squeeze else a)[:, None].float()
     y = (b[None] if squeeze else b)[:, None].float()
     # one grouped convolution for the five moments (x, y, x², y², xy)
