@@ -47,7 +47,7 @@ def short_run(request):
     img, depth, T_cw, cam, _ = _sequence(n=16, w=64, h=48)
     kf = [i for i in range(len(img)) if i % 5 != 0][::2]            # 7 keyframes, none held out
     cfg = MapConfig(backend=_backend(), init_iterations=40, iters_per_keyframe=6, final_iterations=50,
-                    views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
+                    final_per_view=0.0, views_per_iter=2, random_past=1, densify_every=30, densify_from=20,
                     spawn_downsample_first=4, spawn_downsample=8, coarse_factor=request.param,
                     # one global stretch, no per-frame tone: the appearance fields would only add
                     # parameters here (they are tested in test_map_appearance.py)
@@ -59,8 +59,8 @@ def short_run(request):
 def test_short_run_lowers_loss_and_reaches_psnr(short_run):
     img, T_cw, cam, kf, model, log, coarse = short_run
     loss = np.asarray(log["loss"])
-    if coarse == 1:
-        assert loss[-20:].mean() < 0.6 * loss[:10].mean()
+    if coarse == 1:   # one run's last window moves by ~15 % with float rounding alone (0.56-0.67 of the first)
+        assert loss[-20:].mean() < 0.7 * loss[:10].mean()
     else:   # keyframe losses are at half size (smoother images): compare within each phase
         ph = np.asarray(log["phase"])
         first = loss[ph == "map"]
@@ -228,7 +228,8 @@ def test_refinement_starts_coarse_then_renders_full_size(monkeypatch):
 
     monkeypatch.setattr(mapper_mod.Mapper, "render", spy)
     cfg = MapConfig(backend=_backend(), init_iterations=4, iters_per_keyframe=2, final_iterations=4,
-                    final_coarse_per_view=2, coarse_factor=2, spawn_downsample_first=4, spawn_downsample=8)
+                    final_coarse_per_view=2, coarse_factor=2, spawn_downsample_first=4, spawn_downsample=8,
+                    budget_kept_views=False)   # the budget of every input, whichever the keyframe test keeps
     _, log = train_map(img[:3], T_cw[:3], depth[:3], np.ones_like(depth[:3], bool), cam, cfg, progress=False)
     final = [(it, w) for ph, it, w in seen if ph == "final"]
     assert [w for it, w in final if it < 6] == [32] * 6          # 2 per keyframe x 3 keyframes
