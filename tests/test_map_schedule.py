@@ -173,7 +173,7 @@ def test_the_refinement_budget_counts_the_kept_views_not_the_dropped_keyframes()
     every = _mapper_with_duplicate(budget_kept_views=False)
     every.run()
     assert 3 in every.dropped and every.final_iter == 60            # 10 x 6 inputs
-    m = _mapper_with_duplicate()
+    m = _mapper_with_duplicate(budget_kept_views=True)
     planned = m.total_planned
     assert m.n_final == 60                                           # before any keyframe test
     states = []
@@ -182,7 +182,7 @@ def test_the_refinement_budget_counts_the_kept_views_not_the_dropped_keyframes()
     assert 3 in m.dropped and len(m.kept) == n_kept and m.final_iter == 10 * n_kept
     assert m.total_planned == planned - 10 * len(m.dropped)          # the learning-rate decay ends with it
     assert np.isclose(m._lrs(m.total_planned)["means"], 0.01 * m.cfg.lr_means * m.extent)
-    r = _mapper_with_duplicate()
+    r = _mapper_with_duplicate(budget_kept_views=True)
     r.load_state_dict(states[0])                                     # saved while mapping, after the drops
     assert r.phase == "map" and (r.n_final, r.total_planned) == (m.final_iter, m.total_planned)
 

@@ -19,20 +19,22 @@ class MapConfig:
     """first keyframe (MonoGS 1050 at initialisation; ~1/5)"""
     iters_per_keyframe: int = 30
     """per new keyframe (Splat-SLAM mapping_itr_num 60, MonoGS 150; 1/2), at 1/coarse_factor resolution"""
-    final_coarse_per_view: float = 30.0
-    """refinement iterations at 1/coarse_factor per mapping view kept (tracker keyframes and support views),
+    final_coarse_per_view: float = 40.0
+    """refinement iterations at 1/coarse_factor per mapping view (tracker keyframes and support views),
     before the full-size ones: each costs ~0.45 of a full-size one, and the map alone gains about as much
     from it (bench/RESULTS.md, mapping speed)"""
     final_coarse_iterations: int = 1500
     """cap on the coarse refinement (0 = none)"""
-    final_per_view: float = 7.0
-    """full-size refinement iterations per mapping view kept (0 = the cap; 14 with 40 coarse: 28 % more map
-    CPU on the sample for +0.1 dB of the map alone, bench/RESULTS.md, mapping speed)"""
+    final_per_view: float = 14.0
+    """full-size refinement iterations per mapping view (0 = the cap; 30 coarse + 7 full-size per view cost
+    28 % less map CPU on the sample at equal quality but lost 1.4 dB of the map alone on the 120-frame
+    bench, with budget_kept_views: bench/RESULTS.md, mapping speed)"""
     final_iterations: int = 400
     """cap on the full-size refinement over all keyframes (MonoGS/Splat-SLAM 26000)"""
-    budget_kept_views: bool = True
+    budget_kept_views: bool = False
     """the refinement budgets count the mapping views kept, so a redundant keyframe the keyframe test drops
-    buys no refinement iterations (False: every mapping input counts)"""
+    buys no refinement iterations (False: every mapping input counts; with dense keyframes the extra
+    iterations are what the map alone gains from)"""
     plateau_window: int = 50
     """fewest iterations per window of the refinement's convergence test"""
     plateau_epochs: float = 3.0

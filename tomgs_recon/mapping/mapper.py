@@ -18,8 +18,8 @@ Loop (poses fixed, no pose refinement):
    views (inputs flagged ``support``) are kept without the keyframe test, spawn nothing and enter
    the optimisation only as random past views and in the refinement.
 5. Refinement, one view per iteration, no isotropic term (MonoGS/Splat-SLAM colour refinement):
-   ``final_coarse_per_view`` x N iterations at 1/f (N kept mapping views, at most
-   ``final_coarse_iterations``), then ``final_per_view`` x N at full size (at most
+   ``final_coarse_per_view`` x N iterations at 1/f (N mapping inputs, or the kept views with
+   ``budget_kept_views``; at most ``final_coarse_iterations``), then ``final_per_view`` x N at full size (at most
    ``final_iterations``); each part ends early once its held-in loss plateaus and views are
    drawn by how well they fit (:mod:`.schedule`); densification only during the first
    ``final_densify_fraction`` (default none).
