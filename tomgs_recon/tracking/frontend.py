@@ -28,6 +28,7 @@ import torch
 from tomgs_recon.geometry.lie import se3_exp, se3_inv, se3_log
 from tomgs_recon.tracking import features as ft
 from tomgs_recon.tracking.ba import BAOptions, motion_only_ba
+from tomgs_recon.tracking import motion_start as ms
 from tomgs_recon.tracking.graph import FactorGraph, GraphState
 from tomgs_recon.tracking.projective import frame_distance, projective_transform, warp_disparity
 from tomgs_recon.tracking.two_view import TwoViewConfig, essential_pose
@@ -79,6 +80,12 @@ class FrontendConfig:
     """cells of a new keyframe that the carried map does not reach: 'median' of the reached cells | 'nearest'
     reached cell (which spread a close wall's disparity over a corridor entering the view: corridor pan seed 0
     5.94 % against 1.35 %; project measurement)"""
+    rotation_start: bool = False
+    """first guess of a new keyframe: rotation fitted to the motion filter's flow, centre held (motion_start)"""
+    hold_centre: int = 0
+    """a new keyframe's camera centre is put back after each of its first this many updates (motion_start)"""
+    depth_first: int = 0
+    """updates of the disparities alone (poses fixed) before a new keyframe's first pose update"""
     final_keyframe: bool = True
     """the last informative frame becomes a keyframe candidate whatever its motion (project addition):
     frames after the last keyframe otherwise have a keyframe on one side only, and the filler extrapolates
@@ -179,6 +186,7 @@ class Frontend:
         self.match_counts: list[int] = []         # matches of accepted keyframes with their predecessor
         self._cand_feats: tuple[int, ft.Features] | None = None   # (frame, features) of the candidate
         self.result = FrontendResult()
+        self._hold: tuple[int, torch.Tensor | None] = (0, None)   # updates left with the centre held, centre
         self.s = graph.w / cfg.reference_grid_width if cfg.reference_grid_width else 1.0
 
     # --- helpers -------------------------------------------------------------------------
@@ -298,6 +306,8 @@ class Frontend:
             return "ok"
         # the feature pose follows the motion model: when dense flow from the constant-velocity
         # guess collapsed (fast pan, gap, moving object), descriptor matches do not need a guess
+        if cfg.rotation_start:
+            motion_pose = ms.flow_rotation(g, motion_pose, self.fail.min_conf_fraction, cfg.ba, cfg.flow_init_iters)
         guesses = [lambda: motion_pose,
                    lambda: self._feature_pose(t, image, motion_pose) if cfg.feature_seed else None,
                    lambda: self._flow_pose(motion_pose) if cfg.flow_init else None,
@@ -559,14 +569,15 @@ class Frontend:
             # warmup: optimise everything seen so far (t0 = 1 fixes the first pose)
             n_seg = g.K - self.segment_start
             n = cfg.init_iters if n_seg >= cfg.warmup else cfg.iters1
-            info = g.update(n + extra_iters, self.segment_start + 1, g.K, cfg.ba,
-                            use_dso=use_dso and n_seg >= cfg.warmup)
+            self._start_phase()
+            info = self._update(n + extra_iters, self.segment_start + 1, use_dso and n_seg >= cfg.warmup)
             if n_seg >= cfg.warmup:
                 self.initialized = True
             return self._check(info, k)
         g.retire_edges(g.K - cfg.window)
         t0 = max(self.segment_start + 1, g.K - cfg.window)
-        info = g.update(cfg.iters1 + extra_iters, t0, g.K, cfg.ba, use_dso=use_dso)
+        self._start_phase()
+        info = self._update(cfg.iters1 + extra_iters, t0, use_dso)
         reason = self._check(info, k)
         if reason is not None:
             return reason
@@ -580,8 +591,18 @@ class Frontend:
                 g.add_edges([(g.K - 1, g.K - 1 - o) for o in range(1, cfg.radius + 2) if g.K - 1 - o >= lo]
                             + [(g.K - 1 - o, g.K - 1) for o in range(1, cfg.radius + 2) if g.K - 1 - o >= lo])
                 return None
-        info = g.update(cfg.iters2, t0, g.K, cfg.ba, use_dso=use_dso)
+        info = self._update(cfg.iters2, t0, use_dso)
         return self._check(info, g.K - 1)
+
+    def _start_phase(self) -> None:
+        """Disparity-only updates, then the centre hold of the new keyframe armed (FrontendConfig)."""
+        if self.cfg.depth_first:
+            self.g.update(self.cfg.depth_first, self.g.K, self.g.K, self.cfg.ba)
+        self._hold = (self.cfg.hold_centre, ms.camera_centre(self.g.poses[-1]))
+
+    def _update(self, n: int, t0: int, use_dso: bool):
+        info, self._hold = ms.held_updates(self.g, n, t0, self.cfg.ba, use_dso, self._hold)
+        return info
 
     # --- state snapshots for local re-initialisation -----------------------------------------
     def _snapshot(self) -> tuple[GraphState, bool, int]:
