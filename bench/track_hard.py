@@ -23,7 +23,9 @@ scene, the corridor drive, keeps it); ``--variants`` picks the trackers (``huber
 the Student-t rigidity weights of the graph updates, ``ba.student_t_weights``; ``count verify``:
 keyframe candidates verified by their descriptor-match count alone, without the dense-flow
 agreement of ``features.count_along_flow``; ``warp start``: new keyframes start from the newest
-keyframe's disparity map carried to them, ``projective.warp_disparity``, not a constant).
+keyframe's disparity map carried to them, ``projective.warp_disparity``, not a constant; ``rotation start`` /
+``rotation first``: a new keyframe's rotation fitted to the motion filter's flow first, then, for the
+latter, disparity-only updates and its camera centre held for its first updates, ``tracking/motion_start.py``).
 """
 from __future__ import annotations
 
@@ -94,8 +96,26 @@ def warp_start() -> TrackerConfig:
     return cfg
 
 
+def rotation_start() -> TrackerConfig:
+    """A new keyframe's first guess has its rotation fitted to the motion filter's flow, the motion
+    model's camera centre held (``FrontendConfig.rotation_start``, motion_start.rotation_pose)."""
+    cfg = TrackerConfig()
+    cfg.frontend.rotation_start = True
+    return cfg
+
+
+def rotation_first() -> TrackerConfig:
+    """``rotation_start``, then two updates of the disparities alone and the new keyframe's camera centre
+    held through its next three updates (``FrontendConfig.depth_first``, ``hold_centre``)."""
+    cfg = rotation_start()
+    cfg.frontend.depth_first = 2
+    cfg.frontend.hold_centre = 3
+    return cfg
+
+
 VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer, "huber only": huber_only,
-            "no loops": no_loop_closure, "count verify": count_verify, "warp start": warp_start}
+            "no loops": no_loop_closure, "count verify": count_verify, "warp start": warp_start,
+            "rotation start": rotation_start, "rotation first": rotation_first}
 
 
 def main(argv=None) -> int:
