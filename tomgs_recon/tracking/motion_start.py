@@ -1,14 +1,20 @@
-"""Rotation-first start of a new keyframe.
+"""Rotation-first start of a new keyframe (all optional, ``FrontendConfig``).
 
 A new keyframe starts from a constant disparity. In a fast pan, the first updates of the dense BA
-then explain part of the yaw by a sideways step: with a flat depth a small rotation and a small
-translation move the image alike, and the disparity, damped, changes too slowly to tell them apart.
-Two remedies, both optional (``FrontendConfig``):
+can then explain part of the yaw by a sideways step: with a flat depth a small rotation and a small
+translation move the image alike. The remedies here:
 
-* :func:`rotation_pose`: the candidate's rotation fitted to the motion filter's flow from the newest
-  keyframe (whose depth is already estimated) with the camera centre held at the motion model's;
-* :func:`hold_centre`: during the new keyframe's first updates its camera centre is put back after
-  every update, so that its rotation and depth settle before its translation is free.
+* :func:`rotation_pose` / :func:`flow_rotation` (``rotation_start``): the candidate's rotation fitted
+  to the motion filter's flow from the newest keyframe (whose depth is already estimated) with the
+  camera centre held at the motion model's; for a segment's second keyframe (identity guess, flat
+  anchor) it is the pure-rotation fit of a pan's first pair, which the essential matrix refuses;
+* ``depth_first``: disparity-only updates before the new keyframe's pose moves;
+* :func:`held_updates` (``hold_centre``): during the new keyframe's first updates its camera centre
+  is put back after every update, so that its rotation and depth settle before its translation is free.
+
+They stay off: on the pan bench (``bench/track_hard.py --variants "rotation start" "rotation first"``)
+the start alone is neutral and the held centre worse; a right start is pulled short again by the
+later window updates (project measurement).
 """
 from __future__ import annotations
 
