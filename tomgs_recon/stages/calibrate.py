@@ -61,8 +61,9 @@ def calibration_of(sc: SelfCalibration) -> Calibration:
 
 def calibration_record(sc: SelfCalibration) -> dict:
     """The ``self_calibration`` block of ``camera.json`` (and of the manifest figures)."""
-    rec = {"self_calibrated": sc.ok, "method": ("pycolmap incremental SfM, intrinsics refined in bundle adjustment, "
-                                                 "principal point fixed") if sc.ok else "field-of-view guess",
+    how = "pycolmap incremental SfM, intrinsics refined in bundle adjustment"
+    how += " and again with long KLT tracks" if "track_focal_px" in sc.figures else ""
+    rec = {"self_calibrated": sc.ok, "method": f"{how}, principal point fixed" if sc.ok else "field-of-view guess",
            "size": f"{sc.width}x{sc.height}", "focal_px": round(sc.focal, 3), "cx": sc.cx, "cy": sc.cy,
            "radial": [round(v, 6) for v in sc.radial],
            "residual_px": None if not math.isfinite(sc.residual_px) else round(sc.residual_px, 4),
@@ -74,6 +75,11 @@ def calibration_record(sc: SelfCalibration) -> dict:
     rec["start_fov_deg"] = sc.figures.get("fov_deg")
     if "fov_deg_estimated" in sc.figures:
         rec["fov_deg"] = sc.figures["fov_deg_estimated"]
+    if "track_focal_px" in sc.figures:
+        rec["long_tracks"] = {"tracks": sc.figures.get("tracks"), "sfm_focal_px": sc.figures.get("sfm_focal_px"),
+                              "sfm_residual_px": sc.figures.get("sfm_residual_px"),
+                              "median_frames": sc.figures.get("track_frames_median"),
+                              "seconds": round(sc.figures.get("track_s", 0.0) + sc.figures.get("track_ba_s", 0.0), 1)}
     if "focal_rise_pct" in sc.figures:
         rec["focal_profile"] = {"step": sc.figures["profile_step"], "residual_px": sc.figures["focal_profile"],
                                 "rise_pct": sc.figures["focal_rise_pct"], "weak": sc.figures["focal_weak"]}

@@ -27,6 +27,11 @@ evenly strided candidates (:func:`candidate_frames`), since focal length is obse
 rotation only. It did not help there: neither it nor 80 frames raised the focal profile's rise,
 and the estimates moved as much between subsets as between reruns (bench/RESULTS.md).
 
+Long tracks: the kept SfM model is then bundle-adjusted once more together with KLT tracks of the
+same frames (:mod:`tomgs_recon.tracking.track_calibration`), which follow each point while it stays
+in view; SIFT's tracks under forward motion are short, and on forward corridor walks the SfM focal
+length alone missed by up to 6 % (bench/RESULTS.md).
+
 Radial terms map to OpenCV ``radtan`` (k1, k2, p1 = p2 = 0): COLMAP's RADIAL model is the same
 polynomial in normalised coordinates.
 """
@@ -41,6 +46,7 @@ import numpy as np
 
 from tomgs_recon.enhance.nuc import NUCConfig, apply_fixed_pattern, estimate_fixed_pattern
 from tomgs_recon.tracking.sfm import SfmConfig, held_focal_error, run_sfm
+from tomgs_recon.tracking.track_calibration import TrackCalibConfig, refine_on_tracks
 from tomgs_recon.tracking.tracking_image import TrackingImageConfig, tracking_image
 
 FEATURES = ("local", "clahe")
@@ -88,6 +94,11 @@ class SelfCalibConfig:
     profile_step: float = 0.05
     """the estimate is re-adjusted with the focal length held this fraction lower and higher (0 = skip): the
     rise of the reprojection error says how well the data fix it"""
+    tracks: bool = True
+    """re-adjust the kept SfM model's intrinsics on long KLT tracks of the frames
+    (:mod:`tomgs_recon.tracking.track_calibration`)"""
+    track: TrackCalibConfig = field(default_factory=TrackCalibConfig)
+    """the long-track refinement's parameters"""
     min_focal_rise_pct: float = 0.1
     """%: a smaller rise flags the focal length weakly constrained (forward corridor walks: 0.01 % at 5 %
     off, the estimate then 5 % out; room walks 0.4 %)"""
@@ -286,23 +297,33 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
         return g
     focal = float(res.params[0]) / s
     radial = res.radial
-    if cfg.profile_step > 0 and res.model is not None:
-        figs.update(focal_profile(res, cfg.profile_step, cfg.min_focal_rise_pct, s))
-    return SelfCalibration(w, h, focal, float(cx), float(cy), radial, "sfm",
-                           float(res.reproj_error) / s, idx, reg,
+    model, resid = res.model, float(res.reproj_error)
+    if cfg.tracks and model is not None:
+        rec, tfigs = refine_on_tracks(model, _feature_frames(frames, "local", sw, mask, cfg)[0], mask, cfg.track)
+        figs.update(tfigs)
+        if rec is not None:  # the joint adjustment of SIFT points and tracks replaces the SfM estimate
+            cam = rec.cameras[sorted(rec.cameras.keys())[0]]
+            figs.update({"sfm_focal_px": round(focal, 2), "sfm_residual_px": round(resid / s, 4),
+                         "track_focal_px": round(float(cam.params[0]) / s, 2)})
+            model, resid = rec, float(rec.compute_mean_reprojection_error())
+            focal, radial = float(cam.params[0]) / s, [float(v) for v in cam.params[3:]]
+    if cfg.profile_step > 0 and model is not None:
+        figs.update(focal_profile(model, resid, cfg.profile_step, cfg.min_focal_rise_pct, s))
+    return SelfCalibration(w, h, focal, float(cx), float(cy), radial, "sfm", resid / s, idx, reg,
                            figures={**figs, "fov_deg_estimated": round(math.degrees(2 * math.atan(0.5 * w / focal)), 2)})
 
 
-def focal_profile(res, step: float, min_rise_pct: float, scale: float = 1.0) -> dict:
+def focal_profile(rec, error: float, step: float, min_rise_pct: float, scale: float = 1.0) -> dict:
     """Figures of the reprojection error with the focal length held ``step`` below and above the
-    estimate of the SfM result ``res`` (:func:`tomgs_recon.tracking.sfm.held_focal_error`): the
+    estimate of the reconstruction ``rec`` (mean reprojection error ``error`` px;
+    :func:`tomgs_recon.tracking.sfm.held_focal_error`): the
     smaller rise in %, and whether it is below ``min_rise_pct`` (weakly constrained). Focal length
     is observable from rotation; a forward walk leaves it, the radial terms and the lateral scale of
     the scene nearly interchangeable (simulated corridor: the error at 5 % off within 0.01 % of the
     minimum's, the estimate itself 5 % out)."""
     t0 = time.perf_counter()
-    errs = [(m, held_focal_error(res.model, m)) for m in (1.0 - step, 1.0 + step)]
-    rise = min(100.0 * (e / res.reproj_error - 1.0) for _, e in errs)
+    errs = [(m, held_focal_error(rec, m)) for m in (1.0 - step, 1.0 + step)]
+    rise = min(100.0 * (e / error - 1.0) for _, e in errs)
     return {"profile_step": step, "focal_profile": [[round(m, 4), round(e / scale, 4)] for m, e in errs],
             "focal_rise_pct": round(rise, 3), "focal_weak": bool(rise < min_rise_pct),
             "profile_s": round(time.perf_counter() - t0, 1)}
