@@ -3,7 +3,7 @@
     python bench/calibrate.py [--scenes room,office,corridor] [--seeds 0,1,2]
         [--motions smooth,aggressive] [--sizes 320x256,640x512] [--video-frames 240] [--fps 30]
         [--agc] [--no-distortion] [--fov-deg 45] [--max-frames 40] [--subset rotation|even]
-        [--pool-frames 120] [--extreme-share 0.5] [--features both|local|clahe] [--no-tracks]
+        [--pool-frames 120] [--extreme-share 0.5] [--features both|local|clahe] [--tracks weak|always|off]
 
 Each case is a simulated walk (``tomgs simulate``'s scenes and motions, radtan distortion rendered
 in unless ``--no-distortion``) as a video of ``--video-frames`` frames at ``--fps``; self-calibration
@@ -42,7 +42,7 @@ def agc8(raw: np.ndarray) -> np.ndarray:
 def case(scene: str, seed: int, motion: str, size: tuple[int, int], args) -> dict:
     cfg = SelfCalibConfig(fov_deg=args.fov_deg, max_frames=args.max_frames, subset=args.subset,
                           pool_frames=args.pool_frames, extreme_share=args.extreme_share, features=args.features,
-                          tracks=not args.no_tracks)
+                          tracks=args.tracks)
     m = len(candidate_frames(args.video_frames, cfg))
     # the candidates only, at the times they have in the video
     fps = args.fps * (m - 1) / max(args.video_frames - 1, 1)
@@ -59,8 +59,9 @@ def case(scene: str, seed: int, motion: str, size: tuple[int, int], args) -> dic
             "seconds": dt, "cpu_s": cpu,
             "reason": sc.reason, "estimator": f"{sc.method} ({sc.figures.get('features', '-')})",
             "rise": sc.figures.get("focal_rise_pct", float("nan")), "weak": sc.weak_focal,
-            "sfm_err_pct": 100.0 * (sc.figures["sfm_focal_px"] / sim.camera.fx - 1.0) if "sfm_focal_px" in sc.figures
-            else float("nan"), "tracks": sc.figures.get("tracks", 0)}
+            "sfm_err_pct": 100.0 * (sc.figures.get("sfm_focal_px", sc.focal) / sim.camera.fx - 1.0),
+            "sfm_rise": sc.figures.get("sfm_focal_rise_pct", sc.figures.get("focal_rise_pct", float("nan"))),
+            "tracks": sc.figures.get("tracks", 0)}
 
 
 def main(argv=None) -> int:
@@ -77,13 +78,13 @@ def main(argv=None) -> int:
     ap.add_argument("--pool-frames", type=int, default=SelfCalibConfig.pool_frames)
     ap.add_argument("--extreme-share", type=float, default=SelfCalibConfig.extreme_share)
     ap.add_argument("--features", default="both", choices=("both", "local", "clahe"))
-    ap.add_argument("--no-tracks", action="store_true", help="SfM alone (no long-track refinement)")
+    ap.add_argument("--tracks", default=SelfCalibConfig.tracks, choices=("weak", "always", "off"))
     ap.add_argument("--agc", action="store_true")
     ap.add_argument("--no-distortion", action="store_true")
     args = ap.parse_args(argv)
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
     rows = []
-    print("| scene | seed | motion | size | method | focal (px) | true | error | SfM alone | tracks | registered | "
+    print("| scene | seed | motion | size | method | focal (px) | true | error | SfM alone (rise) | tracks | registered | "
           "residual | k1 | rise at 5 % off | s | CPU s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for scene, seed, motion, size in itertools.product(args.scenes.split(","), [int(s) for s in args.seeds.split(",")],
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
         rows.append(r)
         note = f" ({r['reason']})" if r["reason"] else ""
         print(f"| {scene} | {seed} | {motion} | {r['size']} | {r['estimator']}{note} | {r['focal']:.1f} | "
-              f"{r['true']:.1f} | {r['err_pct']:+.2f} % | {r['sfm_err_pct']:+.2f} % | {r['tracks']} | "
+              f"{r['true']:.1f} | {r['err_pct']:+.2f} % | {r['sfm_err_pct']:+.2f} % ({r['sfm_rise']:.2f} %) | {r['tracks']} | "
               f"{r['registered']}/{r['used']} | {r['residual']:.2f} | "
               f"{r['k1']:+.3f} | {r['rise']:.2f} %{' (weak)' if r['weak'] else ''} | {r['seconds']:.0f} | "
               f"{r['cpu_s']:.0f} |", flush=True)

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tomgs_recon.tracking.self_calibration import SelfCalibConfig
+from tomgs_recon.tracking.self_calibration import SelfCalibConfig, self_calibrate
 from tomgs_recon.tracking.sfm import held_focal_error
 from tomgs_recon.tracking.track_calibration import (TrackCalibConfig, adjust_with_tracks, bundle_adjust,
                                                     klt_tracks, triangulate_tracks)
@@ -130,3 +130,9 @@ def test_long_tracks_bring_a_focal_length_6_percent_off_back_within_2_percent():
     base = held_focal_error(out, 1.0)
     rise = min(100 * (held_focal_error(out, m) / base - 1) for m in (0.95, 1.05))
     assert rise > SelfCalibConfig().min_focal_rise_pct, rise
+
+
+def test_self_calibration_checks_the_tracks_option():
+    frames = [np.zeros((64, 80), np.uint16)] * 6
+    with pytest.raises(ValueError, match="tracks"):
+        self_calibrate(frames, cfg=SelfCalibConfig(tracks="sometimes"))

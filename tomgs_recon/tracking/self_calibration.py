@@ -27,10 +27,10 @@ evenly strided candidates (:func:`candidate_frames`), since focal length is obse
 rotation only. It did not help there: neither it nor 80 frames raised the focal profile's rise,
 and the estimates moved as much between subsets as between reruns (bench/RESULTS.md).
 
-Long tracks: the kept SfM model is then bundle-adjusted once more together with KLT tracks of the
-same frames (:mod:`tomgs_recon.tracking.track_calibration`), which follow each point while it stays
-in view; SIFT's tracks under forward motion are short, and on forward corridor walks the SfM focal
-length alone missed by up to 6 % (bench/RESULTS.md).
+Long tracks: when its focal profile is weak, the kept SfM model is bundle-adjusted once more
+together with KLT tracks of the same frames (:mod:`tomgs_recon.tracking.track_calibration`), which
+follow each point while it stays in view; SIFT's tracks under forward motion are short, and on
+forward corridor walks the SfM focal length alone missed by up to 6 % (bench/RESULTS.md).
 
 Radial terms map to OpenCV ``radtan`` (k1, k2, p1 = p2 = 0): COLMAP's RADIAL model is the same
 polynomial in normalised coordinates.
@@ -94,9 +94,10 @@ class SelfCalibConfig:
     profile_step: float = 0.05
     """the estimate is re-adjusted with the focal length held this fraction lower and higher (0 = skip): the
     rise of the reprojection error says how well the data fix it"""
-    tracks: bool = True
+    tracks: str = "weak"
     """re-adjust the kept SfM model's intrinsics on long KLT tracks of the frames
-    (:mod:`tomgs_recon.tracking.track_calibration`)"""
+    (:mod:`tomgs_recon.tracking.track_calibration`): weak (only when the SfM focal profile is flagged
+    weak; always: room/office walks moved 0.2-1.4 % lower, one out of 2 %) | always | off"""
     track: TrackCalibConfig = field(default_factory=TrackCalibConfig)
     """the long-track refinement's parameters"""
     min_focal_rise_pct: float = 0.1
@@ -239,6 +240,8 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     cfg = cfg or SelfCalibConfig()
     if cfg.model not in ("RADIAL", "SIMPLE_RADIAL"):
         raise ValueError(f"self-calibration model must be RADIAL or SIMPLE_RADIAL, got {cfg.model!r}")
+    if cfg.tracks not in ("weak", "always", "off"):
+        raise ValueError(f"self-calibration tracks must be weak, always or off, got {cfg.tracks!r}")
     h, w = np.asarray(frames[0]).shape
     idx = list(range(len(frames))) if indices is None else [int(i) for i in indices]
     keep = [k for k, f in enumerate(frames) if float(np.asarray(f, np.float32).std()) >= cfg.min_frame_std]
@@ -298,17 +301,22 @@ def self_calibrate(frames, indices=None, cfg: SelfCalibConfig | None = None, mas
     focal = float(res.params[0]) / s
     radial = res.radial
     model, resid = res.model, float(res.reproj_error)
-    if cfg.tracks and model is not None:
+    prof = focal_profile(model, resid, cfg.profile_step, cfg.min_focal_rise_pct, s) \
+        if cfg.profile_step > 0 and model is not None else {}
+    figs.update(prof)
+    use = model is not None and (cfg.tracks == "always" or (cfg.tracks == "weak" and prof.get("focal_weak", False)))
+    if use:
         rec, tfigs = refine_on_tracks(model, _feature_frames(frames, "local", sw, mask, cfg)[0], mask, cfg.track)
         figs.update(tfigs)
         if rec is not None:  # the joint adjustment of SIFT points and tracks replaces the SfM estimate
             cam = rec.cameras[sorted(rec.cameras.keys())[0]]
             figs.update({"sfm_focal_px": round(focal, 2), "sfm_residual_px": round(resid / s, 4),
-                         "track_focal_px": round(float(cam.params[0]) / s, 2)})
+                         "track_focal_px": round(float(cam.params[0]) / s, 2),
+                         **{"sfm_" + k: v for k, v in prof.items()}})
             model, resid = rec, float(rec.compute_mean_reprojection_error())
             focal, radial = float(cam.params[0]) / s, [float(v) for v in cam.params[3:]]
-    if cfg.profile_step > 0 and model is not None:
-        figs.update(focal_profile(model, resid, cfg.profile_step, cfg.min_focal_rise_pct, s))
+            if cfg.profile_step > 0:
+                figs.update(focal_profile(model, resid, cfg.profile_step, cfg.min_focal_rise_pct, s))
     return SelfCalibration(w, h, focal, float(cx), float(cy), radial, "sfm", resid / s, idx, reg,
                            figures={**figs, "fov_deg_estimated": round(math.degrees(2 * math.atan(0.5 * w / focal)), 2)})
 
