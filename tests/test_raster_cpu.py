@@ -191,3 +191,61 @@ def test_gaussians_below_alpha_min_get_zero_gradient():
         for gr in grads:
             assert torch.isfinite(gr).all()
             assert torch.all(gr[::3] == 0)
+
+
+def test_stored_contribution_backward_equals_the_recomputing_backward():
+    """The backward over the forward's recorded contributions gives bit-identical gradients to the
+    backward that recomputes footprints and exp, and the stream fits its capacity bound."""
+    from tomgs_recon.mapping import raster_cpu_kernels as kern
+    from tomgs_recon.mapping.raster import RasterConfig, tile_grid
+    from tomgs_recon.mapping.raster_cpu_project import project_gaussians_cpu
+    w, h = 96, 80
+    scene = random_scene(3000, w, h, seed=7, dtype=torch.float64, px_sigma=(0.5, 6.0),
+                         opacity_range=(0.002, 0.99))
+    cfg = RasterConfig()
+    p = project_gaussians_cpu(*scene[:3], scene[5], scene[6], w, h, cfg)
+    m2, con, z = (x.detach().double().numpy() for x in (p.means2d, p.conics, p.depths))
+    P, ext = kern.pack_gaussians(m2, con, scene[3].double().numpy(), scene[4].double().numpy(), z,
+                                 p.radius_xy.numpy(), cfg.alpha_min)
+    ntx, nty = tile_grid(w, h, cfg.tile_size)
+    order = kern.stable_depth_order(np.flatnonzero(p.valid.numpy()), z)
+    offsets, entries = kern.bin_gaussians(m2[:, 0], m2[:, 1], ext[:, 0], ext[:, 1], order,
+                                          cfg.tile_size, ntx, nty)
+    prm = kern.gather_entries(entries, P)
+    tiles = np.arange(ntx * nty, dtype=np.int64)
+    args = (offsets, prm, w, h, cfg.tile_size, ntx, tiles, cfg.alpha_max)
+    plain = [np.empty((h, w)) for _ in range(3)] + [np.empty((h, w), np.int64)]
+    kern.forward_tiles(*args, cfg.alpha_min, cfg.t_min, *plain)
+    cap = kern.contribution_capacity(offsets, prm, w, h, cfg.tile_size, ntx)
+    pix, val = np.full(cap[-1], 65535, np.uint16), np.full(cap[-1], np.nan)
+    stored = [np.empty((h, w)) for _ in range(3)] + [np.empty((h, w), np.int64)]
+    cstart, ccount = kern.forward_tiles_store(*args, cfg.alpha_min, cfg.t_min, *stored, cap, pix, val)
+    for a, b in zip(plain, stored):
+        assert np.array_equal(a, b)
+    tile_of = np.searchsorted(offsets, np.arange(entries.shape[0]), side="right") - 1
+    assert np.all(cstart >= cap[tile_of]) and np.all(cstart + ccount <= cap[tile_of + 1])
+    used = np.concatenate([np.arange(s, s + c) for s, c in zip(cstart, ccount)])
+    assert used.size == np.unique(used).size and np.all(pix[used] < 256) and np.isfinite(val[used]).all()
+    assert 0 < ccount.sum() < cap[-1]
+    rng = np.random.default_rng(2)
+    vs = [rng.standard_normal((h, w)) for _ in range(3)]
+    g_re = np.empty((entries.shape[0], 10))
+    g_st = np.full((entries.shape[0], 10), np.nan)
+    kern.backward_tiles(*args, cfg.alpha_min, plain[2], plain[3], *vs, g_re)
+    kern.backward_stored(*args, stored[2], *vs, cstart, ccount, pix, val, g_st)
+    assert np.array_equal(g_re, g_st) and np.abs(g_re).max() > 0
+
+
+def test_stream_pool_never_hands_out_a_buffer_a_graph_still_holds():
+    from tomgs_recon.mapping.raster_cpu import StreamPool
+    pool = StreamPool(keep=2)
+    a = pool.take(1000)
+    b = pool.take(500)
+    assert not np.shares_memory(a[1], b[1])
+    del a
+    c = pool.take(800)                       # a's buffer is free again and big enough
+    assert len(pool.bufs) == 2 and np.shares_memory(c[1], pool.bufs[0][1])
+    d = pool.take(5000)                      # nothing free: a new, unpooled buffer
+    assert all(not np.shares_memory(d[1], x[1]) for x in (b, c))
+    del b, c
+    assert pool.take(10)[1].base is not None
