@@ -235,17 +235,3 @@ def test_stored_contribution_backward_equals_the_recomputing_backward():
     kern.backward_stored(*args, stored[2], *vs, cstart, ccount, pix, val, g_st)
     assert np.array_equal(g_re, g_st) and np.abs(g_re).max() > 0
 
-
-def test_stream_pool_never_hands_out_a_buffer_a_graph_still_holds():
-    from tomgs_recon.mapping.raster_cpu import StreamPool
-    pool = StreamPool(keep=2)
-    a = pool.take(1000)
-    b = pool.take(500)
-    assert not np.shares_memory(a[1], b[1])
-    del a
-    c = pool.take(800)                       # a's buffer is free again and big enough
-    assert len(pool.bufs) == 2 and np.shares_memory(c[1], pool.bufs[0][1])
-    d = pool.take(5000)                      # nothing free: a new, unpooled buffer
-    assert all(not np.shares_memory(d[1], x[1]) for x in (b, c))
-    del b, c
-    assert pool.take(10)[1].base is not None

@@ -9,60 +9,22 @@ sort over their global depth order and composites each tile front to back
 (early termination at T <= 1e-4), and whose backward walks every pixel's list back to front,
 reconstructing the transmittance (3DGS), in numba kernels parallel over tiles
 (:mod:`.raster_cpu_kernels`). When gradients are needed the forward records its composited
-contributions in pooled buffers (:class:`StreamPool`, up to ``STREAM_MAX_BYTES``) and the
-backward reads them back. The AbsGS |per-pixel gradient| sums come out of the same backward.
+contributions (up to ``STREAM_MAX_BYTES``) and the backward reads them back. The AbsGS |per-pixel gradient| sums come out of the same backward.
 
 Kernels compute in float64 whatever the input dtype (results are cast back), so float32 renders
 match the float64 reference to float32 rounding.
 """
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import torch
 
 from . import raster_cpu_kernels as kern
 from .raster import AbsGradBuffer, Projection, RasterConfig, RenderOutput, rasterize_with, tile_grid
-from .raster_cpu_project import project_gaussians_cpu
+from .raster_cpu_project import project_gaussians_cpu, to_np64, to_torch
 
 PARALLEL_CHUNK = 2   # tiles per dynamic-scheduling chunk (load balance between threads)
 STREAM_MAX_BYTES = 256 << 20   # largest contribution stream kept for the backward (10 B each)
-
-
-class StreamPool:
-    """Reusable contribution-stream buffers (pixel index uint16, Gaussian value float64).
-
-    A fresh 20-40 MB ``np.empty`` per render costs its page faults again (measured ~3 ms CPU per
-    24 MB); reusing buffers avoids that. A buffer is free when nothing but the pool refers to it
-    (the views handed out keep their base alive), so a graph kept for a later or repeated backward
-    keeps its stream. At most ``keep`` buffers are held.
-    """
-
-    def __init__(self, keep: int = 4):
-        self.keep = keep
-        self.bufs: list[tuple[np.ndarray, np.ndarray]] = []
-
-    def take(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        free = [i for i, b in enumerate(self.bufs) if sys.getrefcount(b[1]) <= 2]
-        fit = [i for i in free if self.bufs[i][1].shape[0] >= n]
-        if fit:
-            pix, val = self.bufs[min(fit, key=lambda i: self.bufs[i][1].shape[0])]
-            return pix[:n], val[:n]
-        if len(self.bufs) >= self.keep and free:
-            self.bufs.pop(free[0])
-        m = int(n * 1.25) + 1024
-        buf = (np.empty(m, np.uint16), np.empty(m))
-        if len(self.bufs) < self.keep:
-            self.bufs.append(buf)
-        return buf[0][:n], buf[1][:n]
-
-
-STREAMS = StreamPool()
-
-
-def _np64(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
 
 
 class CompositeCPU(torch.autograd.Function):
@@ -74,9 +36,9 @@ class CompositeCPU(torch.autograd.Function):
         n = means2d.shape[0]
         ts = cfg.tile_size
         ntx, nty = tile_grid(width, height, ts)
-        z = _np64(depths)
-        m2 = _np64(means2d)
-        P, ext = kern.pack_gaussians(m2, _np64(conics), _np64(opacities), _np64(colors), z,
+        z = to_np64(depths)
+        m2 = to_np64(means2d)
+        P, ext = kern.pack_gaussians(m2, to_np64(conics), to_np64(opacities), to_np64(colors), z,
                                      radius_xy.cpu().numpy(), cfg.alpha_min)
         order = kern.stable_depth_order(np.flatnonzero(valid.cpu().numpy()), z)
         offsets, entries = kern.bin_gaussians(m2[:, 0], m2[:, 1], ext[:, 0], ext[:, 1], order, ts, ntx, nty)
@@ -90,7 +52,7 @@ class CompositeCPU(torch.autograd.Function):
         if any(ctx.needs_input_grad[:5]):
             cap = kern.contribution_capacity(offsets, prm, width, height, ts, ntx)
             if cap[-1] * 10 <= STREAM_MAX_BYTES and ts * ts <= 1 << 16:
-                stream = STREAMS.take(int(cap[-1]))
+                stream = (np.empty(cap[-1], np.uint16), np.empty(cap[-1]))
         with kern.numba.parallel_chunksize(PARALLEL_CHUNK):
             if stream is None:
                 kern.forward_tiles(offsets, prm, width, height, ts, ntx, tile_order, cfg.alpha_max,
@@ -102,14 +64,14 @@ class CompositeCPU(torch.autograd.Function):
         ctx.saved = (offsets, entries, prm, out_t, ends, tile_order, stream)
         ctx.meta = (n, width, height, ts, ntx, cfg, buf)
         dt, dev = means2d.dtype, means2d.device
-        as_t = lambda a: torch.from_numpy(a).to(device=dev, dtype=dt)  # noqa: E731
+        as_t = lambda a: to_torch(a, dt, dev)  # noqa: E731
         return as_t(out_c), as_t(out_d), as_t(1.0 - out_t)
 
     @staticmethod
     def backward(ctx, v_c, v_d, v_a):
         offsets, entries, prm, t_fin, ends, tile_order, stream = ctx.saved
         n, width, height, ts, ntx, cfg, buf = ctx.meta
-        like = lambda v: np.zeros((height, width)) if v is None else _np64(v)  # noqa: E731
+        like = lambda v: np.zeros((height, width)) if v is None else to_np64(v)  # noqa: E731
         g = np.empty((entries.shape[0], 10))
         with kern.numba.parallel_chunksize(PARALLEL_CHUNK):
             if stream is None:
@@ -118,10 +80,10 @@ class CompositeCPU(torch.autograd.Function):
             else:
                 kern.backward_stored(offsets, prm, width, height, ts, ntx, tile_order, cfg.alpha_max,
                                      t_fin, like(v_c), like(v_d), like(v_a), *stream, g)
-        gg = torch.from_numpy(kern.reduce_entries(entries, g, n))
+        gn = kern.reduce_entries(entries, g, n)
         ref = v_c if v_c is not None else (v_d if v_d is not None else v_a)
-        gg = gg.to(device=ref.device, dtype=ref.dtype)
-        buf.value.add_(gg[:, 8:10].to(buf.value.dtype))
+        gg = to_torch(gn, ref.dtype, ref.device)
+        buf.value.add_(to_torch(gn[:, 8:10], buf.value.dtype, buf.value.device))
         buf.filled = True
         return (gg[:, 0:2], gg[:, 2:5], gg[:, 5], gg[:, 6], gg[:, 7],
                 None, None, None, None, None, None)

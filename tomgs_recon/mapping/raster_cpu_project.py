@@ -194,8 +194,23 @@ def _fov_limits(K: np.ndarray, width: int, height: int, fov_clamp: float) -> np.
                      (height - cy) / fy + ext * ty, cy / fy + ext * ty])
 
 
-def _np(t: torch.Tensor) -> np.ndarray:
-    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
+def to_np64(t: torch.Tensor) -> np.ndarray:
+    """Float64 C-contiguous numpy array of ``t`` (no copy when it already is one). numpy's cast
+    costs a fraction of ``Tensor.to`` at these sizes (no intra-op thread dispatch)."""
+    if t.dtype not in _NP_DTYPES:
+        t = t.to(torch.float64)
+    return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float64)
+
+
+_NP_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+def to_torch(a: np.ndarray, dtype: torch.dtype, device) -> torch.Tensor:
+    """Contiguous tensor of ``dtype`` on ``device`` from a numpy array (cast by numpy)."""
+    nd = _NP_DTYPES.get(dtype)
+    if nd is None:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)
+    return torch.from_numpy(np.ascontiguousarray(a, dtype=nd)).to(device)
 
 
 class ProjectCPU(torch.autograd.Function):
@@ -203,10 +218,10 @@ class ProjectCPU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means, quats, scales, T_cw, K, width, height, cfg: RasterConfig, side: dict):
-        Tn, Kn = _np(T_cw), _np(K)
+        Tn, Kn = to_np64(T_cw), to_np64(K)
         Rc, tc = np.ascontiguousarray(Tn[:3, :3]), np.ascontiguousarray(Tn[:3, 3])
         lims = _fov_limits(Kn, width, height, cfg.fov_clamp)
-        m, q, s = _np(means), _np(quats), _np(scales)
+        m, q, s = to_np64(means), to_np64(quats), to_np64(scales)
         out = np.empty((m.shape[0], 11))
         Rq = np.empty((m.shape[0], 3, 3))
         Wm = np.empty((m.shape[0], 3, 3))
@@ -214,22 +229,20 @@ class ProjectCPU(torch.autograd.Function):
                         cfg.eps2d, cfg.near_plane, cfg.far_plane, cfg.radius_sigmas, lims, out, Rq, Wm)
         ctx.np_saved = (m, q, s, Rc, tc, Kn[0, 0], Kn[1, 1], lims, out, Rq, Wm)
         dt, dev = means.dtype, means.device
-        o = torch.from_numpy(out)
-        side["radius_xy"] = o[:, 9:11].to(torch.int64).to(dev)
-        side["cov2d"] = o[:, 6:9].to(device=dev, dtype=dt)
-        return (o[:, 0:2].to(device=dev, dtype=dt), o[:, 2:5].to(device=dev, dtype=dt),
-                o[:, 5].to(device=dev, dtype=dt))
+        side["radius_xy"] = torch.from_numpy(out[:, 9:11].astype(np.int64)).to(dev)
+        side["cov2d"] = to_torch(out[:, 6:9], dt, dev)
+        return to_torch(out[:, 0:2], dt, dev), to_torch(out[:, 2:5], dt, dev), to_torch(out[:, 5], dt, dev)
 
     @staticmethod
     def backward(ctx, v_uv, v_con, v_z):
         m, q, s, Rc, tc, fx, fy, lims, out, Rq, Wm = ctx.np_saved
         n = m.shape[0]
-        z2 = lambda v, d: np.zeros((n, d)) if v is None else _np(v).reshape(n, d)  # noqa: E731
+        z2 = lambda v, d: np.zeros((n, d)) if v is None else to_np64(v).reshape(n, d)  # noqa: E731
         gm, gq, gs = np.empty((n, 3)), np.empty((n, 4)), np.empty((n, 3))
         project_backward(m, q, s, Rc, tc, fx, fy, lims, out, Rq, Wm, z2(v_uv, 2), z2(v_con, 3),
                          z2(v_z, 1)[:, 0], gm, gq, gs)
         ref = next(v for v in (v_uv, v_con, v_z) if v is not None)
-        conv = lambda a: torch.from_numpy(a).to(device=ref.device, dtype=ref.dtype)  # noqa: E731
+        conv = lambda a: to_torch(a, ref.dtype, ref.device)  # noqa: E731
         return conv(gm), conv(gq), conv(gs), None, None, None, None, None, None
 
 
