@@ -9,7 +9,8 @@ sort over their global depth order and composites each tile front to back
 (early termination at T <= 1e-4), and whose backward walks every pixel's list back to front,
 reconstructing the transmittance (3DGS), in numba kernels parallel over tiles
 (:mod:`.raster_cpu_kernels`). When gradients are needed the forward records its composited
-contributions (up to ``STREAM_MAX_BYTES``) and the backward reads them back. The AbsGS |per-pixel gradient| sums come out of the same backward.
+contributions (up to ``STREAM_MAX_BYTES``) and the backward reads them back. The AbsGS
+|per-pixel gradient| sums come out of the same backward.
 
 Kernels compute in float64 whatever the input dtype (results are cast back), so float32 renders
 match the float64 reference to float32 rounding.
@@ -24,7 +25,7 @@ from .raster import AbsGradBuffer, Projection, RasterConfig, RenderOutput, raste
 from .raster_cpu_project import project_gaussians_cpu, to_np64, to_torch
 
 PARALLEL_CHUNK = 2   # tiles per dynamic-scheduling chunk (load balance between threads)
-STREAM_MAX_BYTES = 256 << 20   # largest contribution stream kept for the backward (10 B each)
+STREAM_MAX_BYTES = 128 << 20   # largest contribution stream kept for the backward (10 B each)
 
 
 class CompositeCPU(torch.autograd.Function):
