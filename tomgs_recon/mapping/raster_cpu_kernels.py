@@ -8,8 +8,9 @@ The backward pass walks each pixel's list back to front from the last processed 
 reconstructs the transmittance by division, ``T_i = T_{i+1} / (1 - alpha_i)``, as 3DGS does.
 When the caller needs gradients, the forward also records every composited contribution (pixel
 index, exp(-sigma)) per entry, and the backward (:func:`backward_stored`) walks those instead of
-recomputing footprints, exp and skip tests: the same sums in the same order, 40-45 % less backward
-time for 10 bytes per contribution (:func:`backward_tiles` is the recomputing fallback).
+recomputing footprints, exp and skip tests: the same sums in the same order. At 50k Gaussians the
+backward takes 30-45 % less CPU and the forward 15-35 % more (the writes), 10 bytes per
+contribution (:func:`backward_tiles` is the recomputing fallback).
 Both use :func:`exp_neg` (polynomial, relative error < 1e-12) instead of libm's ``exp``: a call
 cannot vectorise, the polynomial can, and it made the kernels 20 % (forward) and 30-38 %
 (backward) faster at 50k Gaussians (bench/RESULTS.md).
