@@ -44,11 +44,11 @@ class TrackCalibConfig:
     max_reproj_px: float = 2.0
     """px at 320 px wide: observations reprojecting worse after triangulation are dropped"""
     rounds: int = 2
+    """bundle adjustment rounds (outliers removed between them)"""
     border_px: float = 8.0
     """px at 320 px wide: observations this close to the image border are dropped (the window leaves the image)"""
     keep_sfm: bool = True
     """the SfM model's own points and observations stay in the adjustment beside the tracks"""
-    """bundle adjustment rounds (outliers removed between them)"""
 
 
 def klt_tracks(images, mask: np.ndarray | None = None, cfg: TrackCalibConfig | None = None):
