@@ -237,21 +237,28 @@ def test_stored_contribution_backward_equals_the_recomputing_backward():
 
 
 
-def test_stream_limit_falls_back_to_the_recomputing_backward(monkeypatch):
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_stream_limit_falls_back_to_the_recomputing_backward(monkeypatch, dtype):
     """A render whose contribution stream would exceed ``STREAM_MAX_BYTES`` takes the recomputing
-    backward; images and every gradient are bit-identical either way."""
+    backward; images are bit-identical either way, and so are the gradients of float64 renders
+    (float32 renders store exp(-sigma) in float32: equal to float32 rounding)."""
     from tomgs_recon.mapping import raster_cpu
     calls = []
     for name in ("backward_tiles", "backward_stored"):
         f = getattr(raster_cpu.kern, name)
         monkeypatch.setattr(raster_cpu.kern, name,
                             lambda *a, _f=f, _n=name: (calls.append(_n), _f(*a))[1])
-    scene = random_scene(400, 64, 48, seed=3, dtype=torch.float64, px_sigma=(0.6, 4.0),
+    scene = random_scene(400, 64, 48, seed=3, dtype=dtype, px_sigma=(0.6, 4.0),
                          opacity_range=(0.05, 0.99))
     sv, sg, _ = _run("cpu", scene, 64, 48, 0.2)
     monkeypatch.setattr(raster_cpu, "STREAM_MAX_BYTES", 0)
     fv, fg, _ = _run("cpu", scene, 64, 48, 0.2)
     assert calls == ["backward_stored", "backward_tiles"]
-    for a, b in zip(sv + sg, fv + fg):
+    for a, b in zip(sv, fv):
         assert torch.equal(a, b)
+    for a, b in zip(sg, fg):
+        if dtype == torch.float64:
+            assert torch.equal(a, b)
+        else:
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6 * a.abs().max().item())
     assert sg[0].abs().max() > 0

@@ -25,7 +25,7 @@ from .raster import AbsGradBuffer, Projection, RasterConfig, RenderOutput, raste
 from .raster_cpu_project import project_gaussians_cpu, to_np64, to_torch
 
 PARALLEL_CHUNK = 2   # tiles per dynamic-scheduling chunk (load balance between threads)
-STREAM_MAX_BYTES = 128 << 20   # largest contribution stream kept for the backward (10 B each)
+STREAM_MAX_BYTES = 128 << 20   # largest contribution stream kept for the backward (5-10 B each)
 
 
 class CompositeCPU(torch.autograd.Function):
@@ -52,8 +52,14 @@ class CompositeCPU(torch.autograd.Function):
         stream = None
         if any(ctx.needs_input_grad[:5]):
             cap = kern.contribution_capacity(offsets, prm, width, height, ts, ntx)
-            if cap[-1] * 10 <= STREAM_MAX_BYTES and ts * ts <= 1 << 16:
-                stream = (np.empty(cap[-1], np.uint16), np.empty(cap[-1]))
+            # float32 renders keep exp(-sigma) in float32: the backward's alphas then differ from
+            # the forward's by float32 rounding (gradients ~1e-7 relative), and the stream is 5 B
+            # per contribution instead of 10 (the heavy scene's forward is bound by these writes)
+            pix_t = np.uint8 if ts * ts <= 256 else np.uint16
+            val_t = np.float64 if means2d.dtype == torch.float64 else np.float32
+            size = cap[-1] * (np.dtype(pix_t).itemsize + np.dtype(val_t).itemsize)
+            if size <= STREAM_MAX_BYTES and ts * ts <= 1 << 16:
+                stream = (np.empty(cap[-1], pix_t), np.empty(cap[-1], val_t))
         with kern.numba.parallel_chunksize(PARALLEL_CHUNK):
             if stream is None:
                 kern.forward_tiles(offsets, prm, width, height, ts, ntx, tile_order, cfg.alpha_max,

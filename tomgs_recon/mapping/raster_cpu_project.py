@@ -231,7 +231,8 @@ class ProjectCPU(torch.autograd.Function):
         dt, dev = means.dtype, means.device
         side["radius_xy"] = torch.from_numpy(out[:, 9:11].astype(np.int64)).to(dev)
         side["cov2d"] = to_torch(out[:, 6:9], dt, dev)
-        return to_torch(out[:, 0:2], dt, dev), to_torch(out[:, 2:5], dt, dev), to_torch(out[:, 5], dt, dev)
+        return (to_torch(out[:, 0:2], dt, dev), to_torch(out[:, 2:5], dt, dev),
+                to_torch(out[:, 5], dt, dev))
 
     @staticmethod
     def backward(ctx, v_uv, v_con, v_z):
