@@ -5,6 +5,7 @@
                           [--perturb drop|occlude|noise:FIRST:COUNT]
                           [--tracking-image local|enhanced|both] [--gain-jitter]
                           [--prior-bias A] [--prior-noise F] [--prior-shift S] [--paper-dso]
+                          [--dso-variants coupled depth-only]
 
 For each motion: simulate (``tomgs_recon.simulate``), apply the scene-based NUC and enhance
 (Fieldscale) as ``tomgs enhance`` does by default (``--no-nuc`` skips the NUC), track without and
@@ -44,6 +45,11 @@ from tomgs_recon.simulate.sensor import SensorConfig, corrupt_prior
 from tomgs_recon.tracking.dso import DSOConfig
 from tomgs_recon.tracking.tio import TrackerConfig, camera_to_world, track_sequence
 from tomgs_recon.tracking.tracking_image import tracking_images
+
+
+DSO_VARIANTS = {"default": DSOConfig,
+                "coupled": lambda: DSOConfig(depth_only=False),
+                "depth-only": lambda: DSOConfig(depth_only=True)}
 
 
 def kf_depth_error(res, seq) -> float:
@@ -92,9 +98,12 @@ def gain_jitter(images: np.ndarray, seed: int) -> np.ndarray:
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def run_tracker(seq, images, prior: bool, label: str = "", paper_dso: bool = False) -> dict:
+def run_tracker(seq, images, prior: bool, label: str = "", paper_dso: bool = False,
+                dso: DSOConfig | None = None) -> dict:
     t = time.perf_counter()
     cfg = TrackerConfig()
+    if dso is not None:
+        cfg.dso = dso
     if paper_dso:
         cfg.dso = DSOConfig.paper()
     try:
@@ -186,6 +195,9 @@ def main(argv=None) -> int:
                          "track`), the enhanced frames, or both in turn")
     ap.add_argument("--gain-jitter", action="store_true",
                     help="random per-frame gain 0.8-1.2 and offset +-20 on the 8-bit frames (AGC)")
+    ap.add_argument("--dso-variants", nargs="+", default=[next(iter(DSO_VARIANTS))], choices=list(DSO_VARIANTS),
+                    help="DSO layers run with the prior (default: the tracker's own); 'coupled': the DSO step in "
+                         "the pose updates, 'depth-only': the depths refined once the poses are final")
     ap.add_argument("--paper-dso", action="store_true",
                     help="also run the paper's DSO layer alone (DSOConfig.paper(): no fit weighting)")
     ap.add_argument("--prior-bias", type=float, default=0.0,
@@ -230,9 +242,10 @@ def main(argv=None) -> int:
             tag = "" if kind == "local" else " (enhanced)"
             timgs = local if kind == "local" else images
             runs.append(("tio flow" + tag, run_tracker(seq, timgs, prior=False, label=motion + " tio flow" + tag)))
-            if not args.no_prior:
-                runs.append(("tio flow + DSO prior" + tag,
-                             run_tracker(seq, timgs, prior=True, label=motion + " tio flow + DSO prior" + tag)))
+            for v in ([] if args.no_prior else args.dso_variants):
+                name = "tio flow + DSO prior" + ("" if v == "default" else f" ({v})") + tag
+                runs.append((name, run_tracker(seq, timgs, prior=True, label=motion + " " + name,
+                                               dso=DSO_VARIANTS[v]())))
             if not args.no_prior and args.paper_dso:
                 runs.append(("tio flow + paper DSO" + tag,
                              run_tracker(seq, timgs, prior=True, label=motion + " tio flow + paper DSO" + tag,

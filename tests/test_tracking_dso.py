@@ -138,8 +138,11 @@ def test_a_prior_that_fits_nowhere_turns_the_layer_off_and_costs_nothing():
     s = simulate_sequence(SimConfig(frames=48, width=160, height=128, motion="aggressive", seed=1))
     imgs = tracking_images(list(s.raw))
 
+    cfg = TrackerConfig()
+    cfg.dso = DSOConfig(depth_only=False)     # the layer in the pose updates (depth-only cannot move them)
+
     def run(prior):
-        r = track_sequence(imgs, s.camera, s.timestamps, s.frozen, prior, None, TrackerConfig())
+        r = track_sequence(imgs, s.camera, s.timestamps, s.frozen, prior, None, cfg)
         return ate(camera_to_world(r.T_cw)[:, :3, 3], s.T_wc[:, :3, 3]).rmse
 
     base = run(None)
@@ -160,3 +163,33 @@ def test_corrupt_prior_adds_what_it_says():
     biased = corrupt_prior(p, bias=0.3)
     ratio = biased / p
     assert 0.15 < float(ratio.std()) < 0.45 and (biased > 0).all()
+
+
+def test_depth_only_layer_keeps_the_trajectory_and_lowers_the_keyframe_depth_error():
+    """``DSOConfig.depth_only``: the prior refines the keyframe depths once the poses are final, so
+    the trajectory is bit for bit the one without a prior while the depths get closer to the truth
+    (160x128, 48 frames, aggressive seed 1: the size where the coupled layer raised ATE 1.31x)."""
+    import numpy as np
+
+    from tomgs_recon.simulate import SimConfig, simulate_sequence
+    from tomgs_recon.tracking.tio import TrackerConfig, track_sequence
+    from tomgs_recon.tracking.tracking_image import tracking_images
+    s = simulate_sequence(SimConfig(frames=48, width=160, height=128, motion="aggressive", seed=1))
+    imgs = tracking_images(list(s.raw))
+    cfg = TrackerConfig()
+    cfg.dso = DSOConfig(depth_only=True)
+
+    def depth_error(r):
+        errs = []
+        for k, f in enumerate(r.keyframes):
+            d, gt = r.kf_depth[k], s.depth[f]
+            v = (d > 0) & (gt > 0)
+            sc = np.median(gt[v] / d[v])
+            errs.append(np.median(np.abs(sc * d[v] - gt[v]) / gt[v]))
+        return float(np.median(errs))
+
+    base = track_sequence(imgs, s.camera, s.timestamps, s.frozen, None, None, cfg)
+    fused = track_sequence(imgs, s.camera, s.timestamps, s.frozen, s.prior_disp, None, cfg)
+    assert fused.figures["dso_depth_steps"] == cfg.dso.refine_steps
+    assert np.array_equal(fused.T_cw, base.T_cw)
+    assert depth_error(fused) < 0.9 * depth_error(base), (depth_error(fused), depth_error(base))

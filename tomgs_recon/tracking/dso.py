@@ -25,7 +25,11 @@ base of a weight that the prior has to earn:
 * when most fitted keyframes are bad, the layer is off for the rest of the sequence
   (``FactorGraph.dso_update``);
 * the DSO step (poses fixed) follows a DBA update instead of replacing every other one, so the
-  poses get as many updates as without a prior (``alternate``).
+  poses get as many updates as without a prior (``alternate``);
+* by default (``depth_only``) the layer runs only once the poses are final: the prior refines the
+  keyframe depths and cannot move the trajectory. Coupled to the pose updates, a prior that fits
+  as well as the multi-view depth by every test the fit has (small sensors: the 1/8 grid averages
+  its noise away) still changed ATE by 0.7-1.3x on short sequences, with no gain on average.
 """
 from __future__ import annotations
 
@@ -73,6 +77,13 @@ class DSOConfig:
     """more fitted keyframes bad than this: layer off for the sequence"""
     sequence_min_fits: int = 4
     """... judged once this many keyframes have been fitted"""
+    depth_only: bool = True
+    """True: the layer refines the keyframe depths once the poses are final (``refine_steps`` DSO steps
+    after the backend and the filler) and never enters the pose updates, so the trajectory is the one
+    without a prior; False: the DSO step follows DBA updates in the frontend and backend (on 160x128
+    sequences that raised ATE up to 1.31x with the simulated prior, project measurement)"""
+    refine_steps: int = 8
+    """DSO steps over all keyframes when ``depth_only``"""
     alternate: bool = False
     """True: the DSO step replaces every other DBA update (paper); False: it follows the DBA update
     (replacing halves the pose updates and raises ATE: bench/RESULTS.md 'Parameter notes')"""
@@ -82,7 +93,7 @@ class DSOConfig:
         """The paper's layer alone: plain least-squares fit, alpha weights unmodulated, never off
         for the sequence, alternating with DBA (for comparison)."""
         return cls(fit_iters=0, fit_ref=float("inf"), min_keyframe_weight=0.0, pixel_k=float("inf"),
-                   sequence_bad_fraction=1.0, alternate=True)
+                   sequence_bad_fraction=1.0, alternate=True, depth_only=False)
 
 
 def multiview_consistency(poses: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor,

@@ -273,7 +273,8 @@ class FactorGraph:
             damp = eta if eta is not None else opts.disp_damping
             if eta is not None and eta.shape[0] != self.K:
                 damp = opts.disp_damping
-            dso_ran = (use_dso and self.prior is not None and self.stats.iterations % 2 == 1
+            dso_ran = (use_dso and self.prior is not None and not (self.dso_cfg or DSOConfig()).depth_only
+                       and self.stats.iterations % 2 == 1
                        and self.dso_update(ii, jj, target, weight, opts, damp))
             if not dso_ran or not (self.dso_cfg or DSOConfig()).alternate:
                 self.poses, self.disps, info = dense_ba(
@@ -281,6 +282,22 @@ class FactorGraph:
                 self.stats.last = info
             self.stats.iterations += 1
         return info if info is not None else self.stats.last
+
+    def refine_depths(self, n: int, opts: BAOptions) -> int:
+        """``n`` DSO steps (eq. 3, poses fixed) over all keyframes on the active edges, the layer's
+        only effect with ``DSOConfig.depth_only``; returns the steps that ran (0 without a prior or
+        when the fits turned the layer off for the sequence)."""
+        ran = 0
+        if self.prior is None or not self.edges:
+            return ran
+        for _ in range(n):
+            ii, jj, target, weight, _ = self.operator_step()
+            if opts.outlier_dof > 0:
+                weight = self.rigidity_weighted(ii, jj, target, weight, opts)
+            if not self.dso_update(ii, jj, target, weight, opts, opts.disp_damping):
+                break
+            ran += 1
+        return ran
 
     def rigidity_weighted(self, ii, jj, target, weight, opts: BAOptions) -> torch.Tensor:
         """``weight`` times the Student-t weight of each cell's residual against the current rigid

@@ -221,6 +221,7 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
     back = global_ba(graph, cfg.backend, components=comps) if graph.K >= 3 else {"backend_edges": 0}
     t_back = time.perf_counter()
     T_cw, fill = fill_trajectory(graph, images, ts, no_info, cfg.filler)
+    dso_steps = graph.refine_depths(cfg.dso.refine_steps, cfg.backend.ba) if use_prior and cfg.dso.depth_only else 0
     t_fill = time.perf_counter()
 
     kf_comp, frame_comp = frame_components(np.asarray(graph.frames), np.asarray(comps), N)
@@ -240,6 +241,7 @@ def _track(images_u8, camera, timestamps, frozen, prior, mask, cfg, operator, pr
         "filler_refined": fill["refined"],
         "filler_fallback": fill["fallback"],
         "dso": bool(use_prior),
+        "dso_depth_steps": int(dso_steps),
         "static_pattern_std": round(pattern_std, 2),
         "operator": op.name,
         "consistent_fraction": round(float(cons.mean()) if cons.size else 0.0, 3),
