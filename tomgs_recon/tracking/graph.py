@@ -284,18 +284,28 @@ class FactorGraph:
         return info if info is not None else self.stats.last
 
     def refine_depths(self, n: int, opts: BAOptions) -> int:
-        """``n`` DSO steps (eq. 3, poses fixed) over all keyframes on the active edges, the layer's
-        only effect with ``DSOConfig.depth_only``; returns the steps that ran (0 without a prior or
+        """``n`` DSO steps (eq. 3, poses fixed) over all keyframes on the active edges' last
+        measurements, the layer's only effect with ``DSOConfig.depth_only``; returns the steps that ran (0 without a prior or
         when the fits turned the layer off for the sequence)."""
         ran = 0
         if self.prior is None or not self.edges:
             return ran
+        # the poses no longer move, so the edges' last measurements stand (no flow re-estimated)
+        if any(e not in self.last_meas for e in self.edges):
+            self.operator_step()
+        ii, jj = self.edge_positions(self.edges)
+        target = torch.stack([self.last_meas[e][0] for e in self.edges])
+        weight = torch.stack([self.last_meas[e][1] for e in self.edges])
+        off = torch.zeros(self.K, dtype=torch.bool)
         for _ in range(n):
-            ii, jj, target, weight, _ = self.operator_step()
-            if opts.outlier_dof > 0:
-                weight = self.rigidity_weighted(ii, jj, target, weight, opts)
-            if not self.dso_update(ii, jj, target, weight, opts, opts.disp_damping):
+            w = self.rigidity_weighted(ii, jj, target, weight, opts) if opts.outlier_dof > 0 else weight
+            if not self.dso_update(ii, jj, target, w, opts, opts.disp_damping):
                 break
+            # the flow-only disparity update that the coupled schedule runs between DSO steps (the
+            # DBA update, here with the poses fixed): without it the depths drift to the prior's shape
+            self.disps, _, _ = dso_step(self.poses, self.disps, self.intr, target, w, ii, jj, self.prior,
+                                        self.theta, self.gamma, off[:, None, None].expand_as(self.disps), off,
+                                        self.dso_cfg or DSOConfig(), opts, eta=opts.disp_damping)
             ran += 1
         return ran
 
