@@ -23,7 +23,8 @@ scene, the corridor drive, keeps it); ``--variants`` picks the trackers (``huber
 the Student-t rigidity weights of the graph updates, ``ba.student_t_weights``; ``count verify``:
 keyframe candidates verified by their descriptor-match count alone, without the dense-flow
 agreement of ``features.count_along_flow``; ``warp start``: new keyframes start from the newest
-keyframe's disparity map carried to them, ``projective.warp_disparity``, not a constant).
+keyframe's disparity map carried to them, ``projective.warp_disparity``, not a constant;
+``wide t scale``: the rigidity weights' residual scale floored at 0.3 grid px instead of 0.1).
 """
 from __future__ import annotations
 
@@ -94,8 +95,19 @@ def warp_start() -> TrackerConfig:
     return cfg
 
 
+def wide_t_scale() -> TrackerConfig:
+    """The rigidity weights with their per-edge residual scale floored at 0.3 grid px instead of 0.1
+    (``BAOptions.outlier_min_scale``): a cell of a well-fitting edge keeps most of its weight up to
+    ~1 grid px, while the moving box's residuals of several grid px still lose theirs."""
+    cfg = TrackerConfig()
+    cfg.frontend.ba.outlier_min_scale = 0.3
+    cfg.backend.ba.outlier_min_scale = 0.3
+    return cfg
+
+
 VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer, "huber only": huber_only,
-            "no loops": no_loop_closure, "count verify": count_verify, "warp start": warp_start}
+            "no loops": no_loop_closure, "count verify": count_verify, "warp start": warp_start,
+            "wide t scale": wide_t_scale}
 
 
 def main(argv=None) -> int:
