@@ -25,7 +25,8 @@ keyframe candidates verified by their descriptor-match count alone, without the 
 agreement of ``features.count_along_flow``; ``warp start``: new keyframes start from the newest
 keyframe's disparity map carried to them, ``projective.warp_disparity``, not a constant; ``rotation start`` /
 ``rotation first``: a new keyframe's rotation fitted to the motion filter's flow first, then, for the
-latter, disparity-only updates and its camera centre held for its first updates, ``tracking/motion_start.py``).
+latter, disparity-only updates and its camera centre held for its first updates, ``tracking/motion_start.py``;
+``wide t scale``: the rigidity weights' residual scale floored at 0.3 grid px instead of 0.1).
 """
 from __future__ import annotations
 
@@ -113,9 +114,20 @@ def rotation_first() -> TrackerConfig:
     return cfg
 
 
+def wide_t_scale() -> TrackerConfig:
+    """The rigidity weights with their per-edge residual scale floored at 0.3 grid px instead of 0.1
+    (``BAOptions.outlier_min_scale``): a cell of a well-fitting edge keeps most of its weight up to
+    ~1 grid px, while the moving box's residuals of several grid px still lose theirs."""
+    cfg = TrackerConfig()
+    cfg.frontend.ba.outlier_min_scale = 0.3
+    cfg.backend.ba.outlier_min_scale = 0.3
+    return cfg
+
+
 VARIANTS = {"features": TrackerConfig, "no features": no_feature_layer, "huber only": huber_only,
             "no loops": no_loop_closure, "count verify": count_verify, "warp start": warp_start,
-            "rotation start": rotation_start, "rotation first": rotation_first}
+            "rotation start": rotation_start, "rotation first": rotation_first,
+            "wide t scale": wide_t_scale}
 
 
 def main(argv=None) -> int:

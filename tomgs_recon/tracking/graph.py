@@ -273,7 +273,8 @@ class FactorGraph:
             damp = eta if eta is not None else opts.disp_damping
             if eta is not None and eta.shape[0] != self.K:
                 damp = opts.disp_damping
-            dso_ran = (use_dso and self.prior is not None and self.stats.iterations % 2 == 1
+            dso_ran = (use_dso and self.prior is not None and not (self.dso_cfg or DSOConfig()).depth_only
+                       and self.stats.iterations % 2 == 1
                        and self.dso_update(ii, jj, target, weight, opts, damp))
             if not dso_ran or not (self.dso_cfg or DSOConfig()).alternate:
                 self.poses, self.disps, info = dense_ba(
@@ -281,6 +282,32 @@ class FactorGraph:
                 self.stats.last = info
             self.stats.iterations += 1
         return info if info is not None else self.stats.last
+
+    def refine_depths(self, n: int, opts: BAOptions) -> int:
+        """``n`` DSO steps (eq. 3, poses fixed) over all keyframes on the active edges' last
+        measurements, the layer's only effect with ``DSOConfig.depth_only``; returns the steps that ran (0 without a prior or
+        when the fits turned the layer off for the sequence)."""
+        ran = 0
+        if self.prior is None or not self.edges:
+            return ran
+        # the poses no longer move, so the edges' last measurements stand (no flow re-estimated)
+        if any(e not in self.last_meas for e in self.edges):
+            self.operator_step()
+        ii, jj = self.edge_positions(self.edges)
+        target = torch.stack([self.last_meas[e][0] for e in self.edges])
+        weight = torch.stack([self.last_meas[e][1] for e in self.edges])
+        off = torch.zeros(self.K, dtype=torch.bool)
+        for _ in range(n):
+            w = self.rigidity_weighted(ii, jj, target, weight, opts) if opts.outlier_dof > 0 else weight
+            if not self.dso_update(ii, jj, target, w, opts, opts.disp_damping):
+                break
+            # the flow-only disparity update that the coupled schedule runs between DSO steps (the
+            # DBA update, here with the poses fixed): without it the depths drift to the prior's shape
+            self.disps, _, _ = dso_step(self.poses, self.disps, self.intr, target, w, ii, jj, self.prior,
+                                        self.theta, self.gamma, off[:, None, None].expand_as(self.disps), off,
+                                        self.dso_cfg or DSOConfig(), opts, eta=opts.disp_damping)
+            ran += 1
+        return ran
 
     def rigidity_weighted(self, ii, jj, target, weight, opts: BAOptions) -> torch.Tensor:
         """``weight`` times the Student-t weight of each cell's residual against the current rigid
