@@ -126,6 +126,10 @@ class FactorGraph:
         """Replace one keyframe's disparity (e.g. a triangulated one for the constant start)."""
         self.disps[position] = disp.to(self.disps.dtype)
 
+    def set_pose(self, position: int, pose: torch.Tensor) -> None:
+        """Replace one keyframe's world-to-camera pose (e.g. its centre held during its first updates)."""
+        self.poses[position] = pose.to(self.poses.dtype)
+
     def move_segment(self, lo: int, poses: torch.Tensor, s: float) -> None:
         """Place keyframes ``[lo, K)`` at ``poses`` with their disparities and DSO affine over
         ``s``: the segment under a similarity of scale ``s``."""

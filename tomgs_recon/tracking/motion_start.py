@@ -71,9 +71,7 @@ def held_updates(graph, n: int, t0: int, opts: BAOptions, use_dso: bool, hold: t
     info = None
     for _ in range(min(n, left)):
         info = graph.update(1, t0, graph.K, opts, use_dso=use_dso)
-        poses = graph.poses.clone()
-        poses[-1] = hold_centre(poses[-1], c)
-        graph.poses = poses
+        graph.set_pose(graph.K - 1, hold_centre(graph.poses[-1], c))
     if n > left:
         info = graph.update(n - left, t0, graph.K, opts, use_dso=use_dso)
     return info, (max(0, left - n), c)
