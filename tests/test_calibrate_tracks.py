@@ -8,8 +8,9 @@ import pytest
 
 from tomgs_recon.tracking.self_calibration import SelfCalibConfig, self_calibrate
 from tomgs_recon.tracking.sfm import held_focal_error
-from tomgs_recon.tracking.track_calibration import (TrackCalibConfig, adjust_with_tracks, bundle_adjust,
-                                                    klt_tracks, triangulate_tracks)
+from tomgs_recon.tracking.sfm import bundle_adjust
+from tomgs_recon.tracking.track_calibration import (TrackCalibConfig, adjust_with_tracks, klt_tracks,
+                                                    triangulate_tracks)
 
 pycolmap = pytest.importorskip("pycolmap")
 

@@ -116,6 +116,23 @@ def _pycolmap():
     return pycolmap
 
 
+def bundle_adjust(rec, refine_focal: bool) -> None:
+    """Global bundle adjustment of ``rec`` in place: poses, points and radial terms, the focal length
+    if ``refine_focal``; principal point fixed; two poses fix the gauge. The adjuster itself
+    rather than ``pycolmap.bundle_adjustment``, which logs at INFO whatever the log level."""
+    pycolmap = _pycolmap()
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    opts.refine_focal_length = refine_focal
+    opts.refine_extra_params = True
+    opts.refine_principal_point = False
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
+
+
 def _params_string(model: str, params) -> str:
     p = [float(v) for v in params]
     p[1 if model != "PINHOLE" else 2] += COLMAP_PIXEL_SHIFT
@@ -203,18 +220,7 @@ def held_focal_error(rec, multiple: float) -> float:
         for i in cam.focal_length_idxs():
             p[i] *= multiple
         cam.params = p
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.print_summary = False
-    opts.refine_focal_length = False
-    opts.refine_extra_params = True
-    opts.refine_principal_point = False
-    # the adjuster itself rather than pycolmap.bundle_adjustment, which logs at INFO whatever the
-    # log level; the same global adjustment (every registered image, two poses fixing the gauge)
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in copy.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_bundle_adjuster(opts, config, copy).solve()
+    bundle_adjust(copy, refine_focal=False)
     copy.update_point_3d_errors()
     return float(copy.compute_mean_reprojection_error())
 

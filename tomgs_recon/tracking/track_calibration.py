@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from tomgs_recon.tracking.sfm import COLMAP_PIXEL_SHIFT, _pycolmap
+from tomgs_recon.tracking.sfm import COLMAP_PIXEL_SHIFT, _pycolmap, bundle_adjust
 
 
 @dataclass
@@ -195,17 +195,3 @@ def adjust_with_tracks(rec, names: list[str], uv: np.ndarray, seen: np.ndarray, 
     return out, figs
 
 
-def bundle_adjust(rec, refine_focal: bool) -> None:
-    """Global bundle adjustment of ``rec`` in place: poses, points and radial terms, the focal length
-    if ``refine_focal``; principal point fixed; two poses fix the gauge."""
-    pycolmap = _pycolmap()
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.print_summary = False
-    opts.refine_focal_length = refine_focal
-    opts.refine_extra_params = True
-    opts.refine_principal_point = False
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
