@@ -375,6 +375,41 @@ def forward_tiles_store(offsets, prm, width, height, tile, ntx, tile_order, alph
     return cstart, ccount
 
 
+@njit(cache=True, inline="always", error_model="numpy", fastmath=FAST)
+def _contribution_step(j, gk, dx, dy, ca, cb, cc, op, col, dep, alpha_max, T, VC, VD, VA, bc, bd,
+                       g0, g1, g2, g3, g4, g5, g6, g7, g8, g9):
+    """One contribution of the back-to-front recursion at tile pixel ``j`` (Gaussian value ``gk``,
+    offset ``dx, dy`` from the mean): updates the pixel's transmittance ``T`` and the colour/depth
+    behind it (``bc``, ``bd``) in place and returns the entry's ten gradient sums with this
+    contribution added (columns as in :func:`backward_tiles`)."""
+    raw = op * gk
+    a = min(alpha_max, raw)
+    inv = 1.0 / (1.0 - a)
+    Tk = T[j] * inv                  # transmittance in front of the entry
+    T[j] = Tk
+    w = a * Tk
+    vc = VC[j]
+    vd = VD[j]
+    g6 += w * vc
+    g7 += w * vd
+    v_alpha = vc * (col * Tk - bc[j] * inv) + vd * (dep * Tk - bd[j] * inv) + VA[j] * inv
+    bc[j] += col * w
+    bd[j] += dep * w
+    if raw <= alpha_max:             # no gradient through the clamp
+        g5 += gk * v_alpha
+        v_sig = -raw * v_alpha
+        g2 += v_sig * 0.5 * dx * dx
+        g3 += v_sig * dx * dy
+        g4 += v_sig * 0.5 * dy * dy
+        gmx = -v_sig * (ca * dx + cb * dy)
+        gmy = -v_sig * (cc * dy + cb * dx)
+        g0 += gmx
+        g1 += gmy
+        g8 += abs(gmx)
+        g9 += abs(gmy)
+    return g0, g1, g2, g3, g4, g5, g6, g7, g8, g9
+
+
 @njit(parallel=True, cache=True, error_model="numpy", fastmath=FAST)
 def backward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max, alpha_min,
                    t_fin, ends, v_c, v_d, v_a, g):
@@ -434,34 +469,11 @@ def backward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max
                 for px in range(pa, pb):
                     j = base + px
                     gk = gbuf[px - pa]
-                    raw = op * gk
-                    a = min(alpha_max, raw)
-                    if a < alpha_min or k >= EN[j]:
+                    if min(alpha_max, op * gk) < alpha_min or k >= EN[j]:
                         continue
-                    dx = px - mx
-                    inv = 1.0 / (1.0 - a)
-                    Tk = T[j] * inv                  # transmittance in front of entry k
-                    T[j] = Tk
-                    w = a * Tk
-                    vc = VC[j]
-                    vd = VD[j]
-                    g6 += w * vc
-                    g7 += w * vd
-                    v_alpha = vc * (col * Tk - bc[j] * inv) + vd * (dep * Tk - bd[j] * inv) + VA[j] * inv
-                    bc[j] += col * w
-                    bd[j] += dep * w
-                    if raw <= alpha_max:             # no gradient through the clamp
-                        g5 += gk * v_alpha
-                        v_sig = -raw * v_alpha
-                        g2 += v_sig * 0.5 * dx * dx
-                        g3 += v_sig * dx * dy
-                        g4 += v_sig * 0.5 * dy * dy
-                        gmx = -v_sig * (ca * dx + cb * dy)
-                        gmy = -v_sig * (cc * dy + cb * dx)
-                        g0 += gmx
-                        g1 += gmy
-                        g8 += abs(gmx)
-                        g9 += abs(gmy)
+                    g0, g1, g2, g3, g4, g5, g6, g7, g8, g9 = _contribution_step(
+                        j, gk, px - mx, dy, ca, cb, cc, op, col, dep, alpha_max, T, VC, VD, VA, bc, bd,
+                        g0, g1, g2, g3, g4, g5, g6, g7, g8, g9)
             g[k, 0], g[k, 1], g[k, 2], g[k, 3], g[k, 4] = g0, g1, g2, g3, g4
             g[k, 5], g[k, 6], g[k, 7], g[k, 8], g[k, 9] = g5, g6, g7, g8, g9
 
@@ -502,34 +514,9 @@ def backward_stored(offsets, prm, width, height, tile, ntx, tile_order, alpha_ma
             c0 = cstart[k]
             for c in range(c0, c0 + ccount[k]):
                 j = cpix[c]
-                gk = cval[c]
-                raw = op * gk
-                a = min(alpha_max, raw)
-                dx = PX[j] - mx
-                dy = PY[j] - my
-                inv = 1.0 / (1.0 - a)
-                Tk = T[j] * inv                  # transmittance in front of entry k
-                T[j] = Tk
-                w = a * Tk
-                vc = VC[j]
-                vd = VD[j]
-                g6 += w * vc
-                g7 += w * vd
-                v_alpha = vc * (col * Tk - bc[j] * inv) + vd * (dep * Tk - bd[j] * inv) + VA[j] * inv
-                bc[j] += col * w
-                bd[j] += dep * w
-                if raw <= alpha_max:             # no gradient through the clamp
-                    g5 += gk * v_alpha
-                    v_sig = -raw * v_alpha
-                    g2 += v_sig * 0.5 * dx * dx
-                    g3 += v_sig * dx * dy
-                    g4 += v_sig * 0.5 * dy * dy
-                    gmx = -v_sig * (ca * dx + cb * dy)
-                    gmy = -v_sig * (cc * dy + cb * dx)
-                    g0 += gmx
-                    g1 += gmy
-                    g8 += abs(gmx)
-                    g9 += abs(gmy)
+                g0, g1, g2, g3, g4, g5, g6, g7, g8, g9 = _contribution_step(
+                    j, cval[c], PX[j] - mx, PY[j] - my, ca, cb, cc, op, col, dep, alpha_max, T, VC, VD, VA,
+                    bc, bd, g0, g1, g2, g3, g4, g5, g6, g7, g8, g9)
             g[k, 0], g[k, 1], g[k, 2], g[k, 3], g[k, 4] = g0, g1, g2, g3, g4
             g[k, 5], g[k, 6], g[k, 7], g[k, 8], g[k, 9] = g5, g6, g7, g8, g9
 
