@@ -375,6 +375,26 @@ def forward_tiles_store(offsets, prm, width, height, tile, ntx, tile_order, alph
     return cstart, ccount
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _tile_backward_state(x0, y0, x1, y1, tile, t_fin, v_c, v_d, v_a):
+    """Per-pixel state a backward kernel starts a tile with (tile-local index): final
+    transmittance ``T``, incoming colour/depth/alpha gradients ``VC``, ``VD``, ``VA`` (times
+    ``T``), and the colour/depth behind the current entry ``bc``, ``bd`` (zero)."""
+    nn = tile * tile
+    T = np.ones(nn)
+    VC = np.zeros(nn)
+    VD = np.zeros(nn)
+    VA = np.zeros(nn)
+    for py in range(y0, y1 + 1):
+        for px in range(x0, x1 + 1):
+            j = (py - y0) * tile + px - x0
+            T[j] = t_fin[py, px]
+            VC[j] = v_c[py, px]
+            VD[j] = v_d[py, px]
+            VA[j] = v_a[py, px] * t_fin[py, px]
+    return T, VC, VD, VA, np.zeros(nn), np.zeros(nn)
+
+
 @njit(cache=True, inline="always", error_model="numpy", fastmath=FAST)
 def _contribution_step(j, gk, dx, dy, ca, cb, cc, op, col, dep, alpha_max, T, VC, VD, VA, bc, bd,
                        g0, g1, g2, g3, g4, g5, g6, g7, g8, g9):
@@ -426,23 +446,12 @@ def backward_tiles(offsets, prm, width, height, tile, ntx, tile_order, alpha_max
         x0, y0, x1, y1 = _tile_box(t, ntx, tile, width, height)
         s = offsets[t]
         e = offsets[t + 1]
-        nn = tile * tile
-        T = np.ones(nn)
-        VC = np.zeros(nn)
-        VD = np.zeros(nn)
-        VA = np.zeros(nn)
-        EN = np.zeros(nn, np.int64)
-        bc = np.zeros(nn)
-        bd = np.zeros(nn)
+        T, VC, VD, VA, bc, bd = _tile_backward_state(x0, y0, x1, y1, tile, t_fin, v_c, v_d, v_a)
+        EN = np.zeros(tile * tile, np.int64)
         gbuf = np.empty(tile)
         for py in range(y0, y1 + 1):
             for px in range(x0, x1 + 1):
-                j = (py - y0) * tile + px - x0
-                T[j] = t_fin[py, px]
-                VC[j] = v_c[py, px]
-                VD[j] = v_d[py, px]
-                VA[j] = v_a[py, px] * t_fin[py, px]
-                EN[j] = ends[py, px]
+                EN[(py - y0) * tile + px - x0] = ends[py, px]
         for k in range(e - 1, s - 1, -1):
             if prm[k, 8] < 0.0:                      # o < alpha_min: never composited
                 for c in range(g.shape[1]):
@@ -489,22 +498,12 @@ def backward_stored(offsets, prm, width, height, tile, ntx, tile_order, alpha_ma
         x0, y0, x1, y1 = _tile_box(t, ntx, tile, width, height)
         s = offsets[t]
         e = offsets[t + 1]
-        nn = tile * tile
-        T = np.ones(nn)
-        VC = np.zeros(nn)
-        VD = np.zeros(nn)
-        VA = np.zeros(nn)
-        bc = np.zeros(nn)
-        bd = np.zeros(nn)
-        PX = np.zeros(nn)
-        PY = np.zeros(nn)
+        T, VC, VD, VA, bc, bd = _tile_backward_state(x0, y0, x1, y1, tile, t_fin, v_c, v_d, v_a)
+        PX = np.zeros(tile * tile)
+        PY = np.zeros(tile * tile)
         for py in range(y0, y1 + 1):
             for px in range(x0, x1 + 1):
                 j = (py - y0) * tile + px - x0
-                T[j] = t_fin[py, px]
-                VC[j] = v_c[py, px]
-                VD[j] = v_d[py, px]
-                VA[j] = v_a[py, px] * t_fin[py, px]
                 PX[j] = px
                 PY[j] = py
         for k in range(e - 1, s - 1, -1):
