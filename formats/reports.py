@@ -1,5 +1,5 @@
 """Report documents: ``WS/enhanced/report.json`` (the enhance stage's comparison of every conversion
-method) and ``WS/eval/`` (``metrics.json``, ``metrics.md``, the per-frame CSV tables).
+method) and ``WS/eval/`` (``metrics.json``, the generated ``WS/eval/metrics.md``, the per-frame CSV tables).
 
 ::
 

@@ -1,6 +1,6 @@
 """``tomgs eval``: trajectory error against ground truth and image metrics of held-out renders.
 
-Writes ``WS/eval/``: ``metrics.json`` (all figures), ``metrics.md`` (a table in the paper's
+Writes ``WS/eval/``: ``metrics.json`` (all figures), ``WS/eval/metrics.md`` (a generated table in the paper's
 style), ``per_frame.csv`` (PSNR/SSIM/LPIPS per held-out render; ``psnr_canonical`` /
 ``ssim_canonical`` for the renders without the keyframe appearance when ``WS/renders/canonical/``
 exists), ``ate_per_frame.csv``, and the
